@@ -1,0 +1,3 @@
+from coadapt.cli import main
+
+main()

@@ -1,0 +1,53 @@
+"""The ``coadapt`` command line. Each command group lives in its own module and registers itself.
+
+Bad input raises :class:`coadapt.errors.CoadaptError`; :func:`main` prints its one-line message
+to stderr and exits with status 2, with no traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from coadapt.errors import CoadaptError
+
+app = typer.Typer(
+    name="coadapt",
+    help="Collaborative Adaptation: resilient cooperative multi-agent RL (IQL, VDN, QMIX, CA-*).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _register() -> None:
+    from coadapt.cli import env_cmd, reproduce_cmd, sweep_cmd, train_cmd
+
+    for module in (env_cmd, train_cmd, reproduce_cmd, sweep_cmd):
+        module.register(app)
+
+
+_register()
+
+
+def fail(message: str) -> None:
+    """Print one line to stderr and exit 2."""
+    typer.echo(f"coadapt: error: {message}", err=True)
+    raise SystemExit(2)
+
+
+def main() -> None:
+    try:
+        app()
+    except CoadaptError as exc:
+        fail(str(exc))
+    except FileNotFoundError as exc:
+        fail(f"{exc.filename or exc}: no such file; check the path")
+    except KeyboardInterrupt:
+        typer.echo("coadapt: interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

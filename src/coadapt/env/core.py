@@ -1,0 +1,234 @@
+"""The functional core of the multi-robot grid world (paper, section "Environment").
+
+``reset(key, params) -> (obs, state)`` and
+``step(key, state, actions, params) -> (obs, state, rewards, terminated, truncated, info)``
+are pure functions over immutable pytrees. ``actions`` and ``rewards`` are per-agent arrays of
+shape ``(n_agents,)``; the wrappers turn them into per-agent dicts.
+
+Observation (the same for every agent, and also the mixers' global ``state``): a float32
+vector of length ``2 * n_agents + n_resources``: each agent's ``(row / (H - 1), col / (W - 1))``
+in agent order, then each resource's availability (1.0 unconsumed, 0.0 consumed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from coadapt.env import rules
+from coadapt.env.layouts import Layout, default_max_steps, get_layout
+from coadapt.errors import CoadaptError
+
+DIRECTION_NAMES = {"up": rules.UP, "down": rules.DOWN, "left": rules.LEFT, "right": rules.RIGHT}
+
+
+@struct.dataclass
+class Malfunctions:
+    """Per-agent malfunction assignment, as data (changing it never recompiles)."""
+
+    kind: jax.Array  # (n,) int32: rules.HEALTHY / IMMOBILE / ONE_WAY / ERRATIC
+    direction: jax.Array  # (n,) int32: the one allowed move for ONE_WAY
+    prob: jax.Array  # (n,) float32: the replacement probability for ERRATIC
+
+    @staticmethod
+    def healthy(n_agents: int) -> Malfunctions:
+        return Malfunctions(
+            kind=jnp.zeros(n_agents, jnp.int32),
+            direction=jnp.zeros(n_agents, jnp.int32),
+            prob=jnp.zeros(n_agents, jnp.float32),
+        )
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything that defines an instance. Shapes and sizes are static; the rest is data."""
+
+    height: int = struct.field(pytree_node=False)
+    width: int = struct.field(pytree_node=False)
+    n_agents: int = struct.field(pytree_node=False)
+    n_resources: int = struct.field(pytree_node=False)
+    max_steps: int = struct.field(pytree_node=False)
+    agent_starts: jax.Array  # (n, 2) int32
+    resources: jax.Array  # (R, 2) int32
+    resource_reward: jax.Array  # () float32, +10 in the paper
+    step_penalty: jax.Array  # () float32, 1 in the paper (per unconsumed resource per step)
+    malfunctions: Malfunctions
+
+    @property
+    def obs_dim(self) -> int:
+        return 2 * self.n_agents + self.n_resources
+
+    def with_malfunctions(self, malfunctions: Malfunctions) -> EnvParams:
+        return self.replace(malfunctions=malfunctions)
+
+
+@struct.dataclass
+class EnvState:
+    positions: jax.Array  # (n, 2) int32
+    consumed: jax.Array  # (R,) bool
+    time: jax.Array  # () int32, steps taken
+
+
+def parse_malfunction(spec: str) -> tuple[int, int, float]:
+    """``none``, ``immobile``, ``one-way:<up|down|left|right>`` or ``erratic:<p>``."""
+    text = spec.strip().lower()
+    if text in ("none", "healthy", ""):
+        return rules.HEALTHY, 0, 0.0
+    if text == "immobile":
+        return rules.IMMOBILE, 0, 0.0
+    if text.startswith("one-way:"):
+        direction = text.split(":", 1)[1]
+        if direction not in DIRECTION_NAMES:
+            raise CoadaptError(
+                f"malfunction {spec!r}: unknown direction {direction!r}; use up, down, left or right"
+            )
+        return rules.ONE_WAY, DIRECTION_NAMES[direction], 0.0
+    if text.startswith("erratic:"):
+        raw = text.split(":", 1)[1]
+        try:
+            p = float(raw)
+        except ValueError:
+            p = -1.0
+        if not 0.0 <= p <= 1.0:
+            raise CoadaptError(f"malfunction {spec!r}: p must be a number in [0, 1], e.g. erratic:0.3")
+        return rules.ERRATIC, 0, p
+    raise CoadaptError(
+        f"unknown malfunction {spec!r}; use immobile, one-way:<up|down|left|right> or erratic:<p>"
+    )
+
+
+def agent_index(agent: str | int, n_agents: int) -> int:
+    """``agent_k`` (or ``k``) to ``k``, with a clear error for a wrong id."""
+    if isinstance(agent, int) or (isinstance(agent, str) and agent.isdigit()):
+        k = int(agent)
+    elif isinstance(agent, str) and agent.startswith("agent_") and agent[6:].isdigit():
+        k = int(agent[6:])
+    else:
+        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
+    if not 0 <= k < n_agents:
+        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
+    return k
+
+
+def malfunctions_from(spec: Mapping[str, str] | None, n_agents: int) -> Malfunctions:
+    """``{"agent_3": "immobile", ...}`` to a :class:`Malfunctions` assignment."""
+    kind = np.zeros(n_agents, np.int32)
+    direction = np.zeros(n_agents, np.int32)
+    prob = np.zeros(n_agents, np.float32)
+    for agent, text in (spec or {}).items():
+        k = agent_index(agent, n_agents)
+        kind[k], direction[k], prob[k] = parse_malfunction(text)
+    return Malfunctions(jnp.asarray(kind), jnp.asarray(direction), jnp.asarray(prob))
+
+
+def make_params(
+    layout: str | Layout = "paper",
+    max_steps: int | None = None,
+    malfunctions: Mapping[str, str] | None = None,
+    resource_reward: float = 10.0,
+    step_penalty: float = 1.0,
+) -> EnvParams:
+    """Build an instance; defaults are the paper's (4x4, 4 agents, 4 resources, 25 steps)."""
+    lay = get_layout(layout)
+    steps = default_max_steps(lay) if max_steps is None else int(max_steps)
+    if steps < 1:
+        raise CoadaptError(f"max_steps must be at least 1, got {steps}")
+    return EnvParams(
+        height=lay.height,
+        width=lay.width,
+        n_agents=lay.n_agents,
+        n_resources=lay.n_resources,
+        max_steps=steps,
+        agent_starts=jnp.asarray(lay.agent_starts, jnp.int32),
+        resources=jnp.asarray(lay.resources, jnp.int32),
+        resource_reward=jnp.float32(resource_reward),
+        step_penalty=jnp.float32(step_penalty),
+        malfunctions=malfunctions_from(malfunctions, lay.n_agents),
+    )
+
+
+def observe(state: EnvState, params: EnvParams) -> jax.Array:
+    """The flat observation described in the module docstring."""
+    scale = jnp.array(
+        [max(params.height - 1, 1), max(params.width - 1, 1)], dtype=jnp.float32
+    )
+    pos = (state.positions.astype(jnp.float32) / scale).reshape(-1)
+    return jnp.concatenate([pos, (~state.consumed).astype(jnp.float32)])
+
+
+def reset(key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
+    """Start an episode at the layout's start cells. ``key`` is unused: starts are fixed."""
+    del key
+    state = EnvState(
+        positions=params.agent_starts,
+        consumed=jnp.zeros(params.n_resources, bool),
+        time=jnp.int32(0),
+    )
+    return observe(state, params), state
+
+
+def step(
+    key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams
+) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
+    """One step: effective actions, moves and pushes, consumption, penalty, episode end.
+
+    Termination (every resource consumed) and truncation (``max_steps`` reached without
+    termination) are kept apart so that learners bootstrap on truncation.
+    """
+    m = params.malfunctions
+    actions = jnp.asarray(actions, jnp.int32)
+    effective = rules.effective_actions(key, actions, m.kind, m.direction, m.prob)
+    positions = rules.resolve_moves(state.positions, effective, params.height, params.width)
+    rewards, consumed, eaten, on_resource = rules.consume_and_reward(
+        positions, params.resources, state.consumed, params.resource_reward, params.step_penalty
+    )
+    time = state.time + 1
+    left = (~consumed).sum().astype(jnp.int32)
+    terminated = left == 0
+    truncated = (time >= params.max_steps) & ~terminated
+    new_state = EnvState(positions=positions, consumed=consumed, time=time)
+    info = {
+        "positions": positions,
+        "on_resource": on_resource,
+        "consumed": eaten,
+        "resources_left": left,
+        "effective_actions": effective,
+    }
+    return observe(new_state, params), new_state, rewards, terminated, truncated, info
+
+
+def reward_bounds(params: EnvParams) -> tuple[float, float]:
+    """Per-agent, per-step reward bounds: ``[-penalty * R, reward * R]``."""
+    r = float(params.n_resources)
+    return -float(params.step_penalty) * r, float(params.resource_reward) * r
+
+
+def agent_ids(n_agents: int) -> list[str]:
+    return [f"agent_{k}" for k in range(n_agents)]
+
+
+#: Figure labels and colours of the paper's agents (Fig. 1a, Figs. 2-3).
+AGENT_LABELS = ("blue", "red", "orange", "green", "purple", "brown", "pink", "gray")
+AGENT_COLORS = (
+    "#0a2cf5",
+    "#f0485a",
+    "#ff7f0e",
+    "#98e6a4",
+    "#9467bd",
+    "#8c564b",
+    "#e377c2",
+    "#7f7f7f",
+)
+
+
+def agent_label(k: int) -> str:
+    return AGENT_LABELS[k] if k < len(AGENT_LABELS) else f"agent_{k}"
+
+
+def agent_color(k: int) -> str:
+    return AGENT_COLORS[k % len(AGENT_COLORS)]
