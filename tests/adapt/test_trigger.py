@@ -1,0 +1,322 @@
+"""The malfunction trigger, run as the trainer runs it: inside a jitted ``lax.scan``."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from coadapt.adapt import MalfunctionTrigger, TriggerState, detection_events
+from coadapt.errors import CoadaptError
+
+N = 4
+DEFAULT = MalfunctionTrigger()
+
+
+def healthy_returns(seed: int, episodes: int, std: float = 3.0) -> np.ndarray:
+    """Converged agents earning about +6 per episode with exploration noise."""
+    rng = np.random.default_rng(seed)
+    return rng.normal(6.0, std, (episodes, N)).astype(np.float32)
+
+
+def with_drop(returns: np.ndarray, agent: int, start: int, level: float, seed: int) -> np.ndarray:
+    """From ``start`` on, ``agent`` earns about ``level`` (an immobile agent: about -20)."""
+    out = returns.copy()
+    rng = np.random.default_rng(seed + 1000)
+    out[start:, agent] = rng.normal(level, 3.0, len(out) - start)
+    return out
+
+
+def scan_trigger(
+    trigger: MalfunctionTrigger,
+    returns: jax.Array,
+    armed: jax.Array | None = None,
+    oracle_fire: jax.Array | None = None,
+    oracle_agents: jax.Array | None = None,
+) -> tuple[TriggerState, jax.Array, jax.Array, jax.Array]:
+    """Feed ``returns`` (T, n) episode by episode; -> (final state, fired, agents, counts)."""
+    steps, n = returns.shape
+    armed = jnp.ones(steps, bool) if armed is None else armed
+    oracle_fire = jnp.zeros(steps, bool) if oracle_fire is None else oracle_fire
+    oracle_agents = jnp.zeros((steps, n), bool) if oracle_agents is None else oracle_agents
+
+    def body(state, inputs):  # type: ignore[no-untyped-def]
+        ret, episode, arm, fire, hit = inputs
+        state, fired, agents = trigger.update(state, ret, episode, arm, fire, hit)
+        return state, (fired, agents, state.count)
+
+    episodes = jnp.arange(steps, dtype=jnp.int32)
+    xs = (returns, episodes, armed, oracle_fire, oracle_agents)
+    state, (fired, agents, counts) = jax.lax.scan(body, trigger.init(n), xs)
+    return state, fired, agents, counts
+
+
+run = jax.jit(scan_trigger, static_argnums=0)
+
+
+def firings(fired: jax.Array) -> list[int]:
+    return [int(t) for t in np.nonzero(np.asarray(fired))[0]]
+
+
+def test_detects_a_drop_in_the_right_agent_within_the_window() -> None:
+    returns = with_drop(healthy_returns(0, 3000), agent=3, start=1000, level=-20.0, seed=0)
+    state, fired, agents, counts = run(DEFAULT, jnp.asarray(returns))
+    times = firings(fired)
+    assert len(times) == 1
+    delay = times[0] - 1000
+    assert 0 <= delay < DEFAULT.window
+    # A drop of about 26 fires once about threshold / 26 of the window has dropped.
+    assert abs(delay + 1 - math.ceil(DEFAULT.window * DEFAULT.threshold / 26.0)) <= 4
+    np.testing.assert_array_equal(agents[times[0]], [False, False, False, True])
+    assert not np.asarray(agents)[np.arange(3000) != times[0]].any()
+    assert int(state.detections) == 1
+    assert int(state.last_episode) == times[0]
+    np.testing.assert_array_equal(state.last_agents, [False, False, False, True])
+    # The ring is emptied on firing and collects again from the next episode.
+    assert int(counts[times[0]]) == 0 and int(counts[times[0] + 1]) == 1
+
+
+def test_names_every_agent_whose_return_drops() -> None:
+    # Agents 1 and 2 break down together; agent 1's larger drop crosses the threshold first.
+    returns = with_drop(healthy_returns(1, 1500), agent=1, start=800, level=-25.0, seed=1)
+    returns = with_drop(returns, agent=2, start=800, level=-20.0, seed=2)
+    _, fired, agents, _ = run(DEFAULT, jnp.asarray(returns))
+    times = firings(fired)
+    assert len(times) == 1 and 800 <= times[0] < 850
+    np.testing.assert_array_equal(agents[times[0]], [False, True, True, False])
+    # Naming at the full threshold names only the agent that crossed it at that episode.
+    strict = MalfunctionTrigger(name_fraction=1.0)
+    _, fired, agents, _ = run(strict, jnp.asarray(returns))
+    assert firings(fired) == times
+    np.testing.assert_array_equal(agents[times[0]], [False, True, False, False])
+
+
+def test_silent_on_stationary_noise_with_rare_outliers() -> None:
+    returns = healthy_returns(2, 20_000)
+    state, fired, _, _ = run(DEFAULT, jnp.asarray(returns))
+    assert not bool(fired.any()) and int(state.detections) == 0
+    rng = np.random.default_rng(3)
+    outliers = rng.random(returns.shape) < 0.002  # an occasional disastrous episode
+    assert outliers.sum() > 100
+    spiky = np.where(outliers, -100.0, returns).astype(np.float32)
+    _, fired, _, _ = run(DEFAULT, jnp.asarray(spiky))
+    assert not bool(fired.any())
+
+
+def test_a_small_drop_does_not_fire() -> None:
+    returns = healthy_returns(4, 3000)
+    returns[1000:, 3] -= 3.0
+    _, fired, _, _ = run(DEFAULT, jnp.asarray(returns))
+    assert not bool(fired.any())
+    # The same sequence with a malfunction-sized drop does fire: the test above can fail.
+    returns[1000:, 3] -= 12.0
+    _, fired, _, _ = run(DEFAULT, jnp.asarray(returns))
+    assert firings(fired) and 1000 <= firings(fired)[0] < 1050
+
+
+def square_wave(
+    amplitude: float, drop: float, episodes: int = 1000, start: int = 500
+) -> np.ndarray:
+    """Returns 6 +- amplitude alternating (exact std), lowered by ``drop`` from ``start``."""
+    wave = 6.0 + amplitude * (-1.0) ** np.arange(episodes)
+    wave[start:] -= drop
+    return np.repeat(wave[:, None], N, axis=1).astype(np.float32)
+
+
+def test_the_standard_error_test_suppresses_drops_within_the_noise() -> None:
+    # A drop of 12 passes the threshold of 10; with returns of std 30 it is only
+    # 12 / (30 / sqrt(50)) = 2.8 standard errors, below z = 4.
+    noisy = jnp.asarray(square_wave(amplitude=30.0, drop=12.0))
+    _, fired, _, _ = run(DEFAULT, noisy)
+    assert not bool(fired.any())
+    _, fired, _, _ = run(MalfunctionTrigger(z=0.0), noisy)
+    assert firings(fired) and 500 <= firings(fired)[0] < 550
+    _, fired, _, _ = run(DEFAULT, jnp.asarray(square_wave(amplitude=3.0, drop=12.0)))
+    assert firings(fired) and 500 <= firings(fired)[0] < 550
+
+
+def test_never_fires_unarmed_and_collects_only_while_armed() -> None:
+    returns = jnp.asarray(with_drop(healthy_returns(5, 3000), 3, 1000, -20.0, seed=5))
+    state, fired, _, counts = run(DEFAULT, returns, armed=jnp.zeros(3000, bool))
+    assert not bool(fired.any()) and int(counts.max()) == 0
+    # Armed from episode 900 only: the buffer is full at 900 + 250 - 1, not before.
+    armed = jnp.arange(3000) >= 900
+    _, fired, _, counts = run(DEFAULT, returns, armed=armed)
+    assert int(counts[899]) == 0 and int(counts[1000]) == 101
+    assert firings(fired)[0] == 900 + DEFAULT.buffer_length - 1
+    # An exploration reset (armed False) empties the ring: a one-episode blip at 850 means
+    # a full buffer, and so a detection, only 250 episodes after 851.
+    armed = jnp.arange(3000) != 850
+    _, fired, _, counts = run(DEFAULT, returns, armed=armed)
+    assert int(counts[849]) == DEFAULT.buffer_length and int(counts[850]) == 0
+    assert firings(fired)[0] == 851 + DEFAULT.buffer_length - 1
+
+
+def test_rearming_after_a_firing_allows_a_second_detection() -> None:
+    """The trainer's loop: a firing resets exploration, so the trigger is unarmed a while."""
+    returns = with_drop(healthy_returns(6, 5000), agent=3, start=1000, level=-20.0, seed=6)
+    returns = with_drop(returns, agent=1, start=3000, level=-22.0, seed=7)
+    reset_episodes = 400
+    trigger = DEFAULT
+
+    def body(state, inputs):  # type: ignore[no-untyped-def]
+        ret, episode = inputs
+        armed = (state.last_episode < 0) | (episode - state.last_episode > reset_episodes)
+        state, fired, agents = trigger.update(
+            state, ret, episode, armed, jnp.bool_(False), jnp.zeros(N, bool)
+        )
+        return state, (fired, agents)
+
+    scan = jax.jit(lambda xs: jax.lax.scan(body, trigger.init(N), xs))
+    state, (fired, agents) = scan((jnp.asarray(returns), jnp.arange(5000, dtype=jnp.int32)))
+    times = firings(fired)
+    assert len(times) == 2
+    assert 1000 <= times[0] < 1050 and 3000 <= times[1] < 3050
+    np.testing.assert_array_equal(agents[times[0]], [False, False, False, True])
+    np.testing.assert_array_equal(agents[times[1]], [False, True, False, False])
+    assert int(state.detections) == 2 and int(state.last_episode) == times[1]
+
+
+def test_oracle_fires_exactly_at_the_schedule_and_off_never_fires() -> None:
+    steps = 4000
+    returns = jnp.asarray(with_drop(healthy_returns(8, steps), 0, 2000, -20.0, seed=8))
+    schedule = {1000: [3], 3000: [1, 2]}
+    oracle_fire = np.zeros(steps, bool)
+    oracle_agents = np.zeros((steps, N), bool)
+    for episode, hit in schedule.items():
+        oracle_fire[episode] = True
+        oracle_agents[episode, hit] = True
+    # The schedule's agent rows outside firing episodes must not leak into the output.
+    oracle_agents[10, 0] = True
+    oracle = MalfunctionTrigger(mode="oracle")
+    state, fired, agents, _ = run(
+        oracle,
+        returns,
+        armed=jnp.zeros(steps, bool),
+        oracle_fire=jnp.asarray(oracle_fire),
+        oracle_agents=jnp.asarray(oracle_agents),
+    )
+    assert firings(fired) == [1000, 3000]
+    expected = oracle_agents.copy()
+    expected[10] = False
+    np.testing.assert_array_equal(agents, expected)
+    assert int(state.detections) == 2 and int(state.last_episode) == 3000
+    np.testing.assert_array_equal(state.last_agents, [False, True, True, False])
+
+    off = MalfunctionTrigger(mode="off")
+    state, fired, agents, _ = run(
+        off, returns, oracle_fire=jnp.asarray(oracle_fire), oracle_agents=jnp.asarray(oracle_agents)
+    )
+    assert not bool(fired.any()) and not bool(agents.any())
+    assert int(state.detections) == 0 and int(state.last_episode) == -1
+    # The detector itself does see the drop in this sequence.
+    _, fired, _, _ = run(DEFAULT, returns)
+    assert firings(fired) and 2000 <= firings(fired)[0] < 2050
+
+
+def test_vmap_over_seeds() -> None:
+    steps = 2500
+    drops = [(800, 3), (1000, 0), (1300, 2), (1800, 3)]
+    batch = np.stack(
+        [
+            with_drop(healthy_returns(10 + s, steps), agent, start, -20.0, seed=10 + s)
+            for s, (start, agent) in enumerate(drops)
+        ]
+    )
+    batched = jax.jit(jax.vmap(lambda r: scan_trigger(DEFAULT, r)))
+    state, fired, agents, _ = batched(jnp.asarray(batch))
+    assert state.buffer.shape == (4, DEFAULT.buffer_length, N)
+    first = []
+    for s, (start, agent) in enumerate(drops):
+        times = firings(fired[s])
+        assert len(times) == 1 and start <= times[0] < start + DEFAULT.window
+        assert firings(agents[s, times[0]]) == [agent]
+        first.append(times[0])
+        # Each batch member matches its own unbatched run.
+        _, single, _, _ = run(DEFAULT, jnp.asarray(batch[s]))
+        assert firings(single) == times
+    assert len(set(first)) == 4
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"mode": "auto"}, "unknown mode 'auto'; use detect, oracle or off"),
+        ({"window": 0}, "window must be an integer >= 1"),
+        ({"window": 2.5}, "window must be an integer >= 1"),
+        ({"reference_window": 1}, "reference_window must be an integer >= 2"),
+        ({"threshold": -1.0}, "threshold must be a finite number >= 0"),
+        ({"z": float("nan")}, "z must be a finite number >= 0"),
+        ({"name_fraction": 0.0}, "name_fraction must lie in (0, 1]"),
+        ({"name_fraction": 1.5}, "name_fraction must lie in (0, 1]"),
+    ],
+)
+def test_invalid_settings_raise(kwargs: dict, message: str) -> None:  # type: ignore[type-arg]
+    with pytest.raises(CoadaptError) as info:
+        MalfunctionTrigger(**kwargs)
+    assert message in str(info.value)
+
+
+def test_init_state_shapes_and_validation() -> None:
+    trigger = MalfunctionTrigger(window=5, reference_window=7)
+    state = trigger.init(3)
+    assert state.buffer.shape == (12, 3) and state.buffer.dtype == jnp.float32
+    assert state.count.dtype == jnp.int32 and int(state.last_episode) == -1
+    assert state.last_agents.shape == (3,) and state.last_agents.dtype == jnp.bool_
+    with pytest.raises(CoadaptError, match="n_agents must be >= 1"):
+        trigger.init(0)
+
+
+def test_drop_statistics_follow_the_ring_order() -> None:
+    trigger = MalfunctionTrigger(window=2, reference_window=3)
+    state = trigger.init(1)
+    # Seven samples into a ring of five: the last five are 3, 4, 5, 6, 7 (slots wrap around).
+    for value in range(1, 8):
+        state, _, _ = trigger.update(
+            state, jnp.array([float(value)]), jnp.int32(value), True, False, jnp.zeros(1, bool)
+        )
+    ref_mean, ref_std, rec_mean = trigger.drop_statistics(state)
+    np.testing.assert_allclose(ref_mean, [4.0])
+    np.testing.assert_allclose(ref_std, [1.0])
+    np.testing.assert_allclose(rec_mean, [6.5])
+
+
+def test_detection_events_classification() -> None:
+    steps = 4000
+    fired = np.zeros(steps, bool)
+    agents = np.zeros((steps, N), bool)
+    for episode, hit in [(500, [3]), (1019, [3]), (1500, [0]), (2000, [3]), (3010, [1, 3])]:
+        fired[episode] = True
+        agents[episode, hit] = True
+    scheduled = [(3000, {"agent_1"}), (1000, {3})]
+    events = detection_events(fired, agents, scheduled)
+    assert [e["episode"] for e in events] == [500, 1019, 1500, 2000, 3010]
+    assert [e["kind"] for e in events] == [
+        "false_alarm",
+        "detection",
+        "false_alarm",
+        "detection",
+        "detection",
+    ]
+    assert events[0]["delay"] is None and events[0]["scheduled_episode"] is None
+    assert events[1]["delay"] == 19 and events[1]["agents_match"] and not events[1]["repeat"]
+    assert events[1]["scheduled_agents"] == [3] and events[1]["agents"] == [3]
+    assert events[3]["repeat"] and events[3]["delay"] == 1000
+    assert events[4]["scheduled_episode"] == 3000 and events[4]["delay"] == 10
+    assert not events[4]["agents_match"] and events[4]["agents"] == [1, 3]
+    # Episode numbers for subsampled rows.
+    events = detection_events(
+        fired[::10], agents[::10], [(1000, {3})], episodes=np.arange(0, steps, 10)
+    )
+    assert [(e["episode"], e["kind"]) for e in events] == [
+        (500, "false_alarm"),
+        (1500, "false_alarm"),
+        (2000, "detection"),
+        (3010, "detection"),
+    ]
+    assert detection_events(np.zeros(5, bool), np.zeros((5, N), bool), [(1, {0})]) == []
+    with pytest.raises(CoadaptError, match="need fired"):
+        detection_events(fired, agents[:10], scheduled)
