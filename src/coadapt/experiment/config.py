@@ -1,0 +1,261 @@
+"""Typed, validated experiment configs (TOML on disk, pydantic in memory).
+
+Every default is the paper's where the paper gives one (section "Models and Hyperparameters");
+the choices the paper leaves open are marked "not in the paper" and documented in
+docs/configuration.md.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from coadapt.errors import CoadaptError
+
+ALGORITHMS = ("iql", "vdn", "qmix", "ca-iql", "ca-vdn", "ca-qmix")
+#: Mixer of each algorithm; the CA- variants share their base's mixer (one trainer for all).
+MIXERS = {"iql": "none", "vdn": "sum", "qmix": "qmix"}
+
+
+def algorithm_parts(name: str) -> tuple[str, bool]:
+    """``"ca-vdn"`` -> ``("sum", True)``: the mixer and whether collaborative adaptation is on."""
+    key = name.lower()
+    if key not in ALGORITHMS:
+        raise CoadaptError(f"unknown algorithm {name!r}; use one of {', '.join(ALGORITHMS)}")
+    ca = key.startswith("ca-")
+    return MIXERS[key.removeprefix("ca-")], ca
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EnvConfig(_Section):
+    layout: str = "paper"
+    max_steps: int | None = Field(default=None, ge=1, le=10_000)
+    resource_reward: float = 10.0
+    step_penalty: float = Field(default=1.0, ge=0.0)
+
+
+class MalfunctionSpec(_Section):
+    agent: str = "agent_3"
+    type: str = "immobile"
+    episode: int = Field(default=5000, ge=0)
+
+    @field_validator("type")
+    @classmethod
+    def _known_type(cls, value: str) -> str:
+        from coadapt.env.core import parse_malfunction
+
+        parse_malfunction(value)
+        return value
+
+
+class NetworkConfig(_Section):
+    hidden: tuple[int, ...] = (128, 128)
+    share_parameters: bool = False  # not in the paper: it uses a separate MLP per agent
+
+    @field_validator("hidden")
+    @classmethod
+    def _positive(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if any(h < 1 for h in value):
+            raise ValueError("every hidden layer needs at least 1 unit")
+        return value
+
+
+class MixerConfig(_Section):
+    """QMIX's hypernetwork sizes (Rashid et al. 2018 defaults); unused by IQL and VDN."""
+
+    embed_dim: int = Field(default=32, ge=1)
+    hypernet_hidden: int = Field(default=64, ge=1)
+
+
+class LearningConfig(_Section):
+    lr: float = Field(default=1e-3, gt=0.0)
+    gamma: float = Field(default=0.99, ge=0.0, le=1.0)
+    batch_size: int = Field(default=32, ge=1)
+    updates_per_episode: int = Field(default=10, ge=0)
+    buffer_size: int = Field(default=50_000, ge=1)
+    target_update_every: int = Field(default=200, ge=1)  # episodes (the paper's k)
+    double_q: bool = False
+
+
+class ExplorationConfig(_Section):
+    """Linear epsilon decay per episode; the paper gives only "linearly decreasing"."""
+
+    eps_start: float = Field(default=1.0, ge=0.0, le=1.0)
+    eps_end: float = Field(default=0.05, ge=0.0, le=1.0)
+    decay_episodes: int = Field(default=1500, ge=1)
+
+
+class TriggerConfig(_Section):
+    mode: Literal["detect", "oracle", "off"] = "detect"
+    window: int = Field(default=50, ge=1)
+    reference_window: int = Field(default=200, ge=1)
+    threshold: float = Field(default=10.0, ge=0.0)
+    z: float = Field(default=4.0, ge=0.0)
+
+
+class RelationsConfig(_Section):
+    """The relational network before any detection, and the support weight CA switches to."""
+
+    before: str | list[Any] = "self"
+    support_weight: float = Field(default=1.0, ge=0.0, le=1.0)
+
+
+class EvaluationConfig(_Section):
+    test_every: int = Field(default=50, ge=1)
+
+
+class RunConfig(_Section):
+    chunk_episodes: int = Field(default=500, ge=1)
+    workers: int = Field(default=0, ge=0)  # 0: one process per core (CPU), one process on a GPU
+
+
+class ExperimentConfig(_Section):
+    name: str = "experiment"
+    algorithms: tuple[str, ...] = ("vdn", "ca-vdn")
+    seeds: int = Field(default=10, ge=1)
+    seed_offset: int = Field(default=0, ge=0)
+    episodes: int = Field(default=25_000, ge=1)
+    env: EnvConfig = EnvConfig()
+    malfunctions: tuple[MalfunctionSpec, ...] = (MalfunctionSpec(),)
+    network: NetworkConfig = NetworkConfig()
+    mixer: MixerConfig = MixerConfig()
+    learning: LearningConfig = LearningConfig()
+    exploration: ExplorationConfig = ExplorationConfig()
+    trigger: TriggerConfig = TriggerConfig()
+    relations: RelationsConfig = RelationsConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    run: RunConfig = RunConfig()
+
+    @field_validator("algorithms")
+    @classmethod
+    def _known_algorithms(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if not value:
+            raise ValueError("give at least one algorithm")
+        for name in value:
+            if name.lower() not in ALGORITHMS:
+                raise ValueError(f"unknown algorithm {name!r}; use one of {', '.join(ALGORITHMS)}")
+        if len(set(value)) != len(value):
+            raise ValueError("an algorithm is listed twice")
+        return tuple(v.lower() for v in value)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ExperimentConfig:
+        from coadapt.env.core import agent_index
+        from coadapt.env.layouts import get_layout
+
+        layout = get_layout(self.env.layout)
+        for spec in self.malfunctions:
+            agent_index(spec.agent, layout.n_agents)
+        return self
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.seed_offset, self.seed_offset + self.seeds))
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(_drop_none(self.model_dump(mode="json")))
+
+
+def _drop_none(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _drop_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_drop_none(v) for v in value]
+    return value
+
+
+def _format_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key; check the spelling against `coadapt config show paper`"
+    return f"config: {key}: {msg}"
+
+
+def validate(data: dict[str, Any]) -> ExperimentConfig:
+    """A dict to a config; an unknown key, a wrong type or a bad value names the key."""
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as exc:
+        raise CoadaptError(_format_error(exc)) from None
+
+
+def _parse_value(raw: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[str, Any]:
+    """``["learning.lr=3e-4", "seeds=2"]``: dotted keys, TOML values (bare words are strings)."""
+    out = _deep_copy(data)
+    for item in overrides or []:
+        if "=" not in item:
+            raise CoadaptError(f"--set {item!r}: expected key=value, e.g. --set learning.lr=3e-4")
+        key, raw = item.split("=", 1)
+        parts = [p for p in key.strip().split(".") if p]
+        if not parts:
+            raise CoadaptError(f"--set {item!r}: empty key")
+        node = out
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise CoadaptError(f"--set {item!r}: {part} is not a section")
+            node = child
+        node[parts[-1]] = _parse_value(raw.strip())
+    return out
+
+
+def _deep_copy(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _deep_copy(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_deep_copy(v) for v in value]
+    return value
+
+
+def preset_names() -> list[str]:
+    folder = resources.files("coadapt") / "configs"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def preset_text(name: str) -> str:
+    path = resources.files("coadapt") / "configs" / f"{name}.toml"
+    if not path.is_file():
+        raise CoadaptError(f"unknown preset {name!r}; use one of {', '.join(preset_names())}")
+    return path.read_text()
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise CoadaptError(f"config file {str(p)!r} does not exist; check the path")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise CoadaptError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+
+
+def load_config(
+    source: str | Path | None = None,
+    overrides: list[str] | None = None,
+    preset: str | None = None,
+) -> ExperimentConfig:
+    """A config from a file or a shipped preset, with ``--set`` overrides applied."""
+    if preset is not None:
+        data = tomllib.loads(preset_text(preset))
+    elif source is not None:
+        data = load_toml(source)
+    else:
+        data = {}
+    return validate(apply_overrides(data, overrides))

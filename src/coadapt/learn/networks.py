@@ -1,0 +1,59 @@
+"""Agent Q-networks: one MLP per agent (the paper's), or one shared MLP with an agent one-hot."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class QNetwork(nn.Module):
+    """MLP ``obs -> Q(obs, .)``: ``len(hidden)`` ReLU layers, then a linear head.
+
+    The paper (section "Models and Hyperparameters"): two hidden layers of 128 ReLU units.
+    """
+
+    hidden: Sequence[int]
+    n_actions: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        # Every hidden width gets its own layer; tests check the built parameter shapes.
+        for i, width in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(width, name=f"hidden_{i}")(x))
+        return nn.Dense(self.n_actions, name="head")(x)
+
+
+class AgentNetworks:
+    """All agents' Q-networks as one stacked parameter tree (leading axis: agent).
+
+    ``apply(params, obs)`` maps a shared observation ``(..., obs_dim)`` to ``(..., n, A)``.
+    """
+
+    def __init__(
+        self, n_agents: int, obs_dim: int, n_actions: int, hidden: Sequence[int], share: bool
+    ):
+        self.n_agents = n_agents
+        self.obs_dim = obs_dim
+        self.share = share
+        self.net = QNetwork(hidden=tuple(hidden), n_actions=n_actions)
+        self.in_dim = obs_dim + (n_agents if share else 0)
+
+    def init(self, key: jax.Array) -> dict:
+        dummy = jnp.zeros((self.in_dim,), jnp.float32)
+        if self.share:
+            return self.net.init(key, dummy)
+        return jax.vmap(lambda k: self.net.init(k, dummy))(jax.random.split(key, self.n_agents))
+
+    def apply(self, params: dict, obs: jax.Array) -> jax.Array:
+        if self.share:
+            ids = jnp.eye(self.n_agents, dtype=obs.dtype)
+            tiled = jnp.broadcast_to(
+                obs[..., None, :], (*obs.shape[:-1], self.n_agents, obs.shape[-1])
+            )
+            ids = jnp.broadcast_to(ids, (*obs.shape[:-1], self.n_agents, self.n_agents))
+            return self.net.apply(params, jnp.concatenate([tiled, ids], axis=-1))
+        q = jax.vmap(self.net.apply, in_axes=(0, None))(params, obs)  # (n, ..., A)
+        return jnp.moveaxis(q, 0, -2)

@@ -1,0 +1,72 @@
+"""A fixed-size ring replay memory of per-agent transitions, as a pytree (jit/vmap-safe).
+
+It stores each agent's own reward; the team reward is formed at update time from the
+relational network in force (the authors' framework diagram, "Relations" box).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class Replay:
+    obs: jax.Array  # (C, obs_dim) float32; also the mixers' global state
+    actions: jax.Array  # (C, n) int32
+    rewards: jax.Array  # (C, n) float32, per agent
+    next_obs: jax.Array  # (C, obs_dim)
+    terminated: jax.Array  # (C,) bool; truncation is not stored, so it bootstraps
+    ptr: jax.Array  # () int32, next write position
+    size: jax.Array  # () int32, filled entries
+
+    @property
+    def capacity(self) -> int:
+        return self.obs.shape[0]
+
+
+def replay_init(capacity: int, obs_dim: int, n_agents: int) -> Replay:
+    return Replay(
+        obs=jnp.zeros((capacity, obs_dim), jnp.float32),
+        actions=jnp.zeros((capacity, n_agents), jnp.int32),
+        rewards=jnp.zeros((capacity, n_agents), jnp.float32),
+        next_obs=jnp.zeros((capacity, obs_dim), jnp.float32),
+        terminated=jnp.zeros((capacity,), bool),
+        ptr=jnp.int32(0),
+        size=jnp.int32(0),
+    )
+
+
+def replay_add(replay: Replay, batch: dict[str, jax.Array], valid: jax.Array) -> Replay:
+    """Append the rows of ``batch`` (leading axis T) where ``valid``; wraps around."""
+    cap = replay.capacity
+    offset = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    # Rows that are not valid get an out-of-range index and are dropped by the scatter.
+    index = jnp.where(valid, (replay.ptr + offset) % cap, cap)
+    added = valid.sum().astype(jnp.int32)
+
+    def put(buf: jax.Array, rows: jax.Array) -> jax.Array:
+        return buf.at[index].set(rows.astype(buf.dtype), mode="drop")
+
+    return replay.replace(
+        obs=put(replay.obs, batch["obs"]),
+        actions=put(replay.actions, batch["actions"]),
+        rewards=put(replay.rewards, batch["rewards"]),
+        next_obs=put(replay.next_obs, batch["next_obs"]),
+        terminated=put(replay.terminated, batch["terminated"]),
+        ptr=(replay.ptr + added) % cap,
+        size=jnp.minimum(replay.size + added, cap),
+    )
+
+
+def replay_sample(replay: Replay, key: jax.Array, batch_size: int) -> dict[str, jax.Array]:
+    """``batch_size`` uniform draws, with replacement, from the filled part."""
+    index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay.size, 1))
+    return {
+        "obs": replay.obs[index],
+        "actions": replay.actions[index],
+        "rewards": replay.rewards[index],
+        "next_obs": replay.next_obs[index],
+        "terminated": replay.terminated[index],
+    }

@@ -1,0 +1,366 @@
+"""The one trainer: Algorithm 1 of the paper for IQL, VDN, QMIX and their CA- variants.
+
+Read top to bottom: ``rollout`` (acting, epsilon-greedy), ``td_loss`` (eq. 1 with the team
+reward of eq. 2), ``episode`` (one pass of Algorithm 1's outer loop plus the greedy test, the
+malfunction schedule and the trigger), and ``run_chunk`` (a ``lax.scan`` over episodes,
+``vmap``-ed over seeds). Algorithms differ only by mixer and relational network.
+
+Everything is a pure function of ``(config, seed)``: the key of episode ``e`` is
+``fold_in(seed_key, e)``, so splitting the scan into chunks never changes a result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from coadapt import relations
+from coadapt.adapt.trigger import MalfunctionTrigger, TriggerState
+from coadapt.env import core, rules
+from coadapt.experiment.config import ExperimentConfig, algorithm_parts
+from coadapt.learn.mixers import Mixer
+from coadapt.learn.networks import AgentNetworks
+from coadapt.learn.replay import Replay, replay_add, replay_init, replay_sample
+
+
+@struct.dataclass
+class Schedule:
+    """Scheduled malfunctions (never shown to the learners): entry k hits ``agent[k]`` from
+    ``episode[k]`` on with the given kind/direction/probability."""
+
+    agent: jax.Array  # (K,) int32
+    episode: jax.Array  # (K,) int32
+    kind: jax.Array  # (K,) int32
+    direction: jax.Array  # (K,) int32
+    prob: jax.Array  # (K,) float32
+
+    def malfunctions_at(self, episode: jax.Array, n_agents: int) -> core.Malfunctions:
+        m = core.Malfunctions.healthy(n_agents)
+        kind, direction, prob = m.kind, m.direction, m.prob
+        for k in range(self.agent.shape[0]):  # static: the number of scheduled entries
+            hit = (jnp.arange(n_agents) == self.agent[k]) & (episode >= self.episode[k])
+            kind = jnp.where(hit, self.kind[k], kind)
+            direction = jnp.where(hit, self.direction[k], direction)
+            prob = jnp.where(hit, self.prob[k], prob)
+        return core.Malfunctions(kind, direction, prob)
+
+    def fires_at(self, episode: jax.Array, n_agents: int) -> tuple[jax.Array, jax.Array]:
+        """For the oracle trigger: (any entry starts now, which agents)."""
+        now = self.episode == episode
+        agents = (jnp.arange(n_agents)[None, :] == self.agent[:, None]) & now[:, None]
+        return now.any(), agents.any(axis=0)
+
+
+@struct.dataclass
+class TrainState:
+    """Everything one seed carries from episode to episode (and what a checkpoint holds)."""
+
+    params: Any
+    target_params: Any
+    opt_state: Any
+    replay: Replay
+    eps_anchor: jax.Array  # () int32: episode at which the epsilon schedule last (re)started
+    supported: jax.Array  # (n,) bool: agents the CA relational network currently supports
+    weights: jax.Array  # (n, n) float32: the relational network in force
+    trigger: TriggerState
+    key: jax.Array  # the seed's base key
+
+
+@dataclass(frozen=True)
+class TrainerSpec:
+    """Static description of one algorithm on one scenario (shapes and hyperparameters)."""
+
+    algorithm: str
+    mixer: str
+    ca: bool
+    n_agents: int
+    obs_dim: int
+    max_steps: int
+    hidden: tuple[int, ...]
+    share_parameters: bool
+    embed_dim: int
+    hypernet_hidden: int
+    lr: float
+    gamma: float
+    batch_size: int
+    updates: int
+    buffer_size: int
+    target_every: int
+    double_q: bool
+    eps_start: float
+    eps_end: float
+    eps_decay: int
+    test_every: int
+    support_weight: float
+
+
+class Trainer:
+    """Builds the pure functions of Algorithm 1 for one algorithm and one scenario."""
+
+    def __init__(self, config: ExperimentConfig, algorithm: str):
+        mixer, ca = algorithm_parts(algorithm)
+        env = config.env
+        self.env_params = core.make_params(
+            env.layout, env.max_steps, None, env.resource_reward, env.step_penalty
+        )
+        p = self.env_params
+        self.spec = TrainerSpec(
+            algorithm=algorithm,
+            mixer=mixer,
+            ca=ca,
+            n_agents=p.n_agents,
+            obs_dim=p.obs_dim,
+            max_steps=p.max_steps,
+            hidden=tuple(config.network.hidden),
+            share_parameters=config.network.share_parameters,
+            embed_dim=config.mixer.embed_dim,
+            hypernet_hidden=config.mixer.hypernet_hidden,
+            lr=config.learning.lr,
+            gamma=config.learning.gamma,
+            batch_size=config.learning.batch_size,
+            updates=config.learning.updates_per_episode,
+            buffer_size=config.learning.buffer_size,
+            target_every=config.learning.target_update_every,
+            double_q=config.learning.double_q,
+            eps_start=config.exploration.eps_start,
+            eps_end=config.exploration.eps_end,
+            eps_decay=config.exploration.decay_episodes,
+            test_every=config.evaluation.test_every,
+            support_weight=config.relations.support_weight,
+        )
+        s = self.spec
+        self.networks = AgentNetworks(
+            s.n_agents, s.obs_dim, rules.N_ACTIONS, s.hidden, s.share_parameters
+        )
+        self.mixer = Mixer(s.mixer, s.n_agents, s.obs_dim, s.embed_dim, s.hypernet_hidden)
+        self.optimizer = optax.adam(s.lr)
+        t = config.trigger
+        self.trigger = MalfunctionTrigger(
+            mode=t.mode,
+            window=t.window,
+            reference_window=t.reference_window,
+            threshold=t.threshold,
+            z=t.z,
+        )
+        self.base_weights = jnp.asarray(_base_relations(config, s.n_agents).weights)
+        self.schedule = _schedule(config, s.n_agents)
+        self._run_chunk = jax.jit(self._chunk, static_argnums=(2,), donate_argnums=(0,))
+
+    # ----- state -------------------------------------------------------------------------
+    def init(self, seed: int) -> TrainState:
+        k_init, key = jax.random.split(jax.random.PRNGKey(seed))
+        k_net, k_mix = jax.random.split(k_init)
+        params = {"agents": self.networks.init(k_net), "mixer": self.mixer.init(k_mix)}
+        s = self.spec
+        return TrainState(
+            params=params,
+            target_params=params,
+            opt_state=self.optimizer.init(params),
+            replay=replay_init(s.buffer_size, s.obs_dim, s.n_agents),
+            eps_anchor=jnp.int32(0),
+            supported=jnp.zeros(s.n_agents, bool),
+            weights=self.base_weights,
+            trigger=self.trigger.init(s.n_agents),
+            key=key,
+        )
+
+    def init_batch(self, seeds: list[int]) -> TrainState:
+        states = [self.init(seed) for seed in seeds]
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+
+    def epsilon(self, episode: jax.Array, anchor: jax.Array) -> jax.Array:
+        """Linear decay from ``eps_start`` to ``eps_end`` over ``eps_decay`` episodes since the
+        last (re)start of the schedule (the paper's "reset")."""
+        s = self.spec
+        frac = jnp.clip((episode - anchor) / s.eps_decay, 0.0, 1.0)
+        return s.eps_start + (s.eps_end - s.eps_start) * frac
+
+    # ----- acting ------------------------------------------------------------------------
+    def rollout(
+        self, params: Any, env_params: core.EnvParams, key: jax.Array, eps: jax.Array
+    ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array]:
+        """One episode, epsilon-greedy per agent. Returns (transitions, valid mask, returns).
+
+        The scan always runs ``max_steps`` steps; steps after the episode ended are masked.
+        """
+        s = self.spec
+        obs, state = core.reset(key, env_params)
+
+        def act_and_step(carry: tuple, step_key: jax.Array) -> tuple:
+            obs, state, done = carry
+            k_explore, k_random, k_env = jax.random.split(step_key, 3)
+            greedy = jnp.argmax(self.networks.apply(params["agents"], obs), axis=-1)
+            random_action = jax.random.randint(k_random, (s.n_agents,), 0, rules.N_ACTIONS)
+            explore = jax.random.uniform(k_explore, (s.n_agents,)) < eps
+            action = jnp.where(explore, random_action, greedy).astype(jnp.int32)
+            next_obs, next_state, reward, terminated, truncated, _ = core.step(
+                k_env, state, action, env_params
+            )
+            valid = ~done
+            out = {
+                "obs": obs,
+                "actions": action,
+                "rewards": reward,
+                "next_obs": next_obs,
+                "terminated": terminated,
+            }
+            return (next_obs, next_state, done | terminated | truncated), (out, valid)
+
+        keys = jax.random.split(key, s.max_steps)
+        _, (transitions, valid) = jax.lax.scan(act_and_step, (obs, state, jnp.bool_(False)), keys)
+        returns = jnp.sum(transitions["rewards"] * valid[:, None], axis=0)
+        return transitions, valid, returns
+
+    # ----- learning ----------------------------------------------------------------------
+    def td_loss(
+        self, params: Any, target_params: Any, batch: dict, weights: jax.Array
+    ) -> jax.Array:
+        """Squared TD error (paper eq. 1) with ``r_team`` from the relational network (eq. 2).
+
+        IQL (mixer ``none``) trains each agent on ``sum_j w_ij r_j``; VDN and QMIX train
+        ``Q_total`` on ``r_team = sum_i sum_j w_ij r_j``. Termination stops bootstrapping;
+        truncation does not.
+        """
+        s = self.spec
+        q = self.networks.apply(params["agents"], batch["obs"])  # (b, n, A)
+        q_taken = jnp.take_along_axis(q, batch["actions"][..., None], axis=-1)[..., 0]
+        q_next_target = self.networks.apply(target_params["agents"], batch["next_obs"])
+        if s.double_q:
+            a_star = jnp.argmax(self.networks.apply(params["agents"], batch["next_obs"]), axis=-1)
+            q_next = jnp.take_along_axis(q_next_target, a_star[..., None], axis=-1)[..., 0]
+        else:
+            q_next = q_next_target.max(axis=-1)  # (b, n)
+        keep = s.gamma * (1.0 - batch["terminated"].astype(jnp.float32))
+        if self.mixer.per_agent:
+            reward = relations.relational_rewards(weights, batch["rewards"])  # (b, n)
+            target = reward + keep[:, None] * q_next
+            error = q_taken - jax.lax.stop_gradient(target)
+            return jnp.mean(jnp.sum(error**2, axis=-1))
+        reward = relations.team_reward(weights, batch["rewards"])  # (b,)
+        q_total = self.mixer.apply(params["mixer"], q_taken, batch["obs"])
+        q_total_next = self.mixer.apply(target_params["mixer"], q_next, batch["next_obs"])
+        target = reward + keep * q_total_next
+        return jnp.mean((q_total - jax.lax.stop_gradient(target)) ** 2)
+
+    def update(self, state: TrainState, key: jax.Array) -> tuple[TrainState, jax.Array]:
+        """``m`` gradient steps on batches of ``b`` (Algorithm 1, inner ``for``)."""
+        s = self.spec
+
+        def one_update(carry: tuple, k: jax.Array) -> tuple:
+            params, opt_state = carry
+            batch = replay_sample(state.replay, k, s.batch_size)
+            loss, grads = jax.value_and_grad(self.td_loss)(
+                params, state.target_params, batch, state.weights
+            )
+            updates, opt_state = self.optimizer.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), loss
+
+        (params, opt_state), losses = jax.lax.scan(
+            one_update, (state.params, state.opt_state), jax.random.split(key, s.updates)
+        )
+        mean_loss = losses.mean() if s.updates else jnp.float32(0.0)
+        return state.replace(params=params, opt_state=opt_state), mean_loss
+
+    # ----- one episode of Algorithm 1 ----------------------------------------------------
+    def episode(self, state: TrainState, episode: jax.Array) -> tuple[TrainState, dict]:
+        s = self.spec
+        k_roll, k_update, k_test = jax.random.split(jax.random.fold_in(state.key, episode), 3)
+        env_params = self.env_params.with_malfunctions(
+            self.schedule.malfunctions_at(episode, s.n_agents)
+        )
+        eps = self.epsilon(episode, state.eps_anchor)
+        transitions, valid, returns = self.rollout(state.params, env_params, k_roll, eps)
+        state = state.replace(replay=replay_add(state.replay, transitions, valid))
+        state, loss = self.update(state, k_update)
+
+        sync = (episode + 1) % s.target_every == 0
+        target = jax.tree_util.tree_map(
+            lambda p, t: jnp.where(sync, p, t), state.params, state.target_params
+        )
+        state = state.replace(target_params=target)
+
+        # The greedy test every ``test_every`` episodes; ``episode`` is not batched over seeds,
+        # so this stays a real branch under vmap and costs nothing on other episodes.
+        is_test = episode % s.test_every == 0
+        test_returns = jax.lax.cond(
+            is_test,
+            lambda: self.rollout(state.params, env_params, k_test, jnp.float32(0.0))[2],
+            lambda: jnp.full((s.n_agents,), jnp.nan, jnp.float32),
+        )
+
+        # The malfunction trigger watches only the agents' training rewards.
+        armed = (episode - state.eps_anchor) >= s.eps_decay
+        oracle_fire, oracle_agents = self.schedule.fires_at(episode, s.n_agents)
+        trigger, fired, named = self.trigger.update(
+            state.trigger, returns, episode, armed, oracle_fire, oracle_agents
+        )
+        weights_used = state.weights
+        supported = state.supported | (named & fired)
+        if s.ca:
+            support = relations.support_matrix(supported, s.support_weight)
+            weights = jnp.where(supported.any(), support, self.base_weights)
+        else:
+            weights = state.weights
+        state = state.replace(
+            trigger=trigger,
+            eps_anchor=jnp.where(fired, episode + 1, state.eps_anchor).astype(jnp.int32),
+            supported=supported,
+            weights=weights.astype(jnp.float32),
+        )
+        metrics = {
+            "train_reward": returns,
+            "test_reward": test_returns,
+            "epsilon": eps,
+            "episode_length": valid.sum().astype(jnp.int32),
+            "team_reward": returns.sum(),
+            "relational_team_reward": relations.team_reward(weights_used, returns),
+            "loss": loss,
+            "malfunctioning": env_params.malfunctions.kind != rules.HEALTHY,
+            "trigger_fired": fired,
+            "trigger_named": named & fired,
+            "relation_weights": weights_used,
+        }
+        return state, metrics
+
+    def _chunk(self, state: TrainState, start: jax.Array, length: int) -> tuple[TrainState, dict]:
+        episodes = start + jnp.arange(length, dtype=jnp.int32)
+
+        def body(batch_state: TrainState, episode: jax.Array) -> tuple:
+            return jax.vmap(self.episode, in_axes=(0, None))(batch_state, episode)
+
+        return jax.lax.scan(body, state, episodes)
+
+    def run_chunk(self, state: TrainState, start: int, length: int) -> tuple[TrainState, dict]:
+        """Episodes ``start .. start+length-1`` for a batch of seeds. Metrics: (length, seeds, ...).
+
+        ``state`` is donated: do not reuse the argument after the call.
+        """
+        return self._run_chunk(state, jnp.int32(start), int(length))
+
+
+def _base_relations(config: ExperimentConfig, n_agents: int) -> relations.RelationalNetwork:
+    before = config.relations.before
+    if isinstance(before, str):
+        return relations.parse_relations(before, n_agents)
+    return relations.RelationalNetwork.from_edges(n_agents, before)
+
+
+def _schedule(config: ExperimentConfig, n_agents: int) -> Schedule:
+    rows = []
+    for spec in config.malfunctions:
+        kind, direction, prob = core.parse_malfunction(spec.type)
+        rows.append((core.agent_index(spec.agent, n_agents), spec.episode, kind, direction, prob))
+    arr = np.array(rows, dtype=np.float64).reshape(-1, 5)
+    return Schedule(
+        agent=jnp.asarray(arr[:, 0], jnp.int32),
+        episode=jnp.asarray(arr[:, 1], jnp.int32),
+        kind=jnp.asarray(arr[:, 2], jnp.int32),
+        direction=jnp.asarray(arr[:, 3], jnp.int32),
+        prob=jnp.asarray(arr[:, 4], jnp.float32),
+    )
