@@ -273,9 +273,10 @@ def test_init_state_shapes_and_validation() -> None:
 def test_drop_statistics_follow_the_ring_order() -> None:
     trigger = MalfunctionTrigger(window=2, reference_window=3)
     state = trigger.init(1)
+    update = jax.jit(trigger.update)
     # Seven samples into a ring of five: the last five are 3, 4, 5, 6, 7 (slots wrap around).
     for value in range(1, 8):
-        state, _, _ = trigger.update(
+        state, _, _ = update(
             state, jnp.array([float(value)]), jnp.int32(value), True, False, jnp.zeros(1, bool)
         )
     ref_mean, ref_std, rec_mean = trigger.drop_statistics(state)
@@ -320,3 +321,47 @@ def test_detection_events_classification() -> None:
     assert detection_events(np.zeros(5, bool), np.zeros((5, N), bool), [(1, {0})]) == []
     with pytest.raises(CoadaptError, match="need fired"):
         detection_events(fired, agents[:10], scheduled)
+
+
+def test_detects_an_immobile_agent_in_the_paper_grid_world() -> None:
+    """Converged team (each agent takes its nearest corner) with epsilon 0.05; at episode 450
+    the green agent becomes immobile, as in the paper's experiment."""
+    from coadapt.env import core
+
+    targets = jnp.array([[0, 0], [0, 3], [3, 0], [3, 3]])
+
+    def act(key: jax.Array, positions: jax.Array) -> jax.Array:
+        dr, dc = (targets - positions).T
+        greedy = jnp.where(
+            dr < 0, 0, jnp.where(dr > 0, 1, jnp.where(dc < 0, 2, jnp.where(dc > 0, 3, 4)))
+        )
+        k_flip, k_act = jax.random.split(key)
+        explore = jax.random.uniform(k_flip, (N,)) < 0.05
+        return jnp.where(explore, jax.random.randint(k_act, (N,), 0, 5), greedy)
+
+    def episode_return(key: jax.Array, params: core.EnvParams) -> jax.Array:
+        _, state = core.reset(key, params)
+
+        def step(carry, k):  # type: ignore[no-untyped-def]
+            state, done, total = carry
+            k_act, k_env = jax.random.split(k)
+            _, state, rewards, term, trunc, _ = core.step(
+                k_env, state, act(k_act, state.positions), params
+            )
+            return (state, done | term | trunc, total + jnp.where(done, 0.0, rewards)), None
+
+        carry = (state, jnp.bool_(False), jnp.zeros(N))
+        (_, _, total), _ = jax.lax.scan(step, carry, jax.random.split(key, params.max_steps))
+        return total
+
+    returns_of = jax.jit(jax.vmap(episode_return, in_axes=(0, None)))
+    # Two halves of one shape, so the episode function compiles once.
+    keys = jax.random.split(jax.random.key(0), 900).reshape(2, 450)
+    healthy = returns_of(keys[0], core.make_params())
+    broken = returns_of(keys[1], core.make_params(malfunctions={"agent_3": "immobile"}))
+    returns = jnp.concatenate([healthy, broken])
+    assert float(broken[:, 3].mean()) < -20.0 < 5.0 < float(healthy.mean())
+    _, fired, agents, _ = run(DEFAULT, returns)
+    times = firings(fired)
+    assert len(times) == 1 and 450 <= times[0] < 450 + DEFAULT.window
+    assert firings(agents[times[0]]) == [3]
