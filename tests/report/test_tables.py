@@ -253,3 +253,20 @@ def test_aggregate_tables(metrics: pd.DataFrame) -> None:
     }
     with pytest.raises(CoadaptError, match="no tables"):
         tables.aggregate_tables({})
+
+
+def test_detections_from_metrics(make_metrics: Callable[..., pd.DataFrame]) -> None:
+    metrics = make_metrics(seeds=(0, 1))
+    # A false alarm: seed 1 of VDN fires at episode 300 and names red (healthy).
+    at = (metrics["algorithm"] == "vdn") & (metrics["seed"] == 1) & (metrics["episode"] == 300)
+    metrics.loc[at, "trigger_fired"] = True
+    metrics.loc[at & (metrics["label"] == "red"), "trigger_named"] = True
+    detections = tables.detections_from_metrics(metrics)
+    assert list(detections.columns) == ["algorithm", "seed", "episode", "agents", "kind", "delay"]
+    assert len(detections) == 5
+    hits = detections[detections["kind"] == "detection"]
+    assert (hits["episode"] == 1020).all() and (hits["delay"] == 20).all()
+    assert all(agents == ["green"] for agents in hits["agents"])
+    (alarm,) = detections[detections["kind"] == "false_alarm"].itertuples()
+    assert (alarm.algorithm, alarm.seed, alarm.episode, alarm.agents) == ("vdn", 1, 300, ["red"])
+    assert math.isnan(alarm.delay)

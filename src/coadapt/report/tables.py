@@ -447,6 +447,61 @@ def write_table(
 # --------------------------------------------------------------------------------------------
 
 
+#: The columns of a detections DataFrame (see :func:`detections_from_metrics`).
+DETECTION_COLUMNS = ("algorithm", "seed", "episode", "agents", "kind", "delay")
+
+
+def detections_from_metrics(metrics: pd.DataFrame) -> pd.DataFrame:
+    """The malfunction trigger's firings, read from the metrics' trigger columns.
+
+    One row per ``(algorithm, seed, episode)`` where ``trigger_fired``; ``agents`` lists the
+    labels with ``trigger_named``. A firing is a ``detection`` if it names an agent whose
+    malfunction is active at that episode (``malfunctioning``), else a ``false_alarm``.
+    ``delay`` (detections only) counts episodes since the run's first malfunctioning episode.
+    """
+    validate_metrics(
+        metrics,
+        (
+            "algorithm",
+            "seed",
+            "episode",
+            "agent",
+            "label",
+            "malfunctioning",
+            "trigger_fired",
+            "trigger_named",
+        ),
+    )
+    labels = agent_labels(metrics)
+    rank = {label: k for k, label in enumerate(labels)}
+    onset = (
+        metrics[metrics["malfunctioning"].astype(bool)]
+        .groupby(["algorithm", "seed"], observed=True)["episode"]
+        .min()
+    )
+    fired = metrics[metrics["trigger_fired"].astype(bool)]
+    rows = []
+    for (algorithm, seed, episode), group in fired.groupby(
+        ["algorithm", "seed", "episode"], observed=True, sort=True
+    ):
+        named = group[group["trigger_named"].astype(bool)]
+        agents = sorted(map(str, named["label"]), key=lambda label: rank.get(label, len(rank)))
+        true_hit = bool(named["malfunctioning"].astype(bool).any())
+        start = onset.get((algorithm, seed))
+        delay = float(episode - start) if true_hit and start is not None else math.nan
+        rows.append(
+            (
+                str(algorithm),
+                int(seed),
+                int(episode),
+                agents,
+                "detection" if true_hit else "false_alarm",
+                delay,
+            )
+        )
+    return pd.DataFrame(rows, columns=list(DETECTION_COLUMNS))
+
+
 def first_detections(detections: pd.DataFrame) -> dict[tuple[str, int], float]:
     """The episode of each run's first true detection: ``{(algorithm, seed): episode}``."""
     check_detections(detections)
