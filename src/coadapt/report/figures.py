@@ -43,8 +43,8 @@ from coadapt.report.tables import (
     algorithm_sort_key,
     check_detections,
     check_table,
-    test_rewards_wide,
     validate_metrics,
+    wide_test_rewards,
 )
 
 #: seaborn's "darkgrid" style with the paper's font sizes, as plain rcParams.
@@ -260,7 +260,7 @@ def learning_curves(
     algorithms = _check_algorithms(metrics, algorithms)
     labels = agent_labels(metrics)
     colors = agent_colors(labels)
-    tests = test_rewards_wide(metrics)
+    tests = wide_test_rewards(metrics)
     with paper_style():
         fig = Figure(figsize=(4.3 * len(algorithms), 4.3), layout="constrained")
         axes = fig.subplots(1, len(algorithms), sharey=True, squeeze=False)[0]

@@ -127,7 +127,7 @@ def agent_labels(metrics: pd.DataFrame) -> list[str]:
     return [str(label) for _, label in ordered]
 
 
-def test_rewards_wide(metrics: pd.DataFrame) -> pd.DataFrame:
+def wide_test_rewards(metrics: pd.DataFrame) -> pd.DataFrame:
     """Greedy test rewards, one row per test ``(algorithm, seed, episode)``, one column per label.
 
     The last column, ``team``, is the sum over the agents (NaN where an agent's value is
@@ -172,7 +172,7 @@ def per_run_scores(
     """
     if window < 1:
         raise CoadaptError(f"window must be at least 1 test point, got {window}; Table I uses 10")
-    wide = test_rewards_wide(metrics)
+    wide = wide_test_rewards(metrics)
     episodes = wide.index.get_level_values("episode")
     parts = []
     for phase, mask in (
@@ -542,7 +542,7 @@ def recovery_table(
     Columns: ``algorithm, seed, agent`` and the fields of :class:`~.stats.RecoveryMetrics`.
     ``detections`` supplies each run's first true detection for ``detection_delay``.
     """
-    wide = test_rewards_wide(metrics)
+    wide = wide_test_rewards(metrics)
     detected = first_detections(detections) if detections is not None else {}
     rows = []
     for (algorithm, seed), run in wide.groupby(level=["algorithm", "seed"], sort=True):
