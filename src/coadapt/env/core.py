@@ -12,6 +12,7 @@ in agent order, then each resource's availability (1.0 unconsumed, 0.0 consumed)
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -64,7 +65,7 @@ class EnvParams:
         return 2 * self.n_agents + self.n_resources
 
     def with_malfunctions(self, malfunctions: Malfunctions) -> EnvParams:
-        return self.replace(malfunctions=malfunctions)
+        return dataclasses.replace(self, malfunctions=malfunctions)
 
 
 @struct.dataclass
@@ -95,7 +96,9 @@ def parse_malfunction(spec: str) -> tuple[int, int, float]:
         except ValueError:
             p = -1.0
         if not 0.0 <= p <= 1.0:
-            raise CoadaptError(f"malfunction {spec!r}: p must be a number in [0, 1], e.g. erratic:0.3")
+            raise CoadaptError(
+                f"malfunction {spec!r}: p must be a number in [0, 1], e.g. erratic:0.3"
+            )
         return rules.ERRATIC, 0, p
     raise CoadaptError(
         f"unknown malfunction {spec!r}; use immobile, one-way:<up|down|left|right> or erratic:<p>"
@@ -154,9 +157,7 @@ def make_params(
 
 def observe(state: EnvState, params: EnvParams) -> jax.Array:
     """The flat observation described in the module docstring."""
-    scale = jnp.array(
-        [max(params.height - 1, 1), max(params.width - 1, 1)], dtype=jnp.float32
-    )
+    scale = jnp.array([max(params.height - 1, 1), max(params.width - 1, 1)], dtype=jnp.float32)
     pos = (state.positions.astype(jnp.float32) / scale).reshape(-1)
     return jnp.concatenate([pos, (~state.consumed).astype(jnp.float32)])
 

@@ -96,9 +96,10 @@ class ExplorationConfig(_Section):
 class TriggerConfig(_Section):
     mode: Literal["detect", "oracle", "off"] = "detect"
     window: int = Field(default=50, ge=1)
-    reference_window: int = Field(default=200, ge=1)
+    reference_window: int = Field(default=200, ge=2)
     threshold: float = Field(default=10.0, ge=0.0)
     z: float = Field(default=4.0, ge=0.0)
+    name_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
 
 
 class RelationsConfig(_Section):

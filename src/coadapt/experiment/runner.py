@@ -85,7 +85,7 @@ def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -203,7 +203,8 @@ def run_shard(
 
 
 def _worker_entry(args: tuple, events: Any) -> dict[str, np.ndarray]:
-    return run_shard(*args, report=events.put)
+    config_json, algorithm, seeds, checkpoint, resume = args
+    return run_shard(config_json, algorithm, seeds, checkpoint, resume, report=events.put)
 
 
 # ----- all shards ----------------------------------------------------------------------------

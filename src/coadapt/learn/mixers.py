@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -64,12 +66,12 @@ class Mixer:
     def per_agent(self) -> bool:
         return self.kind == "none"
 
-    def init(self, key: jax.Array) -> dict:
+    def init(self, key: jax.Array) -> Any:
         if self.kind != "qmix":
             return {}
         return self.qmix.init(key, jnp.zeros((self.n_agents,)), jnp.zeros((self.state_dim,)))
 
-    def apply(self, params: dict, agent_qs: jax.Array, state: jax.Array) -> jax.Array:
+    def apply(self, params: Any, agent_qs: jax.Array, state: jax.Array) -> Any:
         if self.kind == "none":
             return agent_qs
         if self.kind == "sum":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -41,13 +42,13 @@ class AgentNetworks:
         self.net = QNetwork(hidden=tuple(hidden), n_actions=n_actions)
         self.in_dim = obs_dim + (n_agents if share else 0)
 
-    def init(self, key: jax.Array) -> dict:
+    def init(self, key: jax.Array) -> Any:
         dummy = jnp.zeros((self.in_dim,), jnp.float32)
         if self.share:
             return self.net.init(key, dummy)
         return jax.vmap(lambda k: self.net.init(k, dummy))(jax.random.split(key, self.n_agents))
 
-    def apply(self, params: dict, obs: jax.Array) -> jax.Array:
+    def apply(self, params: Any, obs: jax.Array) -> Any:
         if self.share:
             ids = jnp.eye(self.n_agents, dtype=obs.dtype)
             tiled = jnp.broadcast_to(
@@ -55,5 +56,5 @@ class AgentNetworks:
             )
             ids = jnp.broadcast_to(ids, (*obs.shape[:-1], self.n_agents, self.n_agents))
             return self.net.apply(params, jnp.concatenate([tiled, ids], axis=-1))
-        q = jax.vmap(self.net.apply, in_axes=(0, None))(params, obs)  # (n, ..., A)
+        q: Any = jax.vmap(self.net.apply, in_axes=(0, None))(params, obs)  # (n, ..., A)
         return jnp.moveaxis(q, 0, -2)

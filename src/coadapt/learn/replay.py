@@ -6,6 +6,8 @@ relational network in force (the authors' framework diagram, "Relations" box).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -49,7 +51,8 @@ def replay_add(replay: Replay, batch: dict[str, jax.Array], valid: jax.Array) ->
     def put(buf: jax.Array, rows: jax.Array) -> jax.Array:
         return buf.at[index].set(rows.astype(buf.dtype), mode="drop")
 
-    return replay.replace(
+    return dataclasses.replace(
+        replay,
         obs=put(replay.obs, batch["obs"]),
         actions=put(replay.actions, batch["actions"]),
         rewards=put(replay.rewards, batch["rewards"]),

@@ -11,6 +11,7 @@ Everything is a pure function of ``(config, seed)``: the key of episode ``e`` is
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -147,6 +148,7 @@ class Trainer:
             reference_window=t.reference_window,
             threshold=t.threshold,
             z=t.z,
+            name_fraction=t.name_fraction,
         )
         self.base_weights = jnp.asarray(_base_relations(config, s.n_agents).weights)
         self.schedule = _schedule(config, s.n_agents)
@@ -213,7 +215,10 @@ class Trainer:
             return (next_obs, next_state, done | terminated | truncated), (out, valid)
 
         keys = jax.random.split(key, s.max_steps)
-        _, (transitions, valid) = jax.lax.scan(act_and_step, (obs, state, jnp.bool_(False)), keys)
+        outputs: tuple[dict[str, jax.Array], jax.Array] = jax.lax.scan(
+            act_and_step, (obs, state, jnp.bool_(False)), keys
+        )[1]
+        transitions, valid = outputs
         returns = jnp.sum(transitions["rewards"] * valid[:, None], axis=0)
         return transitions, valid, returns
 
@@ -261,11 +266,13 @@ class Trainer:
             updates, opt_state = self.optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), loss
 
-        (params, opt_state), losses = jax.lax.scan(
+        carry, losses_out = jax.lax.scan(  # type: ignore[var-annotated]
             one_update, (state.params, state.opt_state), jax.random.split(key, s.updates)
         )
+        params, opt_state = carry
+        losses: jax.Array = losses_out
         mean_loss = losses.mean() if s.updates else jnp.float32(0.0)
-        return state.replace(params=params, opt_state=opt_state), mean_loss
+        return dataclasses.replace(state, params=params, opt_state=opt_state), mean_loss
 
     # ----- one episode of Algorithm 1 ----------------------------------------------------
     def episode(self, state: TrainState, episode: jax.Array) -> tuple[TrainState, dict]:
@@ -276,14 +283,14 @@ class Trainer:
         )
         eps = self.epsilon(episode, state.eps_anchor)
         transitions, valid, returns = self.rollout(state.params, env_params, k_roll, eps)
-        state = state.replace(replay=replay_add(state.replay, transitions, valid))
+        state = dataclasses.replace(state, replay=replay_add(state.replay, transitions, valid))
         state, loss = self.update(state, k_update)
 
         sync = (episode + 1) % s.target_every == 0
         target = jax.tree_util.tree_map(
             lambda p, t: jnp.where(sync, p, t), state.params, state.target_params
         )
-        state = state.replace(target_params=target)
+        state = dataclasses.replace(state, target_params=target)
 
         # The greedy test every ``test_every`` episodes; ``episode`` is not batched over seeds,
         # so this stays a real branch under vmap and costs nothing on other episodes.
@@ -303,11 +310,13 @@ class Trainer:
         weights_used = state.weights
         supported = state.supported | (named & fired)
         if s.ca:
+            # Fig. 1(c): edges toward the detected agents, kept on top of the base network.
             support = relations.support_matrix(supported, s.support_weight)
-            weights = jnp.where(supported.any(), support, self.base_weights)
+            weights = jnp.maximum(support, self.base_weights)
         else:
             weights = state.weights
-        state = state.replace(
+        state = dataclasses.replace(
+            state,
             trigger=trigger,
             eps_anchor=jnp.where(fired, episode + 1, state.eps_anchor).astype(jnp.int32),
             supported=supported,

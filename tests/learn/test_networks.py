@@ -1,0 +1,67 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coadapt.learn.mixers import Mixer
+from coadapt.learn.networks import AgentNetworks
+
+
+def test_separate_mlps_have_every_hidden_layer():
+    nets = AgentNetworks(n_agents=4, obs_dim=12, n_actions=5, hidden=(128, 128), share=False)
+    params = nets.init(jax.random.PRNGKey(0))["params"]
+    assert sorted(params) == ["head", "hidden_0", "hidden_1"]
+    assert params["hidden_0"]["kernel"].shape == (4, 12, 128)
+    assert params["hidden_1"]["kernel"].shape == (4, 128, 128)
+    assert params["head"]["kernel"].shape == (4, 128, 5)
+    # Each agent has its own weights.
+    k = np.asarray(params["hidden_0"]["kernel"])
+    assert not np.allclose(k[0], k[1])
+
+
+def test_three_hidden_layers_are_all_built():
+    nets = AgentNetworks(4, 12, 5, hidden=(64, 32, 16), share=False)
+    params = nets.init(jax.random.PRNGKey(0))["params"]
+    shapes = [params[f"hidden_{i}"]["kernel"].shape[1:] for i in range(3)]
+    assert shapes == [(12, 64), (64, 32), (32, 16)]
+    assert params["head"]["kernel"].shape[1:] == (16, 5)
+
+
+def test_forward_matches_a_hand_written_mlp():
+    nets = AgentNetworks(3, 6, 5, hidden=(8, 8), share=False)
+    params = nets.init(jax.random.PRNGKey(1))
+    obs = jax.random.uniform(jax.random.PRNGKey(2), (7, 6))
+    q = np.asarray(nets.apply(params, obs))
+    assert q.shape == (7, 3, 5)
+    p = jax.tree_util.tree_map(np.asarray, params["params"])
+    for i in range(3):
+        h = np.maximum(np.asarray(obs) @ p["hidden_0"]["kernel"][i] + p["hidden_0"]["bias"][i], 0)
+        h = np.maximum(h @ p["hidden_1"]["kernel"][i] + p["hidden_1"]["bias"][i], 0)
+        out = h @ p["head"]["kernel"][i] + p["head"]["bias"][i]
+        np.testing.assert_allclose(q[:, i], out, rtol=1e-5, atol=1e-5)
+
+
+def test_shared_parameters_use_an_agent_one_hot():
+    nets = AgentNetworks(4, 12, 5, hidden=(16,), share=True)
+    params = nets.init(jax.random.PRNGKey(0))["params"]
+    assert params["hidden_0"]["kernel"].shape == (16, 16)  # 12 obs + 4 one-hot
+    q = nets.apply({"params": params}, jnp.zeros((2, 12)))
+    assert q.shape == (2, 4, 5)
+    # Same observation, different agents: the one-hot makes their values differ.
+    assert not np.allclose(q[0, 0], q[0, 1])
+
+
+def test_qmix_is_monotonic_in_every_agent_value():
+    mixer = Mixer("qmix", n_agents=4, state_dim=12)
+    params = mixer.init(jax.random.PRNGKey(3))
+    qs = jax.random.normal(jax.random.PRNGKey(4), (64, 4)) * 5
+    states = jax.random.uniform(jax.random.PRNGKey(5), (64, 12))
+    grads = jax.vmap(jax.grad(lambda q, s: mixer.apply(params, q, s)))(qs, states)
+    assert grads.shape == (64, 4)
+    assert bool(jnp.all(grads >= 0))
+    assert bool(jnp.any(grads > 0))
+
+
+def test_sum_and_none_mixers():
+    qs = jnp.array([[1.0, 2.0, 3.0, -1.0]])
+    assert float(Mixer("sum", 4, 12).apply({}, qs, jnp.zeros((1, 12)))[0]) == 5.0
+    np.testing.assert_array_equal(Mixer("none", 4, 12).apply({}, qs, jnp.zeros((1, 12))), qs)

@@ -1,0 +1,174 @@
+"""Algorithm 1 pieces checked against hand computation, plus schedule, syncs and determinism."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from coadapt.experiment.config import load_config
+from coadapt.learn.trainer import Trainer
+from coadapt.relations import RelationalNetwork
+
+from .conftest import tiny_config
+
+
+def _batch(key, b=6, n=4, obs_dim=12):
+    k = jax.random.split(key, 4)
+    return {
+        "obs": jax.random.uniform(k[0], (b, obs_dim)),
+        "next_obs": jax.random.uniform(k[1], (b, obs_dim)),
+        "actions": jax.random.randint(k[2], (b, n), 0, 5),
+        "rewards": jax.random.normal(k[3], (b, n)) * 5,
+        "terminated": jnp.array([False, True] * (b // 2)),
+    }
+
+
+def _q(trainer, params, obs):
+    return np.asarray(trainer.networks.apply(params["agents"], obs))
+
+
+@pytest.mark.parametrize("double_q", [False, True])
+def test_vdn_td_loss_matches_hand_computation(double_q):
+    cfg = tiny_config(f"learning.double_q={str(double_q).lower()}")
+    tr = Trainer(cfg, "ca-vdn")
+    params = tr.init(0).params
+    target = tr.init(1).params
+    batch = _batch(jax.random.PRNGKey(0))
+    w = RelationalNetwork.support(4, ["agent_3"]).weights
+    loss = float(tr.td_loss(params, target, batch, jnp.asarray(w)))
+    q = _q(tr, params, batch["obs"])
+    a = np.asarray(batch["actions"])
+    q_taken = np.take_along_axis(q, a[..., None], -1)[..., 0].sum(-1)
+    qt = _q(tr, target, batch["next_obs"])
+    if double_q:
+        star = _q(tr, params, batch["next_obs"]).argmax(-1)
+        q_next = np.take_along_axis(qt, star[..., None], -1)[..., 0].sum(-1)
+    else:
+        q_next = qt.max(-1).sum(-1)
+    r = np.asarray(batch["rewards"])
+    r_team = r[:, 0] + r[:, 1] + r[:, 2] + 4 * r[:, 3]  # eq. (2) under Fig. 1(c)
+    y = r_team + 0.99 * (1 - np.asarray(batch["terminated"], float)) * q_next
+    np.testing.assert_allclose(loss, np.mean((q_taken - y) ** 2), rtol=1e-5)
+
+
+def test_iql_trains_each_agent_on_its_relational_reward():
+    tr = Trainer(tiny_config(), "ca-iql")
+    params, target = tr.init(0).params, tr.init(1).params
+    batch = _batch(jax.random.PRNGKey(1))
+    w = np.array(RelationalNetwork.support(4, ["agent_1"]).weights)
+    loss = float(tr.td_loss(params, target, batch, jnp.asarray(w)))
+    q = _q(tr, params, batch["obs"])
+    q_taken = np.take_along_axis(q, np.asarray(batch["actions"])[..., None], -1)[..., 0]
+    q_next = _q(tr, target, batch["next_obs"]).max(-1)
+    r_rel = np.asarray(batch["rewards"]) @ w.T  # agent i: sum_j w_ij r_j
+    keep = 0.99 * (1 - np.asarray(batch["terminated"], float))[:, None]
+    y = r_rel + keep * q_next
+    np.testing.assert_allclose(loss, np.mean(np.sum((q_taken - y) ** 2, -1)), rtol=1e-5)
+
+
+def test_qmix_loss_uses_the_target_mixer_on_next_states():
+    tr = Trainer(tiny_config(), "qmix")
+    params, target = tr.init(0).params, tr.init(1).params
+    batch = _batch(jax.random.PRNGKey(2))
+    w = jnp.eye(4)
+    loss = float(tr.td_loss(params, target, batch, w))
+    q = _q(tr, params, batch["obs"])
+    q_taken = np.take_along_axis(q, np.asarray(batch["actions"])[..., None], -1)[..., 0]
+    q_tot = np.asarray(tr.mixer.apply(params["mixer"], q_taken, batch["obs"]))
+    q_next = _q(tr, target, batch["next_obs"]).max(-1)
+    q_tot_next = np.asarray(tr.mixer.apply(target["mixer"], q_next, batch["next_obs"]))
+    y = np.asarray(batch["rewards"]).sum(-1) + 0.99 * (1 - np.asarray(batch["terminated"], float)) * q_tot_next
+    np.testing.assert_allclose(loss, np.mean((q_tot - y) ** 2), rtol=1e-5)
+
+
+def test_epsilon_decays_linearly_and_resets_at_detection():
+    cfg = tiny_config("exploration.eps_start=1.0", "exploration.eps_end=0.1")
+    tr = Trainer(cfg, "ca-vdn")
+    state, m = tr.run_chunk(tr.init_batch([0]), 0, 60)
+    eps = np.asarray(m["epsilon"])[:, 0]
+    np.testing.assert_allclose(eps[:21], 1.0 - 0.9 * np.arange(21) / 20, rtol=1e-6)
+    np.testing.assert_allclose(eps[21:31], 0.1, rtol=1e-6)
+    fired = np.flatnonzero(np.asarray(m["trigger_fired"])[:, 0])
+    assert fired.tolist() == [30]  # oracle: the scheduled malfunction episode
+    np.testing.assert_allclose(eps[31], 1.0)  # the schedule restarts after the detection
+    np.testing.assert_allclose(eps[41], 1.0 - 0.9 * 10 / 20, rtol=1e-6)
+    # CA: the relational network switches to Fig. 1(c) after the detection, VDN's does not.
+    w = np.asarray(m["relation_weights"])[:, 0]
+    np.testing.assert_array_equal(w[30], np.eye(4))
+    np.testing.assert_array_equal(w[31], RelationalNetwork.support(4, ["agent_3"]).weights)
+    assert np.asarray(m["malfunctioning"])[29, 0].tolist() == [False] * 4
+    assert np.asarray(m["malfunctioning"])[30, 0].tolist() == [False, False, False, True]
+
+
+def test_plain_variant_resets_exploration_but_keeps_self_interest():
+    tr = Trainer(tiny_config(), "vdn")
+    _, m = tr.run_chunk(tr.init_batch([0]), 0, 40)
+    w = np.asarray(m["relation_weights"])[:, 0]
+    assert all(np.array_equal(x, np.eye(4)) for x in w)
+    np.testing.assert_allclose(np.asarray(m["epsilon"])[31, 0], 1.0)
+
+
+def test_target_network_syncs_every_k_episodes():
+    tr = Trainer(tiny_config("learning.target_update_every=5"), "vdn")
+    init = tr.init_batch([0])
+    leaf = lambda tree: np.asarray(jax.tree_util.tree_leaves(tree)[0])  # noqa: E731
+    start = leaf(init.target_params)
+    state, _ = tr.run_chunk(tr.init_batch([0]), 0, 4)
+    np.testing.assert_array_equal(leaf(state.target_params), start)  # not yet
+    assert not np.array_equal(leaf(state.params), start)  # but learning happened
+    state, _ = tr.run_chunk(state, 4, 1)  # episode 4 ends: (4 + 1) % 5 == 0
+    np.testing.assert_array_equal(leaf(state.target_params), leaf(state.params))
+    state, _ = tr.run_chunk(state, 5, 1)
+    assert not np.array_equal(leaf(state.target_params), leaf(state.params))
+
+
+def test_tests_every_n_episodes_and_nan_elsewhere():
+    tr = Trainer(tiny_config(), "vdn")
+    _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 25)
+    tested = ~np.isnan(np.asarray(m["test_reward"])[:, 0, 0])
+    assert np.flatnonzero(tested).tolist() == [0, 10, 20]
+
+
+def _same(a, b, skip=("loss",)):
+    for k in a:
+        if k in skip:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-5)
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_same_seed_is_identical_with_or_without_chunking_or_batching():
+    tr = Trainer(tiny_config(), "ca-vdn")
+    _, whole = tr.run_chunk(tr.init_batch([0, 1]), 0, 45)
+    state, a = tr.run_chunk(tr.init_batch([0, 1]), 0, 17)
+    state, b = tr.run_chunk(state, 17, 28)
+    chunked = {k: np.concatenate([np.asarray(a[k]), np.asarray(b[k])]) for k in a}
+    _same({k: np.asarray(v) for k, v in whole.items()}, chunked)
+    _, alone = tr.run_chunk(tr.init_batch([1]), 0, 45)
+    _same(
+        {k: np.asarray(v)[:, 1] for k, v in whole.items()},
+        {k: np.asarray(v)[:, 0] for k, v in alone.items()},
+    )
+    # Different seeds really differ.
+    assert not np.array_equal(np.asarray(whole["train_reward"])[:, 0], np.asarray(whole["train_reward"])[:, 1])
+
+
+def test_vdn_learns_the_paper_world_to_near_the_optimum():
+    """No malfunction: greedy team return climbs from the untrained level (about -100 per
+    agent) to within 4 of the exact optimum (+24 for the team)."""
+    cfg = load_config(
+        preset="paper",
+        overrides=[
+            "episodes=250",
+            "malfunctions=[]",
+            "trigger.mode='off'",
+            "exploration.decay_episodes=150",
+            "learning.target_update_every=50",
+            "evaluation.test_every=10",
+        ],
+    )
+    tr = Trainer(cfg, "vdn")
+    _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 250)
+    team = np.asarray(m["test_reward"]).sum(-1)[::10]  # (tests, seeds)
+    assert np.all(team[0] < -100)
+    assert np.all(team[10:].max(axis=0) >= 24 - 4)
