@@ -1,0 +1,348 @@
+"""The PettingZoo ParallelEnv and the Gymnasium env (as EPyMARL's gymma loads it)."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.spaces import flatdim
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+import coadapt.env
+from coadapt.env import core, render, wrappers
+from coadapt.errors import CoadaptError
+
+AGENTS = ["agent_0", "agent_1", "agent_2", "agent_3"]
+
+
+def test_parallel_api_test_passes() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # PettingZoo reports API slips as warnings
+        parallel_api_test(wrappers.parallel_env(), num_cycles=60)
+        parallel_api_test(
+            wrappers.parallel_env(malfunctions={"agent_1": "erratic:0.5"}, max_steps=10),
+            num_cycles=30,
+        )
+
+
+def test_parallel_seed_test_passes() -> None:
+    def make() -> wrappers.GridWorldParallelEnv:
+        return wrappers.parallel_env(
+            malfunctions={"agent_0": "erratic:0.7", "agent_2": "erratic:0.3"}
+        )
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parallel_seed_test(make, num_cycles=30)
+
+
+def _trajectory(
+    env: wrappers.GridWorldParallelEnv, seed: int | None
+) -> list[list[tuple[int, int]]]:
+    env.reset(seed=seed)
+    out = []
+    for _ in range(6):
+        _, _, _, _, infos = env.step(dict.fromkeys(env.agents, 4))
+        out.append([infos[a]["position"] for a in AGENTS])
+    return out
+
+
+def test_the_seed_drives_the_erratic_malfunction() -> None:
+    env = wrappers.parallel_env(malfunctions={a: "erratic:1.0" for a in AGENTS})
+    first, again, other = _trajectory(env, 1), _trajectory(env, 1), _trajectory(env, 2)
+    assert first == again
+    assert first != other
+    # Without a new seed the key runs on, so the next episode is a new draw.
+    assert _trajectory(env, 1) == first
+    assert _trajectory(env, None) != first
+
+
+def test_spaces_agents_and_observations() -> None:
+    env = wrappers.parallel_env()
+    assert env.possible_agents == AGENTS
+    assert env.metadata["name"] == wrappers.ENV_NAME
+    obs, infos = env.reset(seed=0)
+    assert env.agents == AGENTS
+    for agent in AGENTS:
+        assert env.action_space(agent) == gymnasium.spaces.Discrete(5)
+        space = env.observation_space(agent)
+        assert isinstance(space, gymnasium.spaces.Box)
+        assert space.shape == (12,) and space.dtype == np.float32
+        assert float(space.low.min()) == 0.0 and float(space.high.max()) == 1.0
+        assert space.contains(obs[agent])
+    expected = np.asarray(core.reset(jax.random.key(0), core.make_params("paper"))[0])
+    np.testing.assert_array_equal(obs["agent_2"], expected)
+    np.testing.assert_array_equal(env.state(), expected)
+    assert env.state_space.contains(env.state())
+    # Each agent gets its own array: writing to one leaves the rest alone.
+    obs["agent_0"][0] = 0.5
+    assert obs["agent_1"][0] == expected[0] and env.state()[0] == expected[0]
+    assert infos["agent_1"] == {
+        "position": (1, 2),
+        "on_resource": False,
+        "resources_left": 4,
+        "consumed": 0,
+        "effective_action": 4,
+    }
+
+
+def test_infos_are_plain_python_values() -> None:
+    env = wrappers.parallel_env()
+    env.reset(seed=0)
+    _, rewards, terminations, truncations, infos = env.step(
+        {"agent_0": 2, "agent_1": 0, "agent_2": 4, "agent_3": 4}
+    )
+    _, rewards, terminations, truncations, infos = env.step(
+        {"agent_0": 0, "agent_1": 4, "agent_2": 4, "agent_3": 4}
+    )
+    info = infos["agent_0"]
+    assert info == {
+        "position": (0, 0),
+        "on_resource": True,
+        "resources_left": 3,
+        "consumed": 1,
+        "effective_action": 0,
+    }
+    assert type(info["position"][0]) is int and type(info["on_resource"]) is bool
+    assert type(info["resources_left"]) is int
+    assert infos["agent_1"]["position"] == (0, 2)
+    assert rewards == {"agent_0": 10.0, "agent_1": -3.0, "agent_2": -3.0, "agent_3": -3.0}
+    assert all(type(r) is float for r in rewards.values())
+    assert terminations == dict.fromkeys(AGENTS, False)
+    assert truncations == dict.fromkeys(AGENTS, False)
+    assert env.positions()[0] == (0, 0)
+
+
+def test_wrapper_follows_the_core_step_by_step() -> None:
+    env = wrappers.parallel_env(layout="wide6", malfunctions={"agent_3": "immobile"})
+    params = core.make_params("wide6", malfunctions={"agent_3": "immobile"})
+    env.reset(seed=3)
+    _, state = core.reset(jax.random.key(3), params)
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        joint = rng.integers(0, 5, size=4)
+        _, rewards, terminations, _, infos = env.step(
+            dict(zip(AGENTS, joint.tolist(), strict=True))
+        )
+        _, state, core_rewards, terminated, *_ = jax.jit(core.step)(
+            jax.random.key(0), state, jnp.asarray(joint, jnp.int32), params
+        )
+        assert [rewards[a] for a in AGENTS] == np.asarray(core_rewards).tolist()
+        assert [infos[a]["position"] for a in AGENTS] == [
+            tuple(p) for p in np.asarray(state.positions).tolist()
+        ]
+        assert terminations["agent_0"] == bool(terminated)
+
+
+def test_agents_are_removed_at_truncation_and_termination() -> None:
+    env = wrappers.parallel_env(max_steps=2)
+    env.reset(seed=0)
+    env.step(dict.fromkeys(AGENTS, 4))
+    assert env.agents == AGENTS
+    _, _, terminations, truncations, _ = env.step(dict.fromkeys(AGENTS, 4))
+    assert truncations == dict.fromkeys(AGENTS, True)
+    assert terminations == dict.fromkeys(AGENTS, False)
+    assert env.agents == []
+    with pytest.raises(CoadaptError, match="episode is over"):
+        env.step(dict.fromkeys(AGENTS, 4))
+
+    env = wrappers.parallel_env(layout="0*\n1*")
+    env.reset(seed=0)
+    _, rewards, terminations, truncations, _ = env.step({"agent_0": 3, "agent_1": 3})
+    assert terminations == {"agent_0": True, "agent_1": True}
+    assert truncations == {"agent_0": False, "agent_1": False}
+    assert rewards == {"agent_0": 10.0, "agent_1": 10.0}
+    assert env.agents == []
+    env.reset()
+    assert env.agents == ["agent_0", "agent_1"]
+
+
+@pytest.mark.parametrize("bad", [5, -1, "up", 1.5, True, None, np.array([1, 2])])
+def test_bad_action_is_a_clear_error(bad: object) -> None:
+    env = wrappers.parallel_env()
+    env.reset(seed=0)
+    actions: dict[str, object] = dict.fromkeys(AGENTS, 4)
+    actions["agent_2"] = bad
+    with pytest.raises(CoadaptError, match="for agent_2 is not valid; use an integer 0 up"):
+        env.step(actions)
+
+
+def test_numpy_integer_actions_are_accepted() -> None:
+    env = wrappers.parallel_env()
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.int64(1) for a in AGENTS} | {"agent_0": np.array(0)})
+    assert infos["agent_0"]["position"] == (0, 1)
+
+
+def test_unknown_and_missing_agents_are_clear_errors() -> None:
+    env = wrappers.parallel_env()
+    env.reset(seed=0)
+    with pytest.raises(CoadaptError, match="unknown agent id 'agent_9'; use agent_0, agent_1"):
+        env.step(dict.fromkeys(AGENTS, 4) | {"agent_9": 1})
+    with pytest.raises(CoadaptError, match="no action for agent_3"):
+        env.step(dict.fromkeys(AGENTS[:3], 4))
+
+
+def test_bad_construction_and_use_are_clear_errors() -> None:
+    with pytest.raises(CoadaptError, match="unknown render_mode 'human'"):
+        wrappers.parallel_env(render_mode="human")
+    with pytest.raises(CoadaptError, match="unknown layout"):
+        wrappers.parallel_env(layout="nowhere")
+    with pytest.raises(CoadaptError, match="unknown malfunction"):
+        wrappers.parallel_env(malfunctions={"agent_0": "sleepy"})
+    env = wrappers.parallel_env()
+    with pytest.raises(CoadaptError, match="call reset"):
+        env.step(dict.fromkeys(AGENTS, 4))
+    with pytest.raises(CoadaptError, match="call reset"):
+        env.state()
+
+
+def test_render_modes() -> None:
+    env = wrappers.parallel_env(render_mode="ansi")
+    env.reset(seed=0)
+    env.step({"agent_0": 2, "agent_1": 3, "agent_2": 4, "agent_3": 4})
+    text = env.render()
+    assert text == render.render_text(env.params, env.env_state)
+    assert isinstance(text, str) and text.splitlines()[1] == "0..1"
+    env = wrappers.parallel_env(render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert isinstance(frame, np.ndarray)
+    np.testing.assert_array_equal(frame, render.render_rgb(env.params, env.env_state))
+    env = wrappers.parallel_env()
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="render_mode=None"):
+        assert env.render() is None
+
+
+def test_set_malfunctions_takes_effect_without_recompiling() -> None:
+    env = wrappers.parallel_env()
+    env.reset(seed=0)
+    env.step(dict.fromkeys(AGENTS, 4))
+    compiled = wrappers._jit_step._cache_size()
+    env.set_malfunctions({"agent_3": "immobile"})
+    env.reset(seed=0)
+    # All move up: agent_2 follows agent_0, and the immobile agent_3 stays.
+    _, _, _, _, infos = env.step(dict.fromkeys(AGENTS, 0))
+    assert infos["agent_3"]["position"] == (2, 2) and infos["agent_3"]["effective_action"] == 4
+    assert infos["agent_2"]["position"] == (1, 1)
+    env.set_malfunctions(None)
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step(dict.fromkeys(AGENTS, 0))
+    assert infos["agent_3"]["position"] == (1, 2)
+    assert wrappers._jit_step._cache_size() == compiled
+
+
+def test_package_level_parallel_env() -> None:
+    env = coadapt.env.parallel_env(layout="paper", malfunctions={"agent_3": "immobile"})
+    assert isinstance(env, wrappers.GridWorldParallelEnv)
+
+
+# --- Gymnasium / EPyMARL ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("env_id", sorted(wrappers.GYM_IDS))
+def test_gymnasium_make(env_id: str) -> None:
+    env = gymnasium.make(env_id)
+    base = env.unwrapped
+    assert isinstance(base, wrappers.GridWorldGymEnv)
+    assert base.n_agents == 4
+    assert isinstance(env.action_space, gymnasium.spaces.Tuple)
+    assert all(space == gymnasium.spaces.Discrete(5) for space in env.action_space)
+    assert isinstance(env.observation_space, gymnasium.spaces.Tuple)
+    obs, info = env.reset(seed=0)
+    assert isinstance(obs, tuple) and len(obs) == 4
+    assert env.observation_space.contains(obs)
+    assert info == {"resources_left": 4, "resources_consumed": 0}
+    obs, rewards, terminated, truncated, info = env.step([2, 4, 4, 4])
+    assert env.observation_space.contains(obs)
+    assert isinstance(rewards, list) and len(rewards) == 4
+    assert all(type(r) is float for r in rewards)
+    assert type(terminated) is bool and type(truncated) is bool
+    assert set(info) == {"resources_left", "resources_consumed"}
+    env.close()
+
+
+def test_gym_ids_carry_their_settings() -> None:
+    paper = gymnasium.make("coadapt/GridWorld-Paper-Immobile-v0").unwrapped
+    assert paper.params.max_steps == 25
+    assert np.asarray(paper.params.malfunctions.kind).tolist() == [0, 0, 0, 1]
+    custom = gymnasium.make("coadapt/GridWorld-v0", layout="big6x6", max_steps=9).unwrapped
+    assert (custom.params.height, custom.params.width, custom.params.max_steps) == (6, 6, 9)
+
+
+def test_module_prefixed_id_imports_the_registration() -> None:
+    # EPyMARL's key "module:env-id" makes gymnasium import the module before making the env.
+    env = gymnasium.make("coadapt.env.wrappers:coadapt/GridWorld-v0")
+    assert env.unwrapped.n_agents == 4
+
+
+def test_register_envs_is_idempotent() -> None:
+    specs = {env_id: gymnasium.registry[env_id] for env_id in wrappers.GYM_IDS}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        wrappers.register_envs()
+        wrappers.register_envs()
+    assert {env_id: gymnasium.registry[env_id] for env_id in wrappers.GYM_IDS} == specs
+
+
+def test_gym_step_errors() -> None:
+    env = wrappers.GridWorldGymEnv()
+    env.reset(seed=0)
+    with pytest.raises(CoadaptError, match="got 3 actions for 4 agents"):
+        env.step([0, 0, 0])
+    with pytest.raises(CoadaptError, match="for agent_1 is not valid"):
+        env.step([0, 7, 0, 0])
+    with pytest.raises(CoadaptError, match="sequence of 4 actions"):
+        env.step(3)  # type: ignore[arg-type]
+
+
+def test_gymma_style_use() -> None:
+    """What EPyMARL's ``envs/gymma.py`` does with the env, step by step."""
+    time_limit = 25
+    env = gymnasium.make("coadapt/GridWorld-Paper-v0", max_episode_steps=time_limit)
+    env = gymnasium.wrappers.TimeLimit(env, max_episode_steps=time_limit)
+    n_agents = env.unwrapped.n_agents
+    longest_action_space = max(env.action_space, key=lambda x: x.n)
+    longest_observation_space = max(env.observation_space, key=lambda x: x.shape)
+    assert (n_agents, longest_action_space.n, flatdim(longest_observation_space)) == (4, 5, 12)
+    env.unwrapped.seed(5)  # gymma tries the old seed() first
+    obs, _ = env.reset()
+    stats: dict[str, float] = {}
+    returns = np.zeros(n_agents)
+    rng = np.random.default_rng(0)
+    steps = 0
+    while steps < 100:
+        actions = [int(a) for a in rng.integers(0, 5, size=n_agents)]
+        obs, reward, done, truncated, info = env.step(actions)
+        steps += 1
+        returns += reward  # per-agent rewards (common_reward=False)
+        state = np.concatenate(obs, axis=0)  # gymma's get_state
+        assert state.shape == (n_agents * 12,)
+        if done or truncated:
+            break
+    assert steps <= time_limit
+    # gymma adds info values up over episodes: they must be numbers.
+    stats.update({k: stats.get(k, 0) + info.get(k, 0) for k in set(stats) | set(info)})
+    assert set(stats) == {"resources_left", "resources_consumed"}
+    assert returns.shape == (4,)
+
+
+def test_gym_seed_reproduces_erratic_runs() -> None:
+    def run(seed: int) -> list[list[float]]:
+        env = gymnasium.make("coadapt/GridWorld-v0", malfunctions={"agent_0": "erratic:1.0"})
+        env.reset(seed=seed)
+        return [env.step([4, 4, 4, 4])[0][0].tolist() for _ in range(5)]
+
+    assert run(4) == run(4)
+    assert run(4) != run(5)
+
+
+def test_gym_render() -> None:
+    env = gymnasium.make("coadapt/GridWorld-v0", render_mode="ansi")
+    env.reset(seed=0)
+    assert env.render().splitlines()[0] == "*..*"
