@@ -100,14 +100,11 @@ def test_parse_errors_name_the_place_and_the_problem(text: str, message: str) ->
     assert "\n" not in str(error.value)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason=(
-        "layouts.parse_layout tests ch.isdigit() then int(ch): a non-ASCII digit such as '²' "
-        "passes isdigit() but int('²') raises a bare ValueError instead of CoadaptError"
-    ),
-)
+def test_one_row_without_resources_says_so() -> None:
+    with pytest.raises(CoadaptError, match="no resources"):
+        get_layout("01")
+
+
 def test_non_ascii_digit_is_a_clear_error() -> None:
     try:
         parse_layout("0²*")

@@ -95,7 +95,7 @@ def parse_layout(text: str, name: str = "custom") -> Layout:
                 continue
             if ch == "*":
                 resources.append((r, c))
-            elif ch.isdigit():
+            elif ch in "0123456789":  # str.isdigit() would also accept '²' or '٣'
                 k = int(ch)
                 if k in agents:
                     raise CoadaptError(
@@ -126,7 +126,7 @@ def get_layout(spec: str | Layout) -> Layout:
         return spec
     if spec in PRESETS:
         return parse_layout(PRESETS[spec], name=spec)
-    if "\n" in spec or "*" in spec:
+    if "\n" in spec or "*" in spec or all(ch in ".0123456789" for ch in spec):
         return parse_layout(spec)
     raise CoadaptError(
         f"unknown layout {spec!r}; use a preset ({', '.join(sorted(PRESETS))}) or a text layout"

@@ -95,11 +95,16 @@ class ExplorationConfig(_Section):
 
 class TriggerConfig(_Section):
     mode: Literal["detect", "oracle", "off"] = "detect"
-    window: int = Field(default=50, ge=1)
-    reference_window: int = Field(default=200, ge=2)
-    threshold: float = Field(default=10.0, ge=0.0)
+    # Wider and stricter than MalfunctionTrigger's own defaults: in a pilot (2 seeds, VDN,
+    # malfunction at episode 2,000) the 50/200/10 detector raised a false alarm on ordinary
+    # learning noise before the malfunction. See docs/adaptation.md.
+    window: int = Field(default=100, ge=1)
+    reference_window: int = Field(default=300, ge=2)
+    threshold: float = Field(default=15.0, ge=0.0)
     z: float = Field(default=4.0, ge=0.0)
     name_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
+    # Episodes after epsilon reaches its floor before the trigger arms ("after converging").
+    settle_episodes: int = Field(default=500, ge=0)
 
 
 class RelationsConfig(_Section):

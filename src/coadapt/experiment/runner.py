@@ -95,6 +95,19 @@ def shard_checkpoint_path(root: Path, algorithm: str, seeds: list[int]) -> Path:
     return root / algorithm / f"seeds-{seeds[0]}-{seeds[-1]}.npz"
 
 
+def snapshot_path(checkpoint: Path, episode: int) -> Path:
+    """Where the online parameters of a shard are kept at a malfunction episode."""
+    return checkpoint.with_name(f"{checkpoint.stem}.params-ep{episode}.npz")
+
+
+def load_params_snapshot(path: Path) -> tuple[dict[str, Any], list[np.ndarray]]:
+    """``(meta, leaves)`` of :func:`snapshot_path`; unflatten with ``TrainState.params``."""
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        n = sum(1 for k in data.files if k.startswith("params/"))
+        return meta, [data[f"params/{i}"] for i in range(n)]
+
+
 def save_checkpoint(
     path: Path, meta: dict[str, Any], state_leaves: list[np.ndarray], metrics: dict[str, np.ndarray]
 ) -> None:
@@ -160,9 +173,14 @@ def run_shard(
         collected = {k: [v] for k, v in metrics.items()}
     total = config.episodes
     chunk = config.run.chunk_episodes
+    # Chunks also end at each scheduled malfunction episode, where the online parameters are
+    # snapshotted (the policy "before" the malfunction, for render/evaluate). Chunk boundaries
+    # never change results.
+    boundaries = sorted({m.episode for m in config.malfunctions if 0 < m.episode < total})
     chunks_run = 0
     while done < total:
-        length = min(chunk, total - done)
+        next_stop = min([b for b in boundaries if b > done] + [total])
+        length = min(chunk, next_stop - done)
         state, metrics = trainer.run_chunk(state, done, length)
         host = {k: np.asarray(v) for k, v in metrics.items()}
         for k, v in host.items():
@@ -182,6 +200,13 @@ def run_shard(
             save_checkpoint(
                 ckpt, meta, [np.asarray(x) for x in jax.tree_util.tree_leaves(state)], merged
             )
+            if done in boundaries:
+                params = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
+                _atomic_savez(
+                    snapshot_path(ckpt, done),
+                    {"meta": np.array(json.dumps(meta))}
+                    | {f"params/{i}": p for i, p in enumerate(params)},
+                )
         if report is not None:
             tests = host["test_reward"].sum(axis=-1)  # team test reward per (episode, seed)
             tested = tests[~np.isnan(tests)]

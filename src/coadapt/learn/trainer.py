@@ -99,6 +99,7 @@ class TrainerSpec:
     eps_decay: int
     test_every: int
     support_weight: float
+    settle_episodes: int
 
 
 class Trainer:
@@ -134,6 +135,7 @@ class Trainer:
             eps_decay=config.exploration.decay_episodes,
             test_every=config.evaluation.test_every,
             support_weight=config.relations.support_weight,
+            settle_episodes=config.trigger.settle_episodes,
         )
         s = self.spec
         self.networks = AgentNetworks(
@@ -302,7 +304,9 @@ class Trainer:
         )
 
         # The malfunction trigger watches only the agents' training rewards.
-        armed = (episode - state.eps_anchor) >= s.eps_decay
+        # Armed once exploration has decayed and the team has had time to settle (the paper's
+        # assumption: malfunctions strike after convergence).
+        armed = (episode - state.eps_anchor) >= s.eps_decay + s.settle_episodes
         oracle_fire, oracle_agents = self.schedule.fires_at(episode, s.n_agents)
         trigger, fired, named = self.trigger.update(
             state.trigger, returns, episode, armed, oracle_fire, oracle_agents
