@@ -261,8 +261,10 @@ def train(
     root = Path(checkpoint_dir) if checkpoint_dir is not None else None
     algos = list(algorithms or config.algorithms)
     jobs = []
-    for algorithm in algos:
-        for shard in shards:
+    # Shard-major order: the algorithms of one seed shard run side by side, so comparable
+    # results (VDN and CA-VDN on the same seeds) land together.
+    for shard in shards:
+        for algorithm in algos:
             ckpt = str(shard_checkpoint_path(root, algorithm, shard)) if root is not None else None
             jobs.append((config_json, algorithm, shard, ckpt, resume))
     start = time.perf_counter()
