@@ -1,9 +1,140 @@
-"""Placeholder: commands of this group are added by their issue."""
+"""``coadapt sweep FILE`` (a grid of experiments, local or on Ray) and ``coadapt report DIR``."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import typer
+
+from coadapt.errors import CoadaptError
+
+
+def _echo(message: str) -> None:
+    typer.echo(message, err=True)
+
+
+def _progress(event: dict[str, Any]) -> None:
+    kind = event.get("event")
+    if kind == "landed":
+        host = f" on {event['host']}" if event.get("host") else ""
+        _echo(
+            f"[{event['done']}/{event['total']}] {event['shard']}: {event['seconds']:.1f} s{host}"
+        )
+    elif kind == "failed":
+        _echo(f"FAILED {event['shard']}: {event['error']}")
+    elif kind == "cell":
+        _echo(f"  cell {event['cell']}: outputs written")
+
+
+def sweep_command(
+    file: str = typer.Argument(
+        ..., help="A sweep TOML file, or the name of a shipped sweep (smoke, study)."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Output folder (default: runs/sweeps/<name>)."
+    ),
+    engine: str = typer.Option("local", "--engine", help="local (processes) or ray (Ray tasks)."),
+    address: str | None = typer.Option(
+        None,
+        "--address",
+        help="Ray cluster: auto, HOST:6379 or ray://HOST:10001. Without it, --engine ray starts "
+        "a local Ray instance.",
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue a sweep in --out: skip landed shards, rerun the rest."
+    ),
+    workers: int = typer.Option(
+        0,
+        "--workers",
+        "-w",
+        help="Processes (local) or CPUs of the local Ray instance; 0: one per core.",
+    ),
+    gpus_per_shard: float = typer.Option(
+        0.0, "--gpus-per-shard", help="GPUs each Ray task requests (fractions allowed)."
+    ),
+    max_retries: int = typer.Option(
+        3, "--max-retries", help="Ray retries of a shard whose worker died."
+    ),
+    connect_timeout: float = typer.Option(
+        5.0, "--connect-timeout", help="Seconds to wait for the Ray cluster's port."
+    ),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Validate and list the cells and shards; run nothing."
+    ),
+    keep_checkpoints: bool = typer.Option(
+        False,
+        "--keep-checkpoints",
+        help="Keep each shard's final training state in <cell>/checkpoints/ (local engine).",
+    ),
+    report: bool = typer.Option(
+        True, "--report/--no-report", help="Build DIR/report.html when the sweep is complete."
+    ),
+) -> None:
+    """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
+    from coadapt.experiment.engines import make_engine
+    from coadapt.experiment.sweeps import default_out, load_sweep, run_sweep
+    from coadapt.report.html import format_duration
+
+    sweep = load_sweep(file)
+    root = out if out is not None else default_out(sweep)
+    if dry_run:
+        typer.echo(
+            f"{sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards, "
+            f"{sweep.seed_episodes:,} seed-episodes"
+        )
+        for cell in sweep.cells:
+            algorithms = ", ".join(cell.config.algorithms)
+            typer.echo(f"  {cell.cell_id}  [{algorithms}]  {cell.overrides}")
+        return
+    runner = make_engine(
+        engine,
+        workers=workers or None,
+        address=address,
+        num_gpus=gpus_per_shard,
+        max_retries=max_retries,
+        connect_timeout=connect_timeout,
+    )
+    _echo(
+        f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards on "
+        f"--engine {engine} -> {root}"
+    )
+    summary = run_sweep(
+        sweep, root, runner, resume=resume, progress=_progress, keep_checkpoints=keep_checkpoints
+    )
+    rate = summary.seed_episodes_per_second
+    _echo(
+        f"{summary.shards_total} shards: {summary.shards_skipped} already landed, "
+        f"{summary.shards_run} run, {len(summary.shards_failed)} failed in "
+        f"{format_duration(summary.seconds)}"
+        + (f" ({rate:,.0f} seed-episodes/s)" if summary.shards_run else "")
+    )
+    if summary.shards_failed:
+        _echo(
+            f"{len(summary.shards_failed)} shard(s) failed (see {root}/index.csv); rerun with --resume"
+        )
+        raise typer.Exit(1)
+    if report:
+        from coadapt.experiment.sweeps import sweep_report
+
+        path = sweep_report(root)
+        _echo(f"report: {path}")
+
+
+def report_command(
+    directory: Path = typer.Argument(..., help="A sweep's output folder (with index.json)."),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Report file (default DIR/report.html)."
+    ),
+) -> None:
+    """Build report.html for a sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum."""
+    from coadapt.experiment.sweeps import sweep_report
+
+    if not directory.is_dir():
+        raise CoadaptError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
+    typer.echo(str(sweep_report(directory, out)))
 
 
 def register(app: typer.Typer) -> None:
-    del app
+    app.command("sweep")(sweep_command)
+    app.command("report")(report_command)

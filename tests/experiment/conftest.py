@@ -1,0 +1,80 @@
+"""Shared fixtures of the sweep tests: a tiny sweep, its local run, and one Ray instance.
+
+Compilation dominates (one XLA compile per shard and process), so the tiny sweep's chunks all
+have the same length (one compile per shard) and the local run is made once per session and
+shared by the local, resume and Ray tests.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+#: 2 algorithms x 2 scenarios x 2 seeds = 4 shards of 2 seeds, 200 episodes in chunks of 50.
+TINY_SWEEP = """
+[sweep]
+name = "tiny"
+description = "the test suite's sweep"
+
+[base]
+preset = "paper"
+episodes = 200
+seeds = 2
+env.max_steps = 12
+network.hidden = [32, 32]
+learning.updates_per_episode = 2
+learning.batch_size = 16
+learning.buffer_size = 1000
+learning.target_update_every = 20
+exploration.decay_episodes = 50
+trigger.window = 10
+trigger.reference_window = 30
+trigger.settle_episodes = 10
+evaluation.test_every = 10
+run.chunk_episodes = 50
+malfunction.type = "immobile"
+malfunction.episode = 100
+
+[grid]
+algorithms = ["vdn", "ca-vdn"]
+
+[[scenarios]]
+name = "one-fail"
+malfunction.agent = "agent_3"
+
+[[scenarios]]
+name = "two-fail"
+malfunction.agent = "agent_2"
+malfunction.count = 2
+malfunction.stagger = 50
+"""
+
+
+@pytest.fixture(scope="session")
+def tiny_sweep_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("sweep-file") / "tiny.toml"
+    path.write_text(TINY_SWEEP)
+    return path
+
+
+@pytest.fixture(scope="session")
+def local_run(tiny_sweep_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny sweep, uninterrupted, on the local engine with two worker processes."""
+    from coadapt.experiment.engines import LocalEngine
+    from coadapt.experiment.sweeps import load_sweep, run_sweep
+
+    out = tmp_path_factory.mktemp("local") / "out"
+    summary = run_sweep(load_sweep(tiny_sweep_file), out, LocalEngine(workers=2))
+    assert summary.shards_failed == []
+    return out
+
+
+@pytest.fixture(scope="session")
+def ray_instance():
+    """One local Ray instance (2 CPUs) for the whole test run."""
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()

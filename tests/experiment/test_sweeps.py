@@ -1,0 +1,370 @@
+"""Sweep files (expansion, errors), the local engine, the index, and resume after SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from coadapt.errors import CoadaptError
+from coadapt.experiment.engines import LocalEngine, import_ray, make_engine
+from coadapt.experiment.runner import config_fingerprint
+from coadapt.experiment.sweeps import (
+    INDEX_COLUMNS,
+    load_shard_result,
+    load_sweep,
+    parse_sweep,
+    read_index,
+    run_sweep,
+)
+
+from .conftest import TINY_SWEEP
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def expand(text: str):
+    return parse_sweep(text, source="test.toml")
+
+
+# ----- expansion -----------------------------------------------------------------------------
+def test_tiny_sweep_expands_into_cells_and_shards():
+    sweep = expand(TINY_SWEEP)
+    assert [c.cell_id for c in sweep.cells] == ["one-fail", "two-fail"]
+    assert [s.shard_id for s in sweep.shards] == [
+        "one-fail/vdn/seeds-0-1",
+        "one-fail/ca-vdn/seeds-0-1",
+        "two-fail/vdn/seeds-0-1",
+        "two-fail/ca-vdn/seeds-0-1",
+    ]
+    one, two = (c.config for c in sweep.cells)
+    assert [(m.agent, m.type, m.episode) for m in one.malfunctions] == [
+        ("agent_3", "immobile", 100)
+    ]
+    # count = 2 from agent_2: agent_2 then agent_3, staggered by 50 episodes.
+    assert [(m.agent, m.episode) for m in two.malfunctions] == [("agent_2", 100), ("agent_3", 150)]
+    assert one.algorithms == ("vdn", "ca-vdn")
+    assert one.network.hidden == (32, 32) and one.learning.lr == 1e-3  # base on the preset
+    assert sweep.seed_episodes == 4 * 2 * 200
+
+
+def test_grid_is_a_cartesian_product_with_scenarios():
+    text = """
+    [base]
+    episodes = 100
+    [grid]
+    algorithms = ["qmix", "ca-qmix"]
+    "trigger.mode" = ["detect", "oracle"]
+    learning.lr = [0.001, 0.0003]
+    [[scenarios]]
+    name = "wide"
+    env.layout = "wide6"
+    [[scenarios]]
+    name = "paper"
+    """
+    sweep = expand(text)
+    assert len(sweep.cells) == 2 * 2 * 2
+    assert len(sweep.shards) == 8 * 2
+    first = sweep.cells[0]
+    assert first.cell_id == "wide__trigger.mode=detect__learning.lr=0.001"
+    assert first.overrides == {
+        "env.layout": "wide6",
+        "trigger.mode": "detect",
+        "learning.lr": 0.001,
+    }
+    assert first.config.env.layout == "wide6" and first.config.episodes == 100
+    assert {c.config.learning.lr for c in sweep.cells} == {0.001, 0.0003}
+    assert len({c.cell_id for c in sweep.cells}) == 8
+    # Different cells have different fingerprints (different results).
+    assert len({config_fingerprint(c.config) for c in sweep.cells}) == 8
+
+
+def test_seeds_per_shard_splits_the_seed_axis():
+    text = """
+    [sweep]
+    seeds_per_shard = 3
+    [base]
+    seeds = 7
+    seed_offset = 10
+    [grid]
+    algorithms = ["iql"]
+    """
+    sweep = expand(text)
+    assert [s.seeds for s in sweep.shards] == [(10, 11, 12), (13, 14, 15), (16,)]
+
+
+def test_malfunction_shorthands():
+    text = """
+    [base]
+    env.layout = "six-agents"
+    [grid]
+    "malfunction.agent" = ["agent_5", ["agent_0", "agent_4"]]
+    [[scenarios]]
+    name = "at-once"
+    malfunction.type = "one-way:up"
+    malfunction.episode = 300
+    [[scenarios]]
+    name = "apart"
+    malfunction.episode = 300
+    malfunction.stagger = 100
+    """
+    sweep = expand(text)
+    got = {
+        c.cell_id: [(m.agent, m.type, m.episode) for m in c.config.malfunctions]
+        for c in sweep.cells
+    }
+    assert got["at-once__agent=agent_5"] == [("agent_5", "one-way:up", 300)]
+    assert got["at-once__agent=agent_0-agent_4"] == [
+        ("agent_0", "one-way:up", 300),
+        ("agent_4", "one-way:up", 300),
+    ]
+    # The base preset's malfunction type stays; the second agent fails 100 episodes later.
+    assert got["apart__agent=agent_0-agent_4"] == [
+        ("agent_0", "immobile", 300),
+        ("agent_4", "immobile", 400),
+    ]
+
+
+def test_count_wraps_around_the_agents():
+    text = """
+    [grid]
+    "malfunction.agent" = ["agent_3"]
+    "malfunction.count" = [2]
+    """
+    (cell,) = expand(text).cells
+    assert [m.agent for m in cell.config.malfunctions] == ["agent_3", "agent_0"]
+
+
+def test_explicit_malfunction_lists_in_the_grid():
+    text = """
+    [grid]
+    malfunctions = [
+      [{agent = "agent_0", type = "immobile", episode = 10}],
+      [{agent = "agent_1", type = "erratic:0.5", episode = 10}, {agent = "agent_2", episode = 20}],
+    ]
+    """
+    cells = expand(text).cells
+    assert [c.cell_id for c in cells] == ["malfunctions=v1", "malfunctions=v2"]
+    assert [m.type for m in cells[1].config.malfunctions] == ["erratic:0.5", "immobile"]
+
+
+def test_shipped_sweeps():
+    smoke = load_sweep("smoke")
+    assert len({s.algorithm for s in smoke.shards}) == 2 and len(smoke.cells) == 2
+    assert all(len(s.seeds) == 2 for s in smoke.shards) and len(smoke.shards) == 4
+    study = load_sweep("study")
+    assert len(study.cells) == 3 * 4 * 2
+    assert {s.algorithm for s in study.shards} == {"vdn", "ca-vdn", "qmix", "ca-qmix"}
+    assert all(c.config.episodes == 25_000 and c.config.seeds == 10 for c in study.cells)
+    failing = {tuple(m.agent for m in c.config.malfunctions) for c in study.cells}
+    assert failing == {("agent_0",), ("agent_1",), ("agent_2",), ("agent_3",),
+                       ("agent_0", "agent_1"), ("agent_1", "agent_2"), ("agent_2", "agent_3"),
+                       ("agent_3", "agent_0")}  # fmt: skip
+    kinds = {c.config.malfunctions[0].type for c in study.cells}
+    assert kinds == {"immobile", "one-way:up", "erratic:0.3"}
+    assert all(m.episode == 5000 for c in study.cells for m in c.config.malfunctions)
+
+
+# ----- errors --------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[grids]\na = [1]", "unknown table 'grids'"),
+        ("[sweep]\nworkers = 2\n[grid]\nseeds = [1]", "[sweep] key 'workers'"),
+        ('[grid]\n"learning.lrr" = [1]', "'learning.lrr'"),
+        ("[grid]\nfoo = [1]", "'foo'"),
+        ('[grid]\n"learning" = [1]', "learning is a section"),
+        ('[grid]\n"learning.lr" = 0.1', "expected a list"),
+        ('[grid]\n"learning.lr" = []', "empty list"),
+        ("[grid]\n", "[grid] is empty"),
+        ("[base]\nepisodes = 10", "nothing to sweep"),
+        ('[grid]\n"learning.lr" = [-1.0]', "learning.lr"),
+        ('[grid]\nalgorithms = ["vdn", "dqn"]', "unknown algorithm 'dqn'"),
+        ('[grid]\n"malfunction.count" = [5]', "malfunction.count"),
+        ('[grid]\n"malfunction.when" = [5]', "malfunction.when"),
+        ('[grid]\n"env.layout" = ["nowhere"]', "unknown layout 'nowhere'"),
+        ('[grid]\n"trigger.mode" = ["a", "a"]', "lists a value twice"),
+        ("[grid]\nx = [1]\n[[scenarios]]\nname = 'a'\n", "'x'"),
+        ("[[scenarios]]\nname = 'a'\n[[scenarios]]\nname = 'a'", "two scenarios are named 'a'"),
+        ("[[scenarios]]\nepisodes = 3", "give it a name"),
+        ("[grid]\nepisodes = [10]\n[[scenarios]]\nname = 'a'\nepisodes = 5", "both [grid] and"),
+        ('[base]\npreset = "nope"\n[grid]\nseeds = [1]', "unknown preset 'nope'"),
+        ("[grid\n", "not valid TOML"),
+    ],
+)
+def test_malformed_sweeps_get_one_line_errors(text, needle):
+    with pytest.raises(CoadaptError) as info:
+        expand(text)
+    message = str(info.value)
+    assert needle in message
+    assert "\n" not in message
+
+
+def run_cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
+    from coadapt.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["coadapt", *args])
+    with pytest.raises(SystemExit) as info:
+        main()
+    captured = capsys.readouterr()
+    return int(info.value.code or 0), captured.out, captured.err
+
+
+def test_cli_refuses_a_malformed_sweep_and_starts_nothing(tmp_path, monkeypatch, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[grid]\n"learning.lrr" = [0.1]\n')
+    out = tmp_path / "out"
+    code, _, err = run_cli(monkeypatch, capsys, "sweep", str(bad), "--out", str(out))
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("coadapt: error: ") and "learning.lrr" in err
+    assert not out.exists()
+
+
+def test_cli_unknown_sweep_name(monkeypatch, capsys, tmp_path):
+    code, _, err = run_cli(
+        monkeypatch, capsys, "sweep", "no-such-sweep", "--out", str(tmp_path / "o")
+    )
+    assert code == 2 and "smoke" in err and "study" in err
+
+
+def test_cli_dry_run_lists_cells(monkeypatch, capsys):
+    code, out, _ = run_cli(monkeypatch, capsys, "sweep", "study", "--dry-run")
+    assert code == 0
+    assert out.splitlines()[0] == "study: 24 cells, 96 shards, 24,000,000 seed-episodes"
+    assert len(out.splitlines()) == 25
+
+
+def test_missing_ray_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(CoadaptError, match=r"pip install 'coadapt\[ray\]'"):
+        import_ray()
+
+
+def test_address_needs_the_ray_engine():
+    with pytest.raises(CoadaptError, match="--address needs --engine ray"):
+        make_engine("local", address="auto")
+    with pytest.raises(CoadaptError, match="unknown engine 'spark'"):
+        make_engine("spark")
+
+
+# ----- the local engine ----------------------------------------------------------------------
+def shard_arrays(root: Path) -> dict[str, dict[str, np.ndarray]]:
+    index = read_index(root)
+    return {s["shard"]: load_shard_result(root / s["result"])[1] for s in index["shards"]}
+
+
+def assert_same_results(a: Path, b: Path) -> None:
+    left, right = shard_arrays(a), shard_arrays(b)
+    assert sorted(left) == sorted(right)
+    for shard in left:
+        assert sorted(left[shard]) == sorted(right[shard])
+        for key in left[shard]:
+            np.testing.assert_array_equal(
+                left[shard][key], right[shard][key], err_msg=f"{shard} {key}"
+            )
+    for cell in ("one-fail", "two-fail"):
+        pd.testing.assert_frame_equal(
+            pd.read_parquet(a / cell / "metrics.parquet"),
+            pd.read_parquet(b / cell / "metrics.parquet"),
+        )
+
+
+def test_local_run_lands_every_shard_once_with_outputs(local_run):
+    index = read_index(local_run)
+    ids = [s["shard"] for s in index["shards"]]
+    assert len(ids) == len(set(ids)) == 4
+    assert all(s["status"] == "done" and s["seconds"] > 0 for s in index["shards"])
+    assert all(c["status"] == "done" for c in index["cells"])
+    rows = pd.read_csv(local_run / "index.csv")
+    assert tuple(rows.columns) == INDEX_COLUMNS
+    assert sorted(rows["shard"]) == sorted(ids) and set(rows["status"]) == {"done"}
+    assert json.loads(rows.loc[rows["cell"] == "two-fail", "overrides"].iloc[0]) == {
+        "malfunction.agent": "agent_2",
+        "malfunction.count": 2,
+        "malfunction.stagger": 50,
+    }
+    for cell in ("one-fail", "two-fail"):
+        folder = local_run / cell
+        for name in ("config.toml", "metrics.parquet", "table.csv", "table.md", "report.html"):
+            assert (folder / name).is_file(), f"{cell}/{name}"
+        # The training state is dropped once the shard landed; no temp files stay behind.
+        assert not list(folder.rglob("seeds-*-?.npz"))
+        assert not [p for p in local_run.rglob("*") if ".tmp" in p.name]
+    # A cell's metrics are its shards' arrays, merged along the seed axis.
+    arrays = shard_arrays(local_run)
+    frame = pd.read_parquet(local_run / "one-fail" / "metrics.parquet")
+    vdn = frame[frame["algorithm"] == "vdn"].sort_values(["episode", "seed", "agent"])
+    expected = arrays["one-fail/vdn/seeds-0-1"]["train_reward"]  # (episodes, seeds, agents)
+    np.testing.assert_array_equal(vdn["train_reward"].to_numpy(), expected.reshape(-1))
+    assert expected.shape == (200, 2, 4)
+    # The scheduled malfunctions reached the trainer: agent_2 from 100, agent_3 from 150.
+    two = arrays["two-fail/ca-vdn/seeds-0-1"]["malfunctioning"]
+    assert not two[:100].any() and two[100:, :, 2].all() and not two[100:150, :, 3].any()
+    assert two[150:, :, 3].all()
+
+
+def test_resume_of_a_finished_sweep_runs_nothing(local_run, tmp_path, tiny_sweep_file):
+    copy = tmp_path / "copy"
+    shutil.copytree(local_run, copy)
+    before = {p: p.stat().st_mtime_ns for p in copy.rglob("shards/*.npz")}
+    summary = run_sweep(load_sweep(tiny_sweep_file), copy, LocalEngine(2), resume=True)
+    assert (summary.shards_skipped, summary.shards_run, summary.cells_written) == (4, 0, 0)
+    assert {p: p.stat().st_mtime_ns for p in copy.rglob("shards/*.npz")} == before
+
+
+def test_an_existing_sweep_folder_needs_resume_and_the_same_file(local_run, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(local_run, copy)
+    with pytest.raises(CoadaptError, match="pass --resume"):
+        run_sweep(expand(TINY_SWEEP), copy, LocalEngine(1))
+    changed = expand(TINY_SWEEP.replace("episodes = 200", "episodes = 250"))
+    with pytest.raises(CoadaptError, match="different sweep file"):
+        run_sweep(changed, copy, LocalEngine(1), resume=True)
+
+
+def test_resume_after_sigkill_matches_an_uninterrupted_run(local_run, tiny_sweep_file, tmp_path):
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    command = [sys.executable, "-m", "coadapt", "sweep", str(tiny_sweep_file), "--out", str(out),
+               "--workers", "2", "--no-report"]  # fmt: skip
+    process = subprocess.Popen(
+        command, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        # Kill the whole process group (driver and workers) once the first shard has landed.
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and process.poll() is None:
+            index = out / "index.json"
+            if index.is_file() and any(
+                s["status"] == "done" for s in json.loads(index.read_text())["shards"]
+            ):
+                break
+            time.sleep(0.2)
+        assert process.poll() is None, "the sweep ended before it could be killed"
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    landed = {s["shard"] for s in read_index(out)["shards"] if s["status"] == "done"}
+    assert 1 <= len(landed) < 4
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("shards/*.npz")}
+
+    summary = run_sweep(load_sweep(tiny_sweep_file), out, LocalEngine(2), resume=True)
+    assert summary.shards_skipped == len(landed) and summary.shards_run == 4 - len(landed)
+    index = read_index(out)
+    ids = [s["shard"] for s in index["shards"]]
+    assert len(ids) == len(set(ids)) == 4 and all(s["status"] == "done" for s in index["shards"])
+    # The shards that had landed were neither rerun nor rewritten.
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert_same_results(local_run, out)
