@@ -1,9 +1,273 @@
-"""Placeholder: commands of this group are added by their issue."""
+"""``coadapt reproduce``, ``coadapt evaluate`` and ``coadapt render``: the paper's main job.
+
+``reproduce`` runs VDN and CA-VDN under the paper's protocol (a shipped preset) into a run
+folder (see :mod:`coadapt.experiment.pipeline`); ``evaluate`` and ``render`` replay the greedy
+policies of a run folder's checkpoints.
+"""
 
 from __future__ import annotations
 
+import math
+import tomllib
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
 import typer
+
+from coadapt.errors import CoadaptError
+
+if TYPE_CHECKING:
+    import pandas as pd
+    from rich.console import Console
+
+    from coadapt.experiment.config import ExperimentConfig
+
+
+def _positive(value: int | None, option: str, least: int = 1) -> None:
+    if value is not None and value < least:
+        raise CoadaptError(f"{option} must be at least {least}, got {value}")
+
+
+def preset_config(
+    preset: str,
+    *,
+    seeds: int | None = None,
+    episodes: int | None = None,
+    malfunction_at: int | None = None,
+) -> ExperimentConfig:
+    """A shipped preset with reproduce's overrides; the malfunction must fall inside training."""
+    from coadapt.experiment.config import preset_text, validate
+
+    _positive(seeds, "--seeds")
+    _positive(episodes, "--episodes")
+    _positive(malfunction_at, "--malfunction-at", 0)
+    data: dict[str, Any] = tomllib.loads(preset_text(preset))
+    if seeds is not None:
+        data["seeds"] = seeds
+    if episodes is not None:
+        data["episodes"] = episodes
+    if malfunction_at is not None:
+        if not data.get("malfunctions"):
+            raise CoadaptError(
+                f"preset {preset!r} schedules no malfunction to move; drop --malfunction-at"
+            )
+        for spec in data["malfunctions"]:
+            spec["episode"] = malfunction_at
+    config = validate(data)
+    late = [m.episode for m in config.malfunctions if m.episode >= config.episodes]
+    if late:
+        raise CoadaptError(
+            f"the malfunction at episode {late[0]} is not before the end of training "
+            f"({config.episodes} episodes); give --malfunction-at below {config.episodes} or "
+            "more --episodes"
+        )
+    return config
+
+
+def _console() -> Console:
+    from rich.console import Console
+
+    console = Console(highlight=False)
+    if not console.is_terminal:
+        console.width = 160  # a log file: keep table rows on one line
+    return console
+
+
+def _rich_frame(frame: pd.DataFrame, title: str, index_name: str | None = None) -> Any:
+    """A DataFrame of strings (index first) as a rich Table."""
+    from rich.table import Table
+
+    table = Table(title=title, title_justify="left")
+    table.add_column(index_name or str(frame.index.name or ""), justify="left")
+    for column in frame.columns:
+        table.add_column(str(column), justify="right")
+    for index, row in frame.iterrows():
+        table.add_row(str(index), *(str(v) for v in row))
+    return table
+
+
+def print_summary(out: Path, console: Console | None = None) -> None:
+    """Table I (from table.csv), the verdicts against the paper and where the outputs are."""
+    import pandas as pd
+
+    from coadapt.experiment.pipeline import algorithm_pairs, optimal_returns, read_run_config
+    from coadapt.report.tables import format_table_one
+
+    console = console if console is not None else _console()
+    config = read_run_config(out)
+    table = pd.read_csv(out / "table.csv")
+    console.print(
+        _rich_frame(
+            format_table_one(table, "t"),
+            "Table I: average greedy test reward (mean ± 95% CI over runs)",
+        )
+    )
+    from coadapt.experiment.pipeline import verdicts_for
+
+    optimum = optimal_returns(config)
+    for pair in algorithm_pairs(config.algorithms):
+        if len(pair) != 2:
+            continue
+        for verdict in verdicts_for(table, optimum, pair[0], pair[1]):
+            console.print(f"[bold]{verdict.verdict:>11}[/bold]  {verdict.claim}")
+    console.print(
+        f"Outputs in {out}: report.html, table.csv, table.md, metrics.parquet, figures/, "
+        "config.toml, checkpoints/"
+    )
+
+
+def run_and_report(
+    config: ExperimentConfig,
+    out: Path,
+    *,
+    resume: bool,
+    force: bool,
+    workers: int | None,
+) -> None:
+    from coadapt.experiment.pipeline import run_experiment
+
+    _positive(workers, "--workers")
+    run_experiment(config, out, resume=resume, force=force, workers=workers)
+    print_summary(out)
+
+
+def reproduce(
+    preset: Annotated[
+        str, typer.Option(help="Shipped preset: paper (the full protocol) or quick.")
+    ] = "paper",
+    out: Annotated[Path | None, typer.Option(help="Run folder (default: runs/<preset>).")] = None,
+    seeds: Annotated[int | None, typer.Option(help="Number of seeds (runs).")] = None,
+    episodes: Annotated[int | None, typer.Option(help="Training episodes per run.")] = None,
+    malfunction_at: Annotated[
+        int | None, typer.Option("--malfunction-at", help="Episode of the malfunction.")
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue the run in --out from its checkpoints.")
+    ] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace the run in --out (start over).")
+    ] = False,
+    workers: Annotated[
+        int | None, typer.Option(help="Processes (default: one per CPU core).")
+    ] = None,
+) -> None:
+    """Reproduce the paper: VDN vs CA-VDN, the green robot immobile mid-training.
+
+    Writes config.toml, metrics.parquet, Table I, figures, report.html and checkpoints to --out.
+    """
+    config = preset_config(preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at)
+    target = out if out is not None else Path("runs") / preset
+    run_and_report(config, target, resume=resume, force=force, workers=workers)
+
+
+def _format_interval(mean: float, low: float, high: float) -> str:
+    if not math.isfinite(mean):
+        return "–"
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return f"{mean:.2f}"
+    return f"{mean:.2f} ± {(high - low) / 2:.2f}"
+
+
+def evaluate(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder (the --out of reproduce/train).")],
+    episodes: Annotated[int, typer.Option(help="Greedy episodes per seed.")] = 100,
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(help="Evaluate this checkpoint file instead of the final ones."),
+    ] = None,
+) -> None:
+    """Re-evaluate the final (or a given) checkpoint with more greedy episodes.
+
+    Mean ± 95% CI over seeds per agent, under the malfunction in force at the checkpoint.
+
+    Writes RUN_DIR/evaluation.csv.
+    """
+    import pandas as pd
+
+    from coadapt.experiment.pipeline import evaluate_run
+    from coadapt.report.tables import agent_name, algorithm_name
+
+    _positive(episodes, "--episodes")
+    frame = evaluate_run(run_dir, episodes=episodes, checkpoint=checkpoint)
+    console = _console()
+    wide: dict[str, list[str]] = {}
+    agents = list(dict.fromkeys(frame["agent"]))
+    for algorithm, part in frame.groupby("algorithm", sort=False):
+        by_agent = part.set_index("agent")
+        wide[f"{algorithm_name(str(algorithm))} (n={int(part['n'].iloc[0])})"] = [
+            _format_interval(
+                float(by_agent.loc[a, "mean"]),
+                float(by_agent.loc[a, "ci95_low"]),
+                float(by_agent.loc[a, "ci95_high"]),
+            )
+            for a in agents
+        ]
+    shown = pd.DataFrame(wide, index=pd.Index([agent_name(a) for a in agents], name="Agent"))
+    first = frame.iloc[0]
+    console.print(
+        _rich_frame(
+            shown,
+            f"Greedy evaluation: {episodes} episodes per seed, checkpoint at episode "
+            f"{int(first['checkpoint_episode'])}, malfunctions: {first['malfunctions']}",
+        )
+    )
+    if bool(frame["deterministic"].all()):
+        console.print(
+            "The environment and the greedy policies are deterministic here (no erratic "
+            "malfunction): every episode of a seed is the same, so the interval is the spread "
+            "across seeds and more --episodes change nothing."
+        )
+    console.print(f"Wrote {Path(run_dir) / 'evaluation.csv'}")
+
+
+def render(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder (the --out of reproduce/train).")],
+    algorithm: Annotated[str, typer.Option(help="Algorithm of the run to show.")] = "ca-vdn",
+    seed: Annotated[int | None, typer.Option(help="Seed (default: the run's first).")] = None,
+    when: Annotated[
+        str,
+        typer.Option(
+            help="before: the policy at the malfunction episode, healthy world; after: the "
+            "final policy with the malfunction."
+        ),
+    ] = "after",
+    gif: Annotated[
+        Path | None,
+        typer.Option(help="GIF to write (default: RUN_DIR/<algorithm>-seed<k>-<when>.gif)."),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing GIF.")] = False,
+    fps: Annotated[int, typer.Option(help="Frames per second.")] = 3,
+) -> None:
+    """Write an animated GIF of one greedy episode of a trained policy."""
+    from coadapt.experiment.pipeline import read_run_config, render_episode
+
+    config = read_run_config(run_dir)
+    chosen = seed if seed is not None else config.seed_list[0]
+    console = _console()
+    result = render_episode(
+        run_dir,
+        algorithm.lower(),
+        chosen,
+        when.lower(),
+        gif,
+        force=force,
+        fps=fps,
+        log=lambda text: console.print(text),
+    )
+    returns = ", ".join(f"{label} {value:+.0f}" for label, value in result.returns.items())
+    console.print(
+        f"Wrote {result.path}: {result.frames} frames of {algorithm} seed {chosen} ({when}: "
+        f"parameters after {result.episodes_done} episodes; malfunctions: "
+        f"{result.malfunctions}). Returns: {returns}; team {sum(result.returns.values()):+.0f}."
+    )
+    for agent, seen in result.broken.items():
+        console.print(
+            f"{agent} (malfunctioning) changed cell in {seen['moves']} step(s) and ends the "
+            f"episode {'on' if seen['on_resource'] else 'off'} a resource"
+        )
 
 
 def register(app: typer.Typer) -> None:
-    del app
+    app.command("reproduce")(reproduce)
+    app.command("evaluate")(evaluate)
+    app.command("render")(render)

@@ -1,9 +1,95 @@
-"""Placeholder: commands of this group are added by their issue."""
+"""``coadapt train`` (any experiment config, same outputs as reproduce) and ``coadapt config``."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from coadapt.errors import CoadaptError
+
+config_app = typer.Typer(
+    help="Show, list and validate experiment configs.",
+    no_args_is_help=True,
+)
+
+
+def train(
+    config: Annotated[
+        Path | None,
+        typer.Option(help="Experiment TOML (e.g. a run folder's config.toml)."),
+    ] = None,
+    preset: Annotated[
+        str | None, typer.Option(help="A shipped preset instead of --config.")
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a key, e.g. --set learning.lr=3e-4 (repeatable)."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Run folder (default: runs/<config name>).")
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue the run in --out from its checkpoints.")
+    ] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace the run in --out (start over).")
+    ] = False,
+    workers: Annotated[
+        int | None, typer.Option(help="Processes (default: one per CPU core).")
+    ] = None,
+) -> None:
+    """Train any experiment config and write the same outputs as `coadapt reproduce`."""
+    from coadapt.cli.reproduce_cmd import run_and_report
+    from coadapt.experiment.config import load_config
+
+    if (config is None) == (preset is None):
+        raise CoadaptError("give exactly one of --config FILE or --preset NAME")
+    experiment = load_config(config, set_, preset=preset)
+    target = out if out is not None else Path("runs") / experiment.name
+    run_and_report(experiment, target, resume=resume, force=force, workers=workers)
+
+
+@config_app.command("show")
+def show(name: Annotated[str, typer.Argument(help="A shipped preset, e.g. paper.")]) -> None:
+    """Print a shipped preset (TOML)."""
+    from coadapt.experiment.config import preset_text
+
+    typer.echo(preset_text(name), nl=False)
+
+
+@config_app.command("list")
+def list_presets() -> None:
+    """List the shipped presets with their first comment line."""
+    from coadapt.experiment.config import preset_names, preset_text
+
+    for name in preset_names():
+        first = next(
+            (line.lstrip("# ").strip() for line in preset_text(name).splitlines() if line.strip()),
+            "",
+        )
+        typer.echo(f"{name:<8} {first}")
+
+
+@config_app.command("validate")
+def validate_file(
+    file: Annotated[Path, typer.Argument(help="Experiment TOML to check.")],
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Overrides to check with it (repeatable).")
+    ] = None,
+) -> None:
+    """Validate an experiment config; prints a one-line summary, or the first problem."""
+    from coadapt.experiment.config import load_config
+
+    config = load_config(file, set_)
+    malfunctions = ", ".join(f"{m.agent} {m.type} from {m.episode}" for m in config.malfunctions)
+    typer.echo(
+        f"{file}: valid ({config.name}: {', '.join(config.algorithms)}; {config.seeds} seeds x "
+        f"{config.episodes} episodes; malfunctions: {malfunctions or 'none'})"
+    )
 
 
 def register(app: typer.Typer) -> None:
-    del app
+    app.command("train")(train)
+    app.add_typer(config_app, name="config")

@@ -1,0 +1,410 @@
+"""`coadapt reproduce`, `evaluate` and `render` end to end on the tiny preset.
+
+One run of the tiny preset (2 seeds, 300 episodes, 2 worker processes) is shared by the whole
+session (:func:`tiny_run`); the resume test kills a second run with SIGKILL and checks that
+``--resume`` ends with the same metrics. Training runs in subprocesses (the real CLI) with a
+persistent JAX compilation cache in pytest's cache folder, so only the first session pays for
+compiling the trainer.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from coadapt.cli import main
+from coadapt.experiment import runner
+from coadapt.experiment.config import load_config
+from coadapt.experiment.metrics import COLUMNS
+from coadapt.report.tables import TABLE_COLUMNS
+
+LABELS = ["blue", "red", "orange", "green"]
+TINY = load_config(preset="tiny")
+MALFUNCTION = TINY.malfunctions[0].episode
+
+
+# ----- shared fixtures (also used by test_train_cli.py and tests/experiment/test_pipeline.py) --
+@pytest.fixture(scope="session")
+def cli_env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Environment of a CLI subprocess: CPU, headless, single-threaded XLA, a shared cache."""
+    cache = getattr(request.config, "cache", None)
+    folder = (
+        Path(cache.mkdir("coadapt-jax-compilation-cache"))
+        if cache is not None
+        else tmp_path_factory.mktemp("jax-cache")
+    )
+    env = dict(os.environ)
+    env.update(
+        JAX_PLATFORMS="cpu",
+        MPLBACKEND="Agg",
+        XLA_FLAGS=runner.SINGLE_THREAD_XLA,
+        JAX_COMPILATION_CACHE_DIR=str(folder),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        PYTHONWARNINGS="ignore",
+    )
+    return env
+
+
+def coadapt(*args: str | Path, env: dict, timeout: float = 900) -> subprocess.CompletedProcess:
+    """``python -m coadapt ARGS`` in a subprocess."""
+    return subprocess.run(
+        [sys.executable, "-m", "coadapt", *map(str, args)],
+        env=env, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+#: The finished tiny run of this session (both fixture copies, see test_pipeline, share it).
+_TINY_RUNS: dict[str, Path] = {}
+
+
+@pytest.fixture(scope="session")
+def tiny_run(cli_env: dict, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished `coadapt reproduce --preset tiny --workers 2` run folder."""
+    if "tiny" not in _TINY_RUNS:
+        out = tmp_path_factory.mktemp("tiny") / "run"
+        result = coadapt(
+            "reproduce", "--preset", "tiny", "--out", out, "--workers", "2", env=cli_env
+        )
+        assert result.returncode == 0, result.stderr[-4000:]
+        assert "Table I" in result.stdout
+        _TINY_RUNS["tiny"] = out
+    return _TINY_RUNS["tiny"]
+
+
+def run_main(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str | Path
+) -> tuple[int, str, str]:
+    """The CLI's ``main()`` in-process: (exit status, stdout, stderr)."""
+    monkeypatch.setattr(sys, "argv", ["coadapt", *map(str, args)])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    captured = capsys.readouterr()
+    code = exit_info.value.code
+    return (code if isinstance(code, int) else 1), captured.out, captured.err
+
+
+def assert_refused(code: int, err: str, *needles: str) -> None:
+    """Exit status 2 and one stderr line, no traceback, that names the problem."""
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("coadapt: error: ")
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+# ----- the outputs -------------------------------------------------------------------------
+def test_reproduce_writes_every_output(tiny_run: Path) -> None:
+    for name in ("config.toml", "metrics.parquet", "table.csv", "table.md", "report.html"):
+        assert (tiny_run / name).is_file(), name
+    for stem in ("curves-vdn-ca-vdn", "detections", "table"):
+        for suffix in ("png", "svg"):
+            assert (tiny_run / "figures" / f"{stem}.{suffix}").stat().st_size > 1000
+    for algorithm in TINY.algorithms:
+        for seed in TINY.seed_list:  # two workers: one shard per seed
+            ckpt = tiny_run / "checkpoints" / algorithm / f"seeds-{seed}-{seed}.npz"
+            meta, _, metrics = runner.load_checkpoint(ckpt)
+            assert meta["episodes_done"] == TINY.episodes
+            assert metrics["train_reward"].shape == (TINY.episodes, 1, 4)
+            snap = runner.snapshot_path(ckpt, MALFUNCTION)
+            assert runner.load_params_snapshot(snap)[0]["episodes_done"] == MALFUNCTION
+    leftovers = [p for p in tiny_run.rglob("*") if ".tmp" in p.name]
+    assert leftovers == []
+
+
+def test_metrics_parquet_is_long_format(tiny_run: Path) -> None:
+    frame = pd.read_parquet(tiny_run / "metrics.parquet")
+    assert list(frame.columns) == COLUMNS
+    assert len(frame) == 2 * TINY.seeds * TINY.episodes * 4
+    keys = frame[["algorithm", "seed", "episode", "agent"]]
+    assert not keys.duplicated().any()
+    assert set(frame["label"]) == set(LABELS)
+    tested = frame.loc[frame["test_reward"].notna(), "episode"]
+    assert set(tested) == set(range(0, TINY.episodes, TINY.evaluation.test_every))
+    green = frame[frame["label"] == "green"]
+    assert (green["malfunctioning"] == (green["episode"] >= MALFUNCTION)).all()
+    # The oracle trigger fires exactly at the malfunction and names the green agent.
+    fired = frame[frame["trigger_fired"]]
+    assert set(fired["episode"]) == {MALFUNCTION}
+    assert set(fired.loc[fired["trigger_named"], "label"]) == {"green"}
+
+
+def test_table_csv_is_table_one_with_the_optimum(tiny_run: Path) -> None:
+    table = pd.read_csv(tiny_run / "table.csv")
+    assert tuple(table.columns) == TABLE_COLUMNS
+    assert set(table["algorithm"]) == {"vdn", "ca-vdn", "optimal"}
+    assert set(table["agent"]) == {*LABELS, "team"}
+    assert set(table["phase"]) == {"before", "after"}
+    assert len(table) == 3 * 2 * 5
+    learned = table[table["algorithm"] != "optimal"]
+    assert (learned["n"] == TINY.seeds).all()
+    assert (learned["ci95_low"] <= learned["mean"]).all()
+    assert (learned["mean"] <= learned["ci95_high"]).all()
+    optimal = table[table["algorithm"] == "optimal"].set_index(["phase", "agent"])["mean"]
+    for phase in ("before", "after"):
+        assert optimal[(phase, "team")] == pytest.approx(sum(optimal[(phase, a)] for a in LABELS))
+    # A malfunction only restricts the team: the optimum cannot rise.
+    assert optimal[("after", "team")] <= optimal[("before", "team")]
+
+    # W = 10: each run's last ten test points before the malfunction, then of training.
+    frame = pd.read_parquet(tiny_run / "metrics.parquet")
+    tests = frame[frame["test_reward"].notna()]
+    team = tests.groupby(["algorithm", "seed", "episode"])["test_reward"].sum().reset_index()
+    for phase, mask in (
+        ("before", team["episode"] < MALFUNCTION),
+        ("after", team["episode"] >= MALFUNCTION),
+    ):
+        per_run = team[mask].sort_values("episode").groupby(["algorithm", "seed"]).tail(10)
+        means = per_run.groupby("algorithm")["test_reward"].mean()
+        for algorithm, value in means.items():
+            row = table[
+                (table["algorithm"] == algorithm)
+                & (table["agent"] == "team")
+                & (table["phase"] == phase)
+            ]
+            assert float(row["mean"].iloc[0]) == pytest.approx(value)
+    markdown = (tiny_run / "table.md").read_text()
+    assert "W = 10" in markdown and "Published Table I" in markdown
+
+
+def test_config_toml_round_trips_with_provenance(tiny_run: Path) -> None:
+    text = (tiny_run / "config.toml").read_text()
+    assert text.startswith("# coadapt experiment config")
+    assert "# provenance: coadapt " in text
+    assert f"# fingerprint: {runner.config_fingerprint(TINY)}" in text
+    assert load_config(tiny_run / "config.toml") == TINY
+
+
+def test_figures_render_and_report_embeds_them(tiny_run: Path) -> None:
+    import base64
+
+    figures = tiny_run / "figures"
+    for stem in ("curves-vdn-ca-vdn", "detections", "table"):
+        with Image.open(figures / f"{stem}.png") as image:
+            assert image.format == "PNG" and min(image.size) > 200
+    curves_svg = (figures / "curves-vdn-ca-vdn.svg").read_text()
+    for gid in ("relations", "malfunction", "test:green", "optimum:green:after"):
+        assert f'id="{gid}' in curves_svg, gid
+
+    report = (tiny_run / "report.html").read_text()
+    for stem in ("curves-vdn-ca-vdn", "table"):
+        encoded = base64.b64encode((figures / f"{stem}.png").read_bytes()).decode()
+        assert encoded in report, stem
+    assert report.count("data:image/png;base64,") >= 3  # curves, bars, detections
+    assert "http://" not in report and "https://" not in report  # self-contained
+    for text in (
+        "Does it match the paper?",
+        "Detection delays",
+        "cannot rise",
+        "run time",
+        "tiny",  # the config is in the page
+    ):
+        assert text in report, text
+
+
+# ----- evaluate and render -----------------------------------------------------------------
+def test_evaluate_writes_per_agent_intervals(
+    tiny_run: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = run_main(monkeypatch, capsys, "evaluate", tiny_run, "--episodes", "3")
+    assert code == 0, err
+    assert "deterministic" in out
+    frame = pd.read_csv(tiny_run / "evaluation.csv")
+    assert set(frame["algorithm"]) == set(TINY.algorithms)
+    assert set(frame["agent"]) == {*LABELS, "team"}
+    assert (frame["n"] == TINY.seeds).all() and (frame["episodes"] == 3).all()
+    assert (frame["checkpoint_episode"] == TINY.episodes).all()
+    assert frame["deterministic"].all()
+    assert set(frame["malfunctions"]) == {"agent_3 (green) immobile"}
+    for _, part in frame.groupby("algorithm"):
+        by_agent = part.set_index("agent")["mean"]
+        assert by_agent["team"] == pytest.approx(by_agent[LABELS].sum())
+
+    # The snapshot at the malfunction episode is evaluated in the healthy world.
+    snap = runner.snapshot_path(tiny_run / "checkpoints" / "vdn" / "seeds-0-0.npz", MALFUNCTION)
+    code, out, err = run_main(
+        monkeypatch, capsys, "evaluate", tiny_run, "--episodes", "1", "--checkpoint", snap
+    )
+    assert code == 0, err
+    frame = pd.read_csv(tiny_run / "evaluation.csv")
+    assert set(frame["algorithm"]) == {"vdn"} and (frame["n"] == 1).all()
+    assert (frame["checkpoint_episode"] == MALFUNCTION).all()
+    assert set(frame["malfunctions"]) == {"none"}
+
+
+def test_render_writes_gifs_and_never_overwrites(
+    tiny_run: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    for when in ("before", "after"):
+        gif = tmp_path / f"{when}.gif"
+        args = ("render", tiny_run, "--algorithm", "ca-vdn", "--seed", "1", "--when", when)
+        code, out, err = run_main(monkeypatch, capsys, *args, "--gif", gif)
+        assert code == 0, err
+        with Image.open(gif) as image:
+            frames = image.n_frames
+        assert 2 <= frames <= TINY.env.max_steps + 1
+        assert f"{frames} frames" in out
+        assert ("agent_3 (malfunctioning)" in out) == (when == "after")
+        before = gif.read_bytes()
+        code, _, err = run_main(monkeypatch, capsys, *args, "--gif", gif)
+        assert_refused(code, err, "exists", "--force")
+        assert gif.read_bytes() == before
+        code, _, err = run_main(monkeypatch, capsys, *args, "--gif", gif, "--force")
+        assert code == 0, err
+    code, _, err = run_main(monkeypatch, capsys, "render", tiny_run, "--seed", "7")
+    assert_refused(code, err, "seed 7")
+
+
+# ----- resume after a real SIGKILL ---------------------------------------------------------
+def test_resume_after_sigkill_matches_an_uninterrupted_run(
+    tiny_run: Path, cli_env: dict, tmp_path: Path
+) -> None:
+    out = tmp_path / "killed"
+    args = ["reproduce", "--preset", "tiny", "--out", str(out), "--workers", "2"]
+    with open(tmp_path / "killed.log", "w") as log:
+        # A session of its own: killpg reaches the worker processes too.
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "coadapt", *args],
+            env=cli_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 600
+            while not list((out / "checkpoints").glob("*/seeds-*.npz")):
+                assert proc.poll() is None, (tmp_path / "killed.log").read_text()[-3000:]
+                assert time.monotonic() < deadline, "no checkpoint within 10 minutes"
+                time.sleep(0.02)
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "metrics.parquet").exists()  # it really died mid-run
+
+    resumed = coadapt(*args, "--resume", env=cli_env)
+    assert resumed.returncode == 0, resumed.stderr[-4000:]
+    expected = pd.read_parquet(tiny_run / "metrics.parquet")
+    actual = pd.read_parquet(out / "metrics.parquet")
+    # The TD loss may differ in its last bits across seed batchings; everything else is exact.
+    np.testing.assert_allclose(actual["loss"], expected["loss"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(
+        np.stack(actual["relation_row"].to_numpy()), np.stack(expected["relation_row"].to_numpy())
+    )
+    rest = [c for c in COLUMNS if c not in ("loss", "relation_row")]
+    pd.testing.assert_frame_equal(actual[rest], expected[rest])
+    pd.testing.assert_frame_equal(
+        pd.read_csv(out / "table.csv"), pd.read_csv(tiny_run / "table.csv")
+    )
+
+
+# ----- refusals ------------------------------------------------------------------------------
+def test_a_nonempty_folder_is_refused_and_left_alone(
+    tiny_run: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = snapshot(tiny_run)
+    code, _, err = run_main(monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", tiny_run)
+    assert_refused(code, err, "not empty", "--resume", "--force")
+    assert snapshot(tiny_run) == before
+
+
+def _resumable_copy(tiny_run: Path, target: Path) -> Path:
+    """config.toml and the checkpoints of the tiny run, i.e. what an interrupted run leaves."""
+    target.mkdir()
+    shutil.copy(tiny_run / "config.toml", target / "config.toml")
+    shutil.copytree(tiny_run / "checkpoints", target / "checkpoints")
+    return target
+
+
+def test_a_corrupt_checkpoint_is_refused(
+    tiny_run: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = _resumable_copy(tiny_run, tmp_path / "run")
+    ckpt = out / "checkpoints" / "ca-vdn" / "seeds-1-1.npz"
+    ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])  # a torn write
+    code, _, err = run_main(
+        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
+    )
+    assert_refused(code, err, "seeds-1-1.npz", "corrupt")
+
+
+def test_a_checkpoint_of_another_config_is_refused(
+    tiny_run: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = _resumable_copy(tiny_run, tmp_path / "run")
+    ckpt = out / "checkpoints" / "vdn" / "seeds-0-0.npz"
+    meta, leaves, metrics = runner.load_checkpoint(ckpt)
+    other = load_config(preset="tiny", overrides=["learning.lr=0.01"])
+    meta["fingerprint"] = runner.config_fingerprint(other)
+    runner.save_checkpoint(ckpt, meta, leaves, metrics)
+    code, _, err = run_main(
+        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
+    )
+    assert_refused(code, err, "seeds-0-0.npz", "another config")
+
+    # Resuming with other options is refused from config.toml, naming what differs.
+    code, _, err = run_main(
+        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume",
+        "--seeds", "3",
+    )  # fmt: skip
+    assert_refused(code, err, "another config", "seeds: 2 -> 3")
+
+
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        (("reproduce", "--preset", "nope"), ("unknown preset 'nope'", "paper")),
+        (("reproduce", "--preset", "tiny", "--malfunction-at", "400"), ("--malfunction-at",)),
+        (("reproduce", "--preset", "tiny", "--episodes", "100"), ("episode 150",)),
+        (("reproduce", "--preset", "tiny", "--seeds", "0"), ("--seeds",)),
+        (("reproduce", "--preset", "tiny", "--resume", "--force"), ("--resume", "--force")),
+        (("evaluate", "/nonexistent/run"), ("no config.toml",)),
+    ],
+)
+def test_bad_input_is_refused_in_one_line(
+    args: tuple[str, ...],
+    needles: tuple[str, ...],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    if args[0] == "reproduce" and "--out" not in args:
+        args = (*args, "--out", str(tmp_path / "run"))
+    if "--force" in args:
+        (tmp_path / "run").mkdir()
+        (tmp_path / "run" / "keep.txt").write_text("mine")
+    code, _, err = run_main(monkeypatch, capsys, *args)
+    assert_refused(code, err, *needles)
+    assert not (tmp_path / "run" / "config.toml").exists()
+
+
+def test_a_refusal_from_the_console_script_has_no_traceback(cli_env: dict, tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("not a run")
+    result = coadapt("reproduce", "--preset", "tiny", "--out", tmp_path, env=cli_env, timeout=120)
+    assert_refused(result.returncode, result.stderr, "not empty")
+    assert (tmp_path / "notes.txt").read_text() == "not a run"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

@@ -1,0 +1,209 @@
+"""The pipeline's API: refusals, the exact optimum's plumbing, progress and write_outputs."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import pytest
+from rich.console import Console
+
+from coadapt.env import rules
+from coadapt.errors import CoadaptError
+from coadapt.experiment import pipeline, runner
+from coadapt.experiment.config import load_config
+from coadapt.experiment.runner import AlgorithmResult, Results
+
+from ..cli import test_reproduce_cli as reproduce_tests
+
+# The session fixtures of the reproduce tests (one tiny run for the whole session).
+cli_env = reproduce_tests.cli_env
+tiny_run = reproduce_tests.tiny_run
+
+TINY = load_config(preset="tiny")
+
+
+def test_a_nonempty_out_dir_is_refused_without_resume_or_force(tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(CoadaptError, match=r"not empty.*--resume.*--force"):
+        pipeline.run_experiment(TINY, tmp_path, show_progress=False)
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+    with pytest.raises(CoadaptError, match="no config.toml"):
+        pipeline.run_experiment(TINY, tmp_path, resume=True, show_progress=False)
+    with pytest.raises(CoadaptError, match="exclude each other"):
+        pipeline.run_experiment(TINY, tmp_path, resume=True, force=True, show_progress=False)
+
+
+def test_force_removes_only_what_a_run_writes(tmp_path: Path) -> None:
+    for name in ("config.toml", "table.csv", "report.html", "evaluation.csv"):
+        (tmp_path / name).write_text("old")
+    (tmp_path / "checkpoints" / "vdn").mkdir(parents=True)
+    (tmp_path / "checkpoints" / "vdn" / "seeds-0-1.npz").write_text("old")
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "notes.txt").write_text("mine")
+    pipeline._check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+
+
+def test_resume_refuses_a_folder_of_another_config(tmp_path: Path) -> None:
+    (tmp_path / "config.toml").write_text(pipeline.config_text(TINY))
+    other = load_config(preset="tiny", overrides=["episodes=400", "learning.lr=0.01"])
+    with pytest.raises(CoadaptError, match=r"another config \(episodes: 300 -> 400; learning"):
+        pipeline.run_experiment(other, tmp_path, resume=True, show_progress=False)
+    # The name and the [run] section do not change results: resuming with them is fine.
+    same = load_config(preset="tiny", overrides=["name='renamed'", "run.chunk_episodes=25"])
+    pipeline._check_out_dir(tmp_path, same, resume=True, force=False)
+
+
+def test_config_text_loads_back_to_the_same_config(tmp_path: Path) -> None:
+    config = load_config(
+        preset="paper",
+        overrides=["relations.before='support:agent_1@0.5'", "malfunctions=[]", "seeds=3"],
+    )
+    (tmp_path / "config.toml").write_text(pipeline.config_text(config))
+    assert pipeline.read_run_config(tmp_path) == config
+
+
+def test_algorithm_pairs_put_each_base_next_to_its_ca_variant() -> None:
+    assert pipeline.algorithm_pairs(["vdn", "ca-vdn"]) == [("vdn", "ca-vdn")]
+    assert pipeline.algorithm_pairs(["ca-qmix", "iql", "qmix", "ca-vdn"]) == [
+        ("qmix", "ca-qmix"),
+        ("iql",),
+        ("ca-vdn",),
+    ]
+
+
+def test_malfunction_schedule_helpers() -> None:
+    config = load_config(
+        preset="tiny",
+        overrides=[
+            "malfunctions=[{agent='agent_3', type='immobile', episode=150},"
+            " {agent='agent_1', type='one-way:up', episode=100},"
+            " {agent='agent_3', type='none', episode=200},"
+            " {agent='agent_0', type='immobile', episode=500}]"
+        ],
+    )
+    assert pipeline.malfunction_episode(config) == 100  # agent_0's at 500 never happens
+    assert pipeline.malfunctions_in_force(config, 99) == {}
+    assert pipeline.malfunctions_in_force(config, 160) == {
+        "agent_3": "immobile",
+        "agent_1": "one-way:up",
+    }
+    assert pipeline.malfunctions_in_force(config, 299) == {"agent_1": "one-way:up"}
+    healthy = load_config(preset="tiny", overrides=["malfunctions=[]"])
+    assert pipeline.malfunction_episode(healthy) is None
+
+
+class _FakeSolver:
+    """Records the instances the pipeline asks for; returns per-agent returns by malfunction."""
+
+    def __init__(self) -> None:
+        self.calls: list[np.ndarray] = []
+
+    def __call__(self, params: object, weights: object = None) -> SimpleNamespace:
+        kind = np.asarray(params.malfunctions.kind)  # type: ignore[attr-defined]
+        self.calls.append(kind)
+        returns = tuple(4.0 if k == rules.IMMOBILE else 6.0 for k in kind)
+        return SimpleNamespace(agent_returns=returns)
+
+
+def test_optimal_returns_solve_the_world_without_and_with_its_malfunction(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from coadapt.env import solver
+
+    fake = _FakeSolver()
+    monkeypatch.setattr(solver, "solve", fake)
+    pipeline._solve_cached.cache_clear()
+    result = pipeline.optimal_returns(TINY)
+    assert result == {
+        "before": {"blue": 6.0, "red": 6.0, "orange": 6.0, "green": 6.0},
+        "after": {"blue": 6.0, "red": 6.0, "orange": 6.0, "green": 4.0},
+    }
+    assert [list(kind) for kind in fake.calls] == [[0, 0, 0, 0], [0, 0, 0, rules.IMMOBILE]]
+    # Cached per (layout, malfunctions): another config of the same world solves nothing new.
+    assert pipeline.optimal_returns(load_config(preset="tiny", overrides=["seeds=5"])) == result
+    assert len(fake.calls) == 2
+    healthy = load_config(preset="tiny", overrides=["malfunctions=[]"])
+    assert pipeline.optimal_returns(healthy) == {"before": result["before"]}
+    # A stochastic world has no exact optimum; the solver is not even asked.
+    erratic = load_config(
+        preset="tiny",
+        overrides=["malfunctions=[{agent='agent_3', type='erratic:0.3', episode=150}]"],
+    )
+    assert pipeline.optimal_returns(erratic) is None
+    assert len(fake.calls) == 2
+
+    def too_large(params: object, weights: object = None) -> None:
+        raise CoadaptError("too large for the exact solver")
+
+    monkeypatch.setattr(solver, "solve", too_large)
+    pipeline._solve_cached.cache_clear()
+    assert pipeline.optimal_returns(TINY) is None
+    pipeline._solve_cached.cache_clear()
+
+
+def test_progress_aggregates_shards_into_one_line_per_tenth() -> None:
+    buffer = io.StringIO()
+    console = Console(file=buffer, width=200, force_terminal=False)
+    config = load_config(preset="tiny", overrides=["seeds=3", "episodes=100"])
+    display = pipeline.ProgressDisplay(config, [[0, 1], [2]], console=console)
+    with display:
+
+        def event(algorithm: str, seeds: list[int], done: int, reward: float) -> None:
+            display(
+                {"algorithm": algorithm, "seeds": seeds, "episodes_done": done,
+                 "episodes_total": 100, "advanced": 50, "team_test_reward": reward}
+            )  # fmt: skip
+
+        event("vdn", [0, 1], 50, -100.0)  # seed-weighted: (2 * 50 + 1 * 0) / 3 = 33
+        event("vdn", [2], 50, 20.0)  # 50, reward (2 * -100 + 20) / 3 = -60
+        event("vdn", [2], 100, 20.0)  # 67: a new tenth
+        event("vdn", [0, 1], 100, 24.0)
+        display({"algorithm": "vdn"})  # a malformed event is ignored, never raised
+    lines = buffer.getvalue().splitlines()
+    assert [line.split(" episodes")[0] for line in lines] == [
+        "vdn: 33/100",
+        "vdn: 50/100",
+        "vdn: 67/100",
+        "vdn: 100/100",
+    ]
+    assert lines[0].endswith("team test reward -100.0")
+    assert lines[1].endswith("team test reward -60.0")
+    assert lines[-1].endswith("team test reward 22.7")
+
+
+def test_write_outputs_is_a_function_of_the_results(
+    tiny_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The checkpoints' metrics written again give the same metrics.parquet and table.csv."""
+    config = pipeline.read_run_config(tiny_run)
+    results = Results(config=config, wall_seconds=1.0)
+    for algorithm in config.algorithms:
+        shards = pipeline.existing_shards(tiny_run / "checkpoints", algorithm)
+        parts = [runner.load_checkpoint(path) for path in shards.values()]
+        seeds = [s for meta, _, _ in parts for s in meta["seeds"]]
+        metrics = {k: np.concatenate([m[k] for _, _, m in parts], axis=1) for k in parts[0][2]}
+        results.algorithms[algorithm] = AlgorithmResult(algorithm, seeds, metrics)
+    # The exact optimum as the run computed it (the solver itself is tested in tests/env).
+    table = pd.read_csv(tiny_run / "table.csv")
+    rows = table[(table["algorithm"] == "optimal") & (table["agent"] != "team")]
+    optimum = {
+        phase: dict(zip(part["agent"], part["mean"], strict=True))
+        for phase, part in rows.groupby("phase")
+    }
+    monkeypatch.setattr(pipeline, "optimal_returns", lambda _config: optimum)
+    out = tmp_path / "again"
+    pipeline.write_outputs(results, out)
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(out / "metrics.parquet").drop(columns="relation_row"),
+        pd.read_parquet(tiny_run / "metrics.parquet").drop(columns="relation_row"),
+    )
+    assert (out / "table.csv").read_text() == (tiny_run / "table.csv").read_text()
+    assert (out / "config.toml").read_text() == (tiny_run / "config.toml").read_text()
+    for stem in ("curves-vdn-ca-vdn", "detections", "table"):
+        assert (out / "figures" / f"{stem}.png").is_file()
+    assert "1.0 s" in (out / "report.html").read_text()  # the run time comes from the results
