@@ -1,9 +1,305 @@
-"""Placeholder: commands of this group are added by their issue."""
+"""``coadapt env``: show a layout, a short demo of the grid world, and its exact optimum.
+
+``coadapt env show`` prints a layout; ``coadapt env demo`` prints the paper's world, a seeded
+uniformly random rollout and the exact optimum with and without ``agent_3`` immobile;
+``coadapt env solve`` prints the best joint plan of an instance (:mod:`coadapt.env.solver`).
+"""
 
 from __future__ import annotations
 
+import json
+import time
+from pathlib import Path
+from typing import Any
+
 import typer
+
+from coadapt.errors import CoadaptError
+
+env_app = typer.Typer(
+    name="env",
+    help="The multi-robot grid world: show a layout, run a demo, solve an instance exactly.",
+    no_args_is_help=True,
+)
+
+LAYOUT_HELP = (
+    "A preset (paper, wide6, big6x6, six-agents), a text file, or rows of '.', '*' and agent "
+    "digits separated by '/' (e.g. '0*1/*..')."
+)
+#: States the demo's solver may expand per joint action it tries: about 20M core.step calls.
+DEMO_TRANSITION_BUDGET = 20_000_000
 
 
 def register(app: typer.Typer) -> None:
-    del app
+    """Add the ``env`` command group to the main app."""
+    app.add_typer(env_app, name="env")
+
+
+def layout_spec(text: str) -> str:
+    """A ``--layout`` value as :func:`coadapt.env.layouts.get_layout` takes it."""
+    from coadapt.env.layouts import PRESETS
+
+    if text in PRESETS:
+        return text
+    path = Path(text)
+    if ("/" in text or "\\" in text or path.suffix) and path.is_file():
+        return path.read_text()
+    return text.replace("\\n", "\n").replace("/", "\n")
+
+
+def parse_malfunctions(specs: list[str]) -> dict[str, str]:
+    """``["agent_3:immobile", "agent_1:one-way:up"]`` to ``{"agent_3": "immobile", ...}``."""
+    out: dict[str, str] = {}
+    for spec in specs:
+        agent, sep, kind = spec.partition(":")
+        if not sep or not agent.strip() or not kind.strip():
+            raise CoadaptError(
+                f"bad --malfunction {spec!r}; use AGENT:KIND, e.g. agent_3:immobile, "
+                "agent_1:one-way:up or agent_2:erratic:0.3"
+            )
+        agent = agent.strip()
+        if agent in out:
+            raise CoadaptError(f"--malfunction names {agent} twice; give one malfunction per agent")
+        out[agent] = kind.strip()
+    return out
+
+
+def make_instance(layout: str, max_steps: int | None, malfunctions: list[str]) -> Any:
+    """Validated :class:`~coadapt.env.core.EnvParams` from the command-line options."""
+    from coadapt.env import core
+
+    return core.make_params(
+        layout=layout_spec(layout),
+        max_steps=max_steps,
+        malfunctions=parse_malfunctions(malfunctions),
+    )
+
+
+def _describe_malfunctions(params: Any) -> str:
+    from coadapt.env import render
+
+    parts = [
+        f"agent_{k} {text}"
+        for k in range(params.n_agents)
+        if (text := render._malfunction_text(params, k))
+    ]
+    return ", ".join(parts) if parts else "none"
+
+
+def _agent_name(k: int) -> str:
+    from coadapt.env import core
+
+    return f"agent_{k} ({core.agent_label(k)})"
+
+
+def _format_number(x: float) -> str:
+    return f"{x:g}"
+
+
+def _plan_states(params: Any, plan: list[tuple[int, ...]]) -> list[Any]:
+    """The reset state and the state after each joint action of ``plan`` (via core.step)."""
+    import jax
+
+    from coadapt.env import render
+
+    return render.rollout_states(params, plan, jax.random.PRNGKey(0))
+
+
+def _action_line(actions: tuple[int, ...] | list[int]) -> str:
+    from coadapt.env import rules
+
+    return ", ".join(f"agent_{k} {rules.ACTION_NAMES[a]}" for k, a in enumerate(actions))
+
+
+def _print_frames(
+    params: Any, states: list[Any], plan: list[tuple[int, ...]], color: bool, only: set[int] | None
+) -> None:
+    """Each frame, with the joint action that led to it; ``only`` picks frame indices."""
+    from coadapt.env import render
+
+    for t, state in enumerate(states):
+        if only is not None and t not in only:
+            continue
+        if t > 0:
+            typer.echo(f"-- actions: {_action_line(plan[t - 1])}")
+        typer.echo(render.render_text(params, state, color=color))
+        typer.echo("")
+
+
+def _print_returns(agent_returns: tuple[float, ...] | list[float]) -> None:
+    for k, value in enumerate(agent_returns):
+        typer.echo(f"  {_agent_name(k)}: {_format_number(value)}")
+
+
+@env_app.command("show")
+def show(
+    layout: str = typer.Option("paper", "--layout", "-l", help=LAYOUT_HELP),
+    color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
+) -> None:
+    """Print a layout: agents are digits, '*' resources, '.' empty cells."""
+    import jax
+
+    from coadapt.env import core, render
+
+    params = make_instance(layout, None, [])
+    _, state = core.reset(jax.random.PRNGKey(0), params)
+    typer.echo(render.render_text(params, state, color=color))
+    names = ", ".join(_agent_name(k) for k in range(params.n_agents))
+    typer.echo(f"agents: {names}; {params.n_resources} resources")
+
+
+@env_app.command("solve")
+def solve(
+    layout: str = typer.Option("paper", "--layout", "-l", help=LAYOUT_HELP),
+    max_steps: int | None = typer.Option(
+        None, "--max-steps", help="Episode limit (default: the preset's, 25 for paper)."
+    ),
+    malfunction: list[str] = typer.Option(
+        [],
+        "--malfunction",
+        "-m",
+        help="AGENT:KIND, e.g. agent_3:immobile or agent_1:one-way:up; repeat for several. "
+        "Erratic malfunctions are refused (the solver needs a deterministic world).",
+    ),
+    weights: str = typer.Option(
+        "self",
+        "--weights",
+        "-w",
+        help="Relational network whose team reward (eq. 2) is maximized: self, "
+        "support:agent_3 or support:agent_1,agent_3.",
+    ),
+    max_states: int | None = typer.Option(
+        None, "--max-states", help="Give up past this many expanded states."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
+    color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
+) -> None:
+    """The joint plan with the best team return, found by exact search over joint states.
+
+    Team and per-agent returns are the plan's plain (unweighted) rewards; with --weights the
+    plan maximizes the relational team reward instead.
+    """
+    from coadapt.env import solver
+    from coadapt.relations import parse_relations
+
+    params = make_instance(layout, max_steps, malfunction)
+    network = parse_relations(weights, params.n_agents)
+    solver.check_deterministic(params)
+    limit = solver.DEFAULT_MAX_STATES if max_states is None else max_states
+    if limit < 1:
+        raise CoadaptError(f"--max-states must be at least 1, got {limit}")
+    began = time.perf_counter()
+    solution = solver.solve(params, network, max_states=limit)
+    seconds = time.perf_counter() - began
+    if as_json:
+        typer.echo(json.dumps(solution_json(solution)))
+        return
+    coefficients = ", ".join(_format_number(c) for c in solution.coefficients)
+    typer.echo(
+        f"Exact optimum: {params.height}x{params.width} grid, {params.n_agents} agents, "
+        f"{params.n_resources} resources, {params.max_steps} steps; malfunctions: "
+        f"{_describe_malfunctions(params)}; weights: {weights} (reward coefficients "
+        f"{coefficients})"
+    )
+    typer.echo("")
+    _print_frames(params, _plan_states(params, solution.plan), solution.plan, color, None)
+    typer.echo("Per-agent returns:")
+    _print_returns(solution.agent_returns)
+    typer.echo(
+        f"Team return {_format_number(solution.team_return)}, weighted return "
+        f"{_format_number(solution.weighted_return)}, length {solution.length} steps "
+        f"({solution.visited_states} states expanded in {seconds:.1f} s)"
+    )
+
+
+def solution_json(solution: Any) -> dict[str, Any]:
+    """The ``--json`` object: unweighted returns, length and the plan in agent order."""
+    return {
+        "team_return": float(solution.team_return),
+        "agent_returns": {f"agent_{k}": float(v) for k, v in enumerate(solution.agent_returns)},
+        "length": int(solution.length),
+        "plan": [list(actions) for actions in solution.plan],
+    }
+
+
+@env_app.command("demo")
+def demo(
+    seed: int = typer.Option(0, "--seed", help="Seed of the random rollout."),
+    layout: str = typer.Option("paper", "--layout", "-l", help=LAYOUT_HELP),
+    color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
+) -> None:
+    """A tour of the grid world: the layout, a random rollout and the exact optimum."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from coadapt.env import core, render, rules, solver
+
+    params = make_instance(layout, None, [])
+    n = params.n_agents
+    _, state = core.reset(jax.random.PRNGKey(seed), params)
+    typer.echo(
+        f"The grid world ({params.height}x{params.width}, {n} agents, up to "
+        f"{params.max_steps} steps):"
+    )
+    typer.echo(render.render_text(params, state, color=color))
+    typer.echo(
+        f"Agents move up/down/left/right or idle and may push an idle neighbour; eating a "
+        f"resource gives +{_format_number(float(params.resource_reward))}, and each step costs "
+        f"{_format_number(float(params.step_penalty))} per resource left to every agent off a "
+        "resource cell."
+    )
+    typer.echo("")
+
+    # A uniformly random rollout, seeded.
+    step = jax.jit(core.step)
+    key = jax.random.PRNGKey(seed)
+    states, plan = [state], []
+    returns = np.zeros(n)
+    for _ in range(params.max_steps):
+        key, action_key, step_key = jax.random.split(key, 3)
+        actions = jax.random.randint(action_key, (n,), 0, rules.N_ACTIONS, dtype=jnp.int32)
+        _, state, rewards, terminated, truncated, _ = step(step_key, state, actions, params)
+        plan.append(tuple(int(a) for a in np.asarray(actions)))
+        states.append(state)
+        returns += np.asarray(rewards, dtype=np.float64)
+        if bool(terminated) or bool(truncated):
+            break
+    shown = {0, 1, 2, len(states) - 1}
+    typer.echo(
+        f"A uniformly random rollout (seed {seed}): {len(plan)} steps; frames "
+        f"{', '.join(str(t) for t in sorted(shown))}:"
+    )
+    _print_frames(params, states, plan, color, shown)
+    typer.echo("Per-agent returns of the random rollout:")
+    _print_returns(tuple(returns.tolist()))
+    typer.echo(f"Team return {_format_number(float(returns.sum()))}")
+    typer.echo("")
+
+    # The exact optimum, healthy and with one agent immobile (agent_3, the paper's green one).
+    broken = min(3, n - 1)
+    n_joint = rules.N_ACTIONS**n
+    budget = max(1_000, DEMO_TRANSITION_BUDGET // n_joint)
+    for title, malfunctions in (
+        ("no malfunction", None),
+        (f"agent_{broken} immobile", {f"agent_{broken}": "immobile"}),
+    ):
+        instance = core.make_params(
+            layout=layout_spec(layout), malfunctions=malfunctions, max_steps=params.max_steps
+        )
+        began = time.perf_counter()
+        try:
+            solution = solver.solve(instance, max_states=budget)
+        except CoadaptError as error:
+            typer.echo(f"Exact optimum, {title}: not computed ({error})")
+            continue
+        seconds = time.perf_counter() - began
+        typer.echo(
+            f"Exact optimum, {title}: team return {_format_number(solution.team_return)} in "
+            f"{solution.length} steps ({solution.visited_states} states, {seconds:.1f} s)"
+        )
+        _print_returns(solution.agent_returns)
+        for t, joint in enumerate(solution.plan, start=1):
+            typer.echo(f"  step {t}: {_action_line(joint)}")
+    typer.echo("")
+    typer.echo("Try: coadapt env solve --malfunction agent_3:immobile --weights support:agent_3")

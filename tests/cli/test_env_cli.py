@@ -1,0 +1,155 @@
+"""``coadapt env show | demo | solve``: output, the --json schema and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from coadapt import cli
+from coadapt.env import core
+
+TINY = "0.*/*.1"  # a 2x3 grid, rows separated by '/'
+
+
+def run_cli(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str
+) -> tuple[int, str, str]:
+    """Run ``coadapt ARGS`` in-process through :func:`coadapt.cli.main`: (status, out, err)."""
+    monkeypatch.setattr(sys, "argv", ["coadapt", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main()
+    captured = capsys.readouterr()
+    code = exit_info.value.code
+    return (0 if code is None else int(code)), captured.out, captured.err
+
+
+def untimed(text: str) -> str:
+    return re.sub(r"[0-9.]+ s\)", "s)", text)
+
+
+def test_solve_json_schema_on_the_paper_layout(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, out, err = run_cli(monkeypatch, capsys, "env", "solve", "--json")
+    assert status == 0, err
+    data = json.loads(out)  # exactly one JSON object: nothing else on stdout
+    assert set(data) == {"team_return", "agent_returns", "length", "plan"}
+    assert list(data["agent_returns"]) == ["agent_0", "agent_1", "agent_2", "agent_3"]
+    assert data["agent_returns"] == {f"agent_{k}": 6.0 for k in range(4)}
+    assert data["team_return"] == 24.0
+    assert data["length"] == len(data["plan"]) == 2
+    assert all(len(joint) == 4 and all(0 <= a <= 4 for a in joint) for joint in data["plan"])
+
+
+def test_solve_json_plan_replays_to_its_returns(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ("env", "solve", "--layout", TINY, "--max-steps", "3", "-m", "agent_1:immobile")
+    status, out, err = run_cli(monkeypatch, capsys, *args, "--json")
+    assert status == 0, err
+    data = json.loads(out)
+    params = core.make_params("0.*\n*.1", max_steps=3, malfunctions={"agent_1": "immobile"})
+    key = jax.random.PRNGKey(0)
+    _, state = core.reset(key, params)
+    total = np.zeros(2)
+    for joint in data["plan"]:
+        _, state, rewards, *_ = core.step(key, state, jnp.asarray(joint, jnp.int32), params)
+        total += np.asarray(rewards)
+    assert data["agent_returns"] == {"agent_0": total[0], "agent_1": total[1]}
+    assert data["team_return"] == pytest.approx(total.sum())
+
+
+def test_solve_weights_change_the_objective(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ("env", "solve", "--layout", "0*1/2*3", "--max-steps", "4", "--json")
+    status, out, _ = run_cli(monkeypatch, capsys, *base)
+    plain = json.loads(out)
+    status_w, out_w, err_w = run_cli(monkeypatch, capsys, *base, "--weights", "support:agent_3")
+    assert status == status_w == 0, err_w
+    supported = json.loads(out_w)
+    # The supported agent's return never drops; the plain team return may (it is not maximized).
+    assert supported["agent_returns"]["agent_3"] >= plain["agent_returns"]["agent_3"]
+    assert supported["team_return"] <= plain["team_return"]
+
+
+def test_solve_prints_frames_and_returns(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, out, err = run_cli(monkeypatch, capsys, "env", "solve", "--layout", TINY)
+    assert status == 0, err
+    assert "0.*\n*.1\nstep 0/25" in out  # the first frame is the layout
+    assert "-- actions: agent_0 " in out
+    assert "agent_0 (blue): " in out and "agent_1 (red): " in out
+    assert "Team return " in out and "length " in out
+
+
+def test_show_prints_the_layout(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, out, _ = run_cli(monkeypatch, capsys, "env", "show")
+    assert status == 0
+    assert out.startswith("*..*\n.01.\n.23.\n*..*\nstep 0/25")
+
+
+def test_demo_runs_on_a_small_layout(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, out, err = run_cli(monkeypatch, capsys, "env", "demo", "--layout", TINY, "--seed", "3")
+    assert status == 0, err
+    assert "A uniformly random rollout (seed 3)" in out
+    assert "Exact optimum, no malfunction: team return" in out
+    assert "Exact optimum, agent_1 immobile: team return" in out
+    # Seeded: the same seed prints the same thing (but for the timings).
+    again = run_cli(monkeypatch, capsys, "env", "demo", "--layout", TINY, "--seed", "3")[1]
+    assert untimed(again) == untimed(out)
+    other = run_cli(monkeypatch, capsys, "env", "demo", "--layout", TINY, "--seed", "4")[1]
+    assert "A uniformly random rollout (seed 4)" in other
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--layout", "nope"], "unknown layout"),
+        (["--malfunction", "agent_3"], "bad --malfunction"),
+        (["--malfunction", "agent_3:broken"], "unknown malfunction"),
+        (["--malfunction", "agent_9:immobile"], "unknown agent id 'agent_9'"),
+        (["--malfunction", "agent_3:erratic:0.3"], "erratic"),
+        (["--weights", "support:agent_7"], "agent_7"),
+        (["--weights", "friends"], "unknown relational network"),
+        (["--max-steps", "0"], "max_steps"),
+    ],
+)
+def test_bad_input_is_one_line_and_status_2(
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    args: list[str],
+    message: str,
+) -> None:
+    status, out, err = run_cli(monkeypatch, capsys, "env", "solve", *args)
+    assert status == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("coadapt: error: ")
+    assert message in lines[0]
+
+
+def test_bad_input_through_the_real_entry_point() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "coadapt", "env", "solve", "-m", "agent_3:erratic:0.5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    assert result.stdout == ""
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "erratic" in result.stderr and "Traceback" not in result.stderr
