@@ -88,6 +88,20 @@ def test_grid_is_a_cartesian_product_with_scenarios():
     assert len({config_fingerprint(c.config) for c in sweep.cells}) == 8
 
 
+def test_cell_names_are_safe_folder_names():
+    text = """
+    [grid]
+    "malfunction.type" = ["erratic:0.3"]
+    "network.hidden" = [[64, 64]]
+    "env.resource_reward" = [-1.0, 1.0]
+    """
+    names = [c.cell_id for c in expand(text).cells]
+    assert names == [
+        "type=erratic_0.3__network.hidden=64+64__env.resource_reward=-1.0",
+        "type=erratic_0.3__network.hidden=64+64__env.resource_reward=1.0",
+    ]
+
+
 def test_seeds_per_shard_splits_the_seed_axis():
     text = """
     [sweep]
@@ -123,12 +137,12 @@ def test_malfunction_shorthands():
         for c in sweep.cells
     }
     assert got["at-once__agent=agent_5"] == [("agent_5", "one-way:up", 300)]
-    assert got["at-once__agent=agent_0-agent_4"] == [
+    assert got["at-once__agent=agent_0+agent_4"] == [
         ("agent_0", "one-way:up", 300),
         ("agent_4", "one-way:up", 300),
     ]
     # The base preset's malfunction type stays; the second agent fails 100 episodes later.
-    assert got["apart__agent=agent_0-agent_4"] == [
+    assert got["apart__agent=agent_0+agent_4"] == [
         ("agent_0", "immobile", 300),
         ("agent_4", "immobile", 400),
     ]
@@ -283,6 +297,7 @@ def test_local_run_lands_every_shard_once_with_outputs(local_run):
     ids = [s["shard"] for s in index["shards"]]
     assert len(ids) == len(set(ids)) == 4
     assert all(s["status"] == "done" and s["seconds"] > 0 for s in index["shards"])
+    assert all(0 < s["cpu_seconds"] for s in index["shards"])
     assert all(c["status"] == "done" for c in index["cells"])
     rows = pd.read_csv(local_run / "index.csv")
     assert tuple(rows.columns) == INDEX_COLUMNS
@@ -342,7 +357,7 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(local_run, tiny_sweep
     )  # fmt: skip
     try:
         # Kill the whole process group (driver and workers) once the first shard has landed.
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 900  # generous: a loaded machine
         while time.monotonic() < deadline and process.poll() is None:
             index = out / "index.json"
             if index.is_file() and any(

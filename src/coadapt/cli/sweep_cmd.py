@@ -95,19 +95,29 @@ def sweep_command(
         max_retries=max_retries,
         connect_timeout=connect_timeout,
     )
-    _echo(
-        f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards on "
-        f"--engine {engine} -> {root}"
-    )
+
+    def progress(event: dict[str, Any]) -> None:
+        if event.get("event") == "started":  # printed once connected: errors stay one line
+            _echo(
+                f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards on "
+                f"--engine {engine} -> {root}"
+            )
+        else:
+            _progress(event)
+
     summary = run_sweep(
-        sweep, root, runner, resume=resume, progress=_progress, keep_checkpoints=keep_checkpoints
+        sweep, root, runner, resume=resume, progress=progress, keep_checkpoints=keep_checkpoints
     )
     rate = summary.seed_episodes_per_second
     _echo(
         f"{summary.shards_total} shards: {summary.shards_skipped} already landed, "
         f"{summary.shards_run} run, {len(summary.shards_failed)} failed in "
         f"{format_duration(summary.seconds)}"
-        + (f" ({rate:,.0f} seed-episodes/s)" if summary.shards_run else "")
+        + (
+            f" ({rate:,.0f} seed-episodes/s; shards: {summary.shard_cpu_seconds:,.0f} CPU-s)"
+            if summary.shards_run
+            else ""
+        )
     )
     if summary.shards_failed:
         _echo(

@@ -60,6 +60,9 @@ class ShardOutcome:
     host: str
     pid: int
     error: str | None = None
+    #: CPU time of the worker process for the shard (all its threads): unlike ``seconds`` it
+    #: does not grow when other processes compete for the cores.
+    cpu_seconds: float = 0.0
 
 
 OnResult = Callable[[ShardOutcome], None]
@@ -79,6 +82,7 @@ def execute_shard(
     from coadapt.experiment.runner import run_shard
 
     start = time.perf_counter()
+    cpu_start = time.process_time()
     metrics = run_shard(
         job.config_json,
         job.algorithm,
@@ -93,6 +97,7 @@ def execute_shard(
         seconds=time.perf_counter() - start,
         host=socket.gethostname(),
         pid=os.getpid(),
+        cpu_seconds=time.process_time() - cpu_start,
     )
 
 
@@ -268,7 +273,8 @@ class RayEngine:
             ShardJob(j.shard_id, j.config_json, j.algorithm, j.seeds, None, self.num_gpus == 0)
             for j in jobs
         ]
-        remote = ray.remote(self.task).options(
+        # The task travels as an argument, so any callable works (a functools.partial too).
+        remote = ray.remote(_call_task).options(
             num_cpus=1,
             num_gpus=self.num_gpus,
             max_retries=self.max_retries,
@@ -283,7 +289,7 @@ class RayEngine:
             while queue or pending:
                 while queue and len(pending) < limit:
                     job = queue.pop(0)
-                    pending[remote.remote(job)] = job
+                    pending[remote.remote(self.task, job)] = job
                 done, _ = ray.wait(list(pending), num_returns=1)
                 for ref in done:
                     job = pending.pop(ref)
@@ -302,6 +308,11 @@ class RayEngine:
                 except Exception:
                     traceback.print_exc()
             raise
+
+
+def _call_task(task: Callable[[ShardJob], ShardOutcome], job: ShardJob) -> ShardOutcome:
+    """The body of a Ray shard task (runs in a Ray worker)."""
+    return task(job)
 
 
 def make_engine(

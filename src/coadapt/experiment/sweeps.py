@@ -84,6 +84,7 @@ INDEX_COLUMNS = (
     "cell_dir",
     "cell_report",
     "seconds",
+    "cpu_seconds",
     "host",
     "finished_at",
     "error",
@@ -268,9 +269,12 @@ def _check_key(key: str, where: str) -> None:
 
 
 def _slug(value: Any) -> str:
+    """A grid value as part of a folder name: ``erratic:0.3`` -> ``erratic_0.3``; a list of
+    agents -> ``agent_0+agent_4``."""
+    if isinstance(value, list) and all(not isinstance(v, list | dict) for v in value):
+        return "+".join(_slug(v) for v in value) or "empty"
     text = value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
-    text = re.sub(r"[^A-Za-z0-9._-]+", "-", str(text)).strip("-")
-    return text or "x"
+    return re.sub(r"[^A-Za-z0-9.+-]+", "_", str(text)).strip("_") or "x"
 
 
 @dataclass
@@ -463,7 +467,9 @@ def parse_sweep(text: str, source: str = "sweep", base_dir: Path | None = None) 
             parts = [scenario.name] if scenario.name else []
             for key, value in point.items():
                 short = key.removeprefix("malfunction.")
-                if isinstance(value, list | dict) and key != "malfunction.agent":
+                if isinstance(value, dict) or (
+                    isinstance(value, list) and any(isinstance(v, list | dict) for v in value)
+                ):
                     value = f"v{grid[key].index(value) + 1}"
                 parts.append(f"{short}={_slug(value)}")
             cell_id = "__".join(parts) or "default"
@@ -614,6 +620,7 @@ class SweepIndex:
                 "status": "pending",
                 "result": s.result_path,
                 "seconds": None,
+                "cpu_seconds": None,
                 "host": None,
                 "finished_at": None,
                 "error": None,
@@ -656,6 +663,7 @@ class SweepIndex:
                     cell["dir"],
                     cell["report"] or "",
                     "" if row["seconds"] is None else f"{row['seconds']:.3f}",
+                    "" if row["cpu_seconds"] is None else f"{row['cpu_seconds']:.3f}",
                     row["host"] or "",
                     row["finished_at"] or "",
                     row["error"] or "",
@@ -771,6 +779,7 @@ class SweepSummary:
     cells_written: int
     seconds: float
     shard_seconds: float
+    shard_cpu_seconds: float
     seed_episodes_run: int
 
     @property
@@ -801,6 +810,8 @@ def run_sweep(
     previous = _check_out(root, sweep, resume)
     engine.start()
     try:
+        if progress is not None:
+            progress({"event": "started", "engine": engine.name, "root": str(root)})
         root.mkdir(parents=True, exist_ok=True)
         index = SweepIndex(root, sweep, engine.name)
         if previous is not None:
@@ -822,6 +833,7 @@ def run_sweep(
             entry.update(
                 status="done",
                 seconds=meta.get("seconds"),
+                cpu_seconds=meta.get("cpu_seconds"),
                 host=meta.get("host"),
                 finished_at=meta.get("finished_at"),
             )
@@ -869,11 +881,12 @@ def run_sweep(
         failed: list[str] = []
         ran = 0
         shard_seconds = 0.0
+        shard_cpu_seconds = 0.0
         seed_episodes = 0
         start = time.perf_counter()
 
         def landed(outcome: ShardOutcome) -> None:
-            nonlocal ran, shard_seconds, seed_episodes, cells_written
+            nonlocal ran, shard_seconds, shard_cpu_seconds, seed_episodes, cells_written
             shard = by_id[outcome.shard_id]
             entry = index.shards[shard.shard_id]
             if entry["status"] == "done":
@@ -889,6 +902,7 @@ def run_sweep(
             meta = {
                 **_shard_meta(sweep, shard),
                 "seconds": round(outcome.seconds, 3),
+                "cpu_seconds": round(outcome.cpu_seconds, 3),
                 "host": outcome.host,
                 "finished_at": _now(),
                 "engine": engine.name,
@@ -901,6 +915,7 @@ def run_sweep(
             entry.update(
                 status="done",
                 seconds=meta["seconds"],
+                cpu_seconds=meta["cpu_seconds"],
                 host=meta["host"],
                 finished_at=meta["finished_at"],
                 error=None,
@@ -908,6 +923,7 @@ def run_sweep(
             index.save()
             ran += 1
             shard_seconds += outcome.seconds
+            shard_cpu_seconds += outcome.cpu_seconds
             seed_episodes += len(shard.seeds) * sweep.cell(shard.cell_id).config.episodes
             if progress is not None:
                 done = sum(e["status"] == "done" for e in index.shards.values())
@@ -944,6 +960,7 @@ def run_sweep(
         cells_written=cells_written,
         seconds=seconds,
         shard_seconds=shard_seconds,
+        shard_cpu_seconds=shard_cpu_seconds,
         seed_episodes_run=seed_episodes,
     )
 
@@ -1321,7 +1338,10 @@ def sweep_report(root: str | Path, out: str | Path | None = None) -> Path:
         "cells finished": f"{len(done)} of {len(cells)}",
         "shards landed": f"{sum(s.get('status') == 'done' for s in shards)} of {len(shards)}",
         "seed-episodes": f"{int(index.get('seed_episodes', 0)):,}",
-        "shard compute time (sum)": format_duration(shard_seconds),
+        "shards' wall time (sum)": format_duration(shard_seconds),
+        "shards' CPU time (sum)": format_duration(
+            sum(float(s.get("cpu_seconds") or 0.0) for s in shards if s.get("status") == "done")
+        ),
         "engine (last run)": index.get("engine"),
     }
     cell_table = pd.DataFrame(
