@@ -10,6 +10,7 @@ compiling the trainer.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from PIL import Image
+from PIL import Image, ImageSequence
 
 from coadapt.cli import main
 from coadapt.experiment import runner
@@ -238,7 +239,7 @@ def test_evaluate_writes_per_agent_intervals(
     # The snapshot at the malfunction episode is evaluated in the healthy world.
     snap = runner.snapshot_path(tiny_run / "checkpoints" / "vdn" / "seeds-0-0.npz", MALFUNCTION)
     code, out, err = run_main(
-        monkeypatch, capsys, "evaluate", tiny_run, "--episodes", "1", "--checkpoint", snap
+        monkeypatch, capsys, "evaluate", tiny_run, "--episodes", "3", "--checkpoint", snap
     )
     assert code == 0, err
     frame = pd.read_csv(tiny_run / "evaluation.csv")
@@ -258,10 +259,13 @@ def test_render_writes_gifs_and_never_overwrites(
         args = ("render", tiny_run, "--algorithm", "ca-vdn", "--seed", "1", "--when", when)
         code, out, err = run_main(monkeypatch, capsys, *args, "--gif", gif)
         assert code == 0, err
-        with Image.open(gif) as image:
-            frames = image.n_frames
+        match = re.search(r"(\d+) frames", out)
+        assert match is not None, out
+        frames = int(match.group(1))  # the start, then one per step
         assert 2 <= frames <= TINY.env.max_steps + 1
-        assert f"{frames} frames" in out
+        with Image.open(gif) as image:  # GIF merges repeated frames, adding their durations
+            duration = sum(frame.info["duration"] for frame in ImageSequence.Iterator(image))
+        assert duration == pytest.approx(frames * 1000 / 3, rel=0.05)
         assert ("agent_3 (malfunctioning)" in out) == (when == "after")
         before = gif.read_bytes()
         code, _, err = run_main(monkeypatch, capsys, *args, "--gif", gif)

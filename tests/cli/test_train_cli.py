@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 
 from coadapt.experiment.config import preset_text
-from coadapt.experiment.metrics import COLUMNS
 
 from . import test_reproduce_cli as reproduce_tests
 from .test_reproduce_cli import assert_refused, coadapt, run_main
@@ -19,28 +18,39 @@ cli_env = reproduce_tests.cli_env
 tiny_run = reproduce_tests.tiny_run
 
 
-def test_train_reruns_a_run_folders_config(tiny_run: Path, cli_env: dict, tmp_path: Path) -> None:
-    """config.toml loads back with its provenance header and gives the same results (VDN only
-    here: an algorithm's runs do not depend on which others the config lists)."""
-    out = tmp_path / "again"
+def test_train_resumes_a_finished_run_from_its_config_toml(
+    tiny_run: Path, cli_env: dict, tmp_path: Path
+) -> None:
+    """`train --config DIR/config.toml --resume` on a finished copy of a run: the config loads
+    back despite its provenance header, nothing is trained again, and the outputs are
+    rewritten identically (what a second `make run` does)."""
+    out = tmp_path / "copy"
+    out.mkdir()
+    shutil.copy(tiny_run / "config.toml", out / "config.toml")
+    shutil.copytree(tiny_run / "checkpoints", out / "checkpoints")
+    checkpoints = {p: p.read_bytes() for p in (out / "checkpoints").rglob("*.npz")}
     result = coadapt(
-        "train", "--config", tiny_run / "config.toml", "--set", 'algorithms=["vdn"]',
-        "--set", "name='again'", "--out", out, "--workers", "2", env=cli_env,
-    )  # fmt: skip
+        "train", "--config", tiny_run / "config.toml", "--out", out, "--resume", env=cli_env
+    )
     assert result.returncode == 0, result.stderr[-4000:]
     assert "Table I" in result.stdout
-    for name in ("config.toml", "metrics.parquet", "table.csv", "table.md", "report.html"):
-        assert (out / name).is_file(), name
-    assert (out / "figures" / "curves-vdn.png").is_file()  # no CA partner: one panel
-    again = pd.read_parquet(out / "metrics.parquet")
-    first = pd.read_parquet(tiny_run / "metrics.parquet")
-    first = first[first["algorithm"] == "vdn"].reset_index(drop=True)
-    columns = [c for c in COLUMNS if c != "relation_row"]
-    pd.testing.assert_frame_equal(again[columns], first[columns])
-    np.testing.assert_array_equal(
-        np.stack(again["relation_row"].to_numpy()), np.stack(first["relation_row"].to_numpy())
+    assert {p: p.read_bytes() for p in checkpoints} == checkpoints  # nothing trained again
+    for name in ("table.csv", "table.md"):
+        assert (out / name).read_text() == (tiny_run / name).read_text(), name
+
+    def settings(path: Path) -> list[str]:  # config.toml without its comment header
+        return [line for line in path.read_text().splitlines() if not line.startswith("#")]
+
+    assert settings(out / "config.toml") == settings(tiny_run / "config.toml")
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(out / "metrics.parquet").drop(columns="relation_row"),
+        pd.read_parquet(tiny_run / "metrics.parquet").drop(columns="relation_row"),
     )
-    assert 'name = "again"' in (out / "config.toml").read_text()
+    for stem in ("curves-vdn-ca-vdn", "detections", "table"):
+        assert (out / "figures" / f"{stem}.svg").read_bytes() == (
+            tiny_run / "figures" / f"{stem}.svg"
+        ).read_bytes()
+    assert "resumed" in (out / "report.html").read_text()
 
 
 def test_config_show_prints_the_shipped_preset(

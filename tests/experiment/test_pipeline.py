@@ -176,6 +176,23 @@ def test_progress_aggregates_shards_into_one_line_per_tenth() -> None:
     assert lines[-1].endswith("team test reward 22.7")
 
 
+def test_progress_bars_on_a_terminal_show_speed_and_reward() -> None:
+    buffer = io.StringIO()
+    console = Console(file=buffer, width=160, force_terminal=True, color_system=None)
+    config = load_config(preset="tiny", overrides=["episodes=100"])
+    display = pipeline.ProgressDisplay(config, [[0], [1]], {("vdn", (0,)): 50}, console=console)
+    with display:
+        assert display.progress.tasks[0].completed == 25  # resumed: shard 0 had 50 of 100
+        display(
+            {"algorithm": "ca-vdn", "seeds": [1], "episodes_done": 100, "episodes_total": 100,
+             "advanced": 50, "team_test_reward": 12.5}
+        )  # fmt: skip
+        assert display.progress.tasks[1].completed == 50
+    text = buffer.getvalue()
+    assert "vdn" in text and "ca-vdn" in text
+    assert "ep/s" in text and "team test reward 12.5" in text
+
+
 def test_write_outputs_is_a_function_of_the_results(
     tiny_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -203,7 +220,43 @@ def test_write_outputs_is_a_function_of_the_results(
         pd.read_parquet(tiny_run / "metrics.parquet").drop(columns="relation_row"),
     )
     assert (out / "table.csv").read_text() == (tiny_run / "table.csv").read_text()
-    assert (out / "config.toml").read_text() == (tiny_run / "config.toml").read_text()
+    assert pipeline.read_run_config(out) == pipeline.read_run_config(tiny_run)
     for stem in ("curves-vdn-ca-vdn", "detections", "table"):
         assert (out / "figures" / f"{stem}.png").is_file()
     assert "1.0 s" in (out / "report.html").read_text()  # the run time comes from the results
+
+
+def _fake_checkpoint(
+    out: Path, config: object, algorithm: str, seeds: list[int], done: int
+) -> None:
+    meta = {
+        "fingerprint": runner.config_fingerprint(config),  # type: ignore[arg-type]
+        "algorithm": algorithm,
+        "seeds": seeds,
+        "episodes_done": done,
+        "n_leaves": 0,
+    }
+    path = runner.shard_checkpoint_path(out / "checkpoints", algorithm, seeds)
+    runner.save_checkpoint(path, meta, [], {})
+
+
+def test_resume_keeps_the_seed_sharding_of_the_checkpoints(tmp_path: Path) -> None:
+    config = load_config(preset="tiny", overrides=["seeds=4"])
+    _fake_checkpoint(tmp_path, config, "vdn", [0, 1], 100)
+    _fake_checkpoint(tmp_path, config, "ca-vdn", [2, 3], 50)
+    assert pipeline._resume_point(tmp_path, config, 2) == (
+        2,
+        {("vdn", (0, 1)): 100, ("ca-vdn", (2, 3)): 50},
+    )
+    # Asked for 3 workers, it keeps the 2 shards the checkpoints were written for.
+    assert pipeline._resume_point(tmp_path, config, 3)[0] == 2
+    _fake_checkpoint(tmp_path, config, "vdn", [0, 0], 10)  # another split of the seeds
+    with pytest.raises(CoadaptError, match="do not split the seeds"):
+        pipeline._resume_point(tmp_path, config, 2)
+
+
+def test_resume_refuses_a_checkpoint_of_another_config(tmp_path: Path) -> None:
+    other = load_config(preset="tiny", overrides=["learning.lr=0.01"])
+    _fake_checkpoint(tmp_path, other, "vdn", [0, 1], 100)
+    with pytest.raises(CoadaptError, match=r"seeds-0-1\.npz.*another config"):
+        pipeline._resume_point(tmp_path, TINY, 1)

@@ -178,13 +178,14 @@ def malfunctions_in_force(config: ExperimentConfig, episode: int) -> dict[str, s
 
 
 def describe_malfunctions(active: Mapping[str, str]) -> str:
-    """``"agent_3 (green) immobile"`` or ``"none"``."""
-    from coadapt.env.core import agent_index, agent_label
+    """``{"agent_3": "immobile"}`` -> ``"agent_3 (green) immobile"``; ``"none"`` if empty."""
+    from coadapt.env.core import agent_label
 
     if not active:
         return "none"
     return ", ".join(
-        f"{agent} ({agent_label(agent_index(agent, 64))}) {kind}" for agent, kind in active.items()
+        f"{agent} ({agent_label(int(agent.removeprefix('agent_')))}) {kind}"
+        for agent, kind in active.items()
     )
 
 
@@ -329,7 +330,8 @@ def _resume_point(
     found = {a: existing_shards(root, a) for a in config.algorithms}
     ranges = {r for shards in found.values() for r in shards}
     if ranges:
-        for k in range(1, len(seeds) + 1):
+        # The requested sharding if the checkpoints fit it, else the first one they fit.
+        for k in [workers, *range(1, len(seeds) + 1)]:
             layout = {(s[0], s[-1]) for s in shard_seeds(seeds, k)}
             if ranges <= layout:
                 workers = k
@@ -396,6 +398,14 @@ def run_experiment(
 
     atomic_write_text(out / "config.toml", config_text(config))
     shards = shard_seeds(config.seed_list, n_workers)
+    if show_progress:
+        _stderr_console().print(
+            f"{config.name}: {', '.join(config.algorithms)}, {config.seeds} seeds x "
+            f"{config.episodes} episodes on {n_workers} worker(s); checkpoints in "
+            f"{out / 'checkpoints'}",
+            highlight=False,
+            soft_wrap=True,
+        )
     display = ProgressDisplay(config, shards, start, enabled=show_progress)
     with display:
         results = train(
@@ -535,6 +545,7 @@ class ProgressDisplay:
                 f"{algorithm}: {done:.0f}/{self.total} episodes ({100 * done / self.total:.0f}%)"
                 f"{rate_text}, team test reward {team_text}",
                 highlight=False,
+                soft_wrap=True,
             )
 
     def _shard_key(self, algorithm: str, seeds: list[int]) -> tuple[str, tuple[int, ...]]:
@@ -665,8 +676,9 @@ def write_outputs(
     if split is not None:
         try:
             recovery = recovery_table(frame, split, window=TABLE_WINDOW, detections=detections)
-            extra["Recovery after the malfunction (team and per agent)"] = recovery_summary(
-                recovery
+            summary = recovery_summary(recovery)
+            extra["Recovery of the team reward after the malfunction (mean over runs, 95% CI)"] = (
+                summary[summary["agent"] == "team"].reset_index(drop=True)
             )
             scores = per_run_scores(frame, split, TABLE_WINDOW)
             extra["Robust summary after the malfunction (IQM, probability of improvement)"] = (
@@ -892,10 +904,12 @@ def load_policies(
     *,
     config: ExperimentConfig | None = None,
     log: Callable[[str], None] | None = None,
+    seed: int | None = None,
 ) -> list[Policy]:
-    """Every shard's policies of ``algorithm``: ``after`` = the final checkpoints (training
-    must have finished), ``before`` = the parameters at the first malfunction episode (the
-    runner's snapshot; retrained from scratch, deterministically, if the snapshot is missing).
+    """Every shard's policies of ``algorithm`` (only the shard of ``seed`` if given): ``after``
+    = the final checkpoints (training must have finished), ``before`` = the parameters at the
+    first malfunction episode (the runner's snapshot; retrained from scratch, deterministically,
+    if the snapshot is missing).
     """
     from coadapt.experiment import runner
 
@@ -914,7 +928,9 @@ def load_policies(
         )
     split = malfunction_episode(config)
     policies = []
-    for path in shards.values():
+    for (first, last), path in shards.items():
+        if seed is not None and not first <= seed <= last:
+            continue
         if when == "after":
             policy = _read_policy_file(path, config, algorithm)
             if policy.episodes_done < config.episodes:
@@ -959,40 +975,62 @@ def _evaluation_env(config: ExperimentConfig, algorithm: str, episodes_done: int
     return trainer, env_params
 
 
-def _greedy_returns(trainer: Any, env_params: Any) -> Any:
-    """A jitted ``(params (S, ...), keys (S, E)) -> returns (S, E, n)`` of greedy episodes."""
+#: One jitted greedy evaluator per config (fingerprint): see :func:`_greedy_returns`.
+_EVALUATORS: dict[str, Any] = {}
+
+
+def _greedy_returns(config: ExperimentConfig, algorithm: str) -> Any:
+    """A jitted ``(params (S, ...), env_params, keys (S, E)) -> returns (S, E, n)`` of greedy
+    episodes. The acting networks are the same for every algorithm of a config (algorithms
+    differ in mixer and relational network only), so one compilation serves them all."""
     import jax
 
-    def returns(params: Any, key: jax.Array) -> jax.Array:
-        return trainer.rollout(params, env_params, key, jax.numpy.float32(0.0))[2]
+    from coadapt.learn.trainer import Trainer
 
-    return jax.jit(jax.vmap(jax.vmap(returns, in_axes=(None, 0)), in_axes=(0, 0)))
+    key = config_fingerprint(config)
+    if key not in _EVALUATORS:
+        trainer = Trainer(config, algorithm)
+
+        def returns(params: Any, env_params: Any, episode_key: jax.Array) -> jax.Array:
+            return trainer.rollout(params, env_params, episode_key, jax.numpy.float32(0.0))[2]
+
+        over_episodes = jax.vmap(returns, in_axes=(None, None, 0))
+        _EVALUATORS[key] = jax.jit(jax.vmap(over_episodes, in_axes=(0, None, 0)))
+    return _EVALUATORS[key]
+
+
+def _episode_keys(seeds: Sequence[int], episodes: int) -> Any:
+    """``(seeds, episodes)`` keys ``fold_in(fold_in(K, seed), i)``."""
+    import jax
+
+    base = jax.random.PRNGKey(_EVALUATION_KEY)
+
+    def key(seed: jax.Array, i: jax.Array) -> jax.Array:
+        return jax.random.fold_in(jax.random.fold_in(base, seed), i)
+
+    over_episodes = jax.vmap(key, in_axes=(None, 0))
+    return jax.vmap(over_episodes, in_axes=(0, None))(
+        jax.numpy.asarray(list(seeds)), jax.numpy.arange(episodes)
+    )
 
 
 def evaluate_policies(
     config: ExperimentConfig, policies: Sequence[Policy], episodes: int
-) -> dict[int, np.ndarray]:
-    """``{seed: returns (episodes, agents)}`` of greedy episodes under the malfunctions in force
-    at each policy's last trained episode. Keys: ``fold_in(fold_in(K, seed), i)``."""
-    import jax
+) -> dict[tuple[str, int], np.ndarray]:
+    """``{(algorithm, seed): returns (episodes, agents)}`` of greedy episodes under the
+    malfunctions in force at each policy's last trained episode. The key of episode ``i`` of
+    ``seed`` is ``fold_in(fold_in(K, seed), i)``: the same for every algorithm."""
 
     if episodes < 1:
         raise CoadaptError(f"--episodes must be at least 1, got {episodes}")
-    out: dict[int, np.ndarray] = {}
+    out: dict[tuple[str, int], np.ndarray] = {}
     for policy in policies:
-        trainer, env_params = _evaluation_env(config, policy.algorithm, policy.episodes_done)
-
-        batched = _greedy_returns(trainer, env_params)
-        keys = jax.vmap(
-            lambda s: jax.vmap(
-                lambda i: jax.random.fold_in(
-                    jax.random.fold_in(jax.random.PRNGKey(_EVALUATION_KEY), s), i
-                )
-            )(jax.numpy.arange(episodes))
-        )(jax.numpy.asarray(policy.seeds))
-        values = np.asarray(batched(policy.params, keys), dtype=np.float64)
+        _, env_params = _evaluation_env(config, policy.algorithm, policy.episodes_done)
+        batched = _greedy_returns(config, policy.algorithm)
+        keys = _episode_keys(policy.seeds, episodes)
+        values = np.asarray(batched(policy.params, env_params, keys), dtype=np.float64)
         for k, seed in enumerate(policy.seeds):
-            out[seed] = values[k]
+            out[(policy.algorithm, seed)] = values[k]
     return out
 
 
@@ -1025,7 +1063,7 @@ def evaluate_run(
     rows = []
     for algorithm, policies in groups.items():
         returns = evaluate_policies(config, policies, episodes)
-        stacked = np.stack([returns[s] for p in policies for s in p.seeds])  # (seeds, E, n)
+        stacked = np.stack([returns[(algorithm, s)] for p in policies for s in p.seeds])
         done = policies[0].episodes_done
         active = malfunctions_in_force(config, max(0, done - 1))
         deterministic = not _stochastic(active)
@@ -1052,6 +1090,29 @@ def evaluate_run(
     frame = pd.DataFrame(rows)
     atomic_write_text(out / "evaluation.csv", frame.to_csv(index=False))
     return frame
+
+
+#: Jitted (greedy action, environment step) per config fingerprint, for :func:`render_episode`.
+_ACTORS: dict[str, tuple[Any, Any]] = {}
+
+
+def _greedy_actor(config: ExperimentConfig, trainer: Any) -> tuple[Any, Any]:
+    """``act(params, obs) -> actions`` (argmax of every agent's Q) and ``core.step``, jitted
+    once per config (the acting networks are the same for all its algorithms)."""
+    import jax
+    import jax.numpy as jnp
+
+    from coadapt.env import core
+
+    key = config_fingerprint(config)
+    if key not in _ACTORS:
+        networks = trainer.networks
+
+        def act(params: Any, obs: jax.Array) -> jax.Array:
+            return jnp.argmax(networks.apply(params["agents"], obs), axis=-1).astype(jnp.int32)
+
+        _ACTORS[key] = (jax.jit(act), jax.jit(core.step))
+    return _ACTORS[key]
 
 
 @dataclass
@@ -1087,7 +1148,6 @@ def render_episode(
     ``gif`` is refused unless ``force``.
     """
     import jax
-    import jax.numpy as jnp
 
     from coadapt.env import core, render
 
@@ -1101,12 +1161,13 @@ def render_episode(
     target = Path(gif) if gif is not None else out / f"{algorithm}-seed{seed}-{when}.gif"
     if target.exists() and not force:
         raise CoadaptError(f"{str(target)!r} exists; pass --force to overwrite it or another --gif")
-    policies = load_policies(out, algorithm, when, config=config, log=log)
-    policy = next(p for p in policies if seed in p.seeds)
+    policies = load_policies(out, algorithm, when, config=config, log=log, seed=seed)
+    policy = next((p for p in policies if seed in p.seeds), None)
+    if policy is None:
+        raise CoadaptError(f"{str(out)!r} has no checkpoint of {algorithm} for seed {seed}")
     trainer, env_params = _evaluation_env(config, algorithm, policy.episodes_done)
     params = policy.for_seed(seed)
-    act = jax.jit(lambda p, obs: jnp.argmax(trainer.networks.apply(p["agents"], obs), axis=-1))
-    step = jax.jit(core.step)
+    act, step = _greedy_actor(config, trainer)
     key = jax.random.fold_in(jax.random.PRNGKey(_EVALUATION_KEY), seed)
     key, reset_key = jax.random.split(key)
     obs, state = core.reset(reset_key, env_params)
@@ -1116,7 +1177,7 @@ def render_episode(
     moves = np.zeros(env_params.n_agents, np.int64)
     for _ in range(env_params.max_steps):
         key, step_key = jax.random.split(key)
-        actions = act(params, obs).astype(jnp.int32)
+        actions = act(params, obs)
         obs, state, rewards, terminated, truncated, info = step(
             step_key, state, actions, env_params
         )
