@@ -16,6 +16,7 @@ from coadapt import cli
 from coadapt.env import core
 
 TINY = "0.*/*.1"  # a 2x3 grid, rows separated by '/'
+_step = jax.jit(core.step)
 
 
 def run_cli(
@@ -60,7 +61,7 @@ def test_solve_json_plan_replays_to_its_returns(
     _, state = core.reset(key, params)
     total = np.zeros(2)
     for joint in data["plan"]:
-        _, state, rewards, *_ = core.step(key, state, jnp.asarray(joint, jnp.int32), params)
+        _, state, rewards, *_ = _step(key, state, jnp.asarray(joint, jnp.int32), params)
         total += np.asarray(rewards)
     assert data["agent_returns"] == {"agent_0": total[0], "agent_1": total[1]}
     assert data["team_return"] == pytest.approx(total.sum())

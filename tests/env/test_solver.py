@@ -142,6 +142,35 @@ def test_matches_brute_force(layout: str, malfunctions: dict | None, rewards: di
         assert solution.team_return == pytest.approx(best_team, abs=1e-6)
         assert solution.length == shortest
         assert_replays(params, solution)
+        assert_bound_admissible_at_start(params, coeff, best)
+
+
+def assert_bound_admissible_at_start(
+    params: core.EnvParams, coeff: np.ndarray, best: float
+) -> None:
+    """The weighted search's A* bound never exceeds the true cost to come from the start."""
+    if np.allclose(coeff, coeff[0]):
+        return
+    inst = solver._Instance(params)
+    start = inst.encode(inst.start_cells[None], np.zeros(1))
+    bound = solver._TourBound(inst, coeff)(start, np.zeros(1, np.int64))[0]
+    cost_to_come = float(params.resource_reward) * coeff.max() * params.n_resources - best
+    assert 0.0 <= bound <= cost_to_come + 1e-9
+
+
+def test_matches_brute_force_with_two_supported_agents() -> None:
+    """Two top agents share the resources in the A* bound (a min-plus split)."""
+    params = core.make_params("0*1\n*2*", max_steps=2)
+    total, length = brute_force_returns(params)
+    network = parse_relations("support:agent_1,agent_2", 3)
+    coeff = network.coefficients().astype(np.float64)
+    assert coeff.tolist() == [1.0, 3.0, 3.0]
+    solution = solver.solve(params, network)
+    best, best_team, shortest = best_of(total, length, coeff)
+    assert solution.weighted_return == pytest.approx(best)
+    assert (solution.team_return, solution.length) == (pytest.approx(best_team), shortest)
+    assert_replays(params, solution)
+    assert_bound_admissible_at_start(params, coeff, best)
 
 
 def test_matches_brute_force_on_a_2x2_grid_over_four_steps() -> None:

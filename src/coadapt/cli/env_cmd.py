@@ -41,9 +41,12 @@ def layout_spec(text: str) -> str:
 
     if text in PRESETS:
         return text
-    path = Path(text)
-    if ("/" in text or "\\" in text or path.suffix) and path.is_file():
-        return path.read_text()
+    try:
+        is_file = Path(text).is_file()
+    except (OSError, ValueError):  # not a usable file name, e.g. far too long
+        is_file = False
+    if is_file:
+        return Path(text).read_text()
     return text.replace("\\n", "\n").replace("/", "\n")
 
 

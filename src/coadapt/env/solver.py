@@ -22,7 +22,9 @@ max_j c_j``)::
 This is tight when all ``c_j`` are equal (no weights, or ``self``). Under a support network
 every consumption by an unsupported agent costs ``rho * (c_max - c_j)``, so the search must
 rule out many more cheap detours first (see :func:`solve` for sizes). The weighted search
-starts from the unweighted optimum, valued under the weights, as its bound.
+starts from the unweighted optimum, valued under the weights, as its bound, and is an A*
+search with an admissible bound on the cost to come (:class:`_TourBound`): the supported
+agents must travel, one cell per step at most, to whatever they are to eat.
 
 Ties between plans of equal weighted return go to the better unweighted team return, then to
 the shorter plan. Nodes ``(state, time)`` are deduplicated keeping the cheapest; ``time`` is
@@ -54,6 +56,8 @@ _COST_DECIMALS = 9
 _NEGATIVE_COST_TOLERANCE = 1e-4
 # Device calls in flight while the host processes the previous results.
 _LOOKAHEAD = 2
+# Small batches padded to the large size before the small size is worth its compilation.
+_SMALL_BATCHES_BEFORE_COMPILING = 32
 # The key for core.step; deterministic malfunctions ignore it.
 _STEP_KEY_SEED = 0
 
@@ -196,13 +200,19 @@ class _Instance:
         self.n_joint = int(self.joint_actions.shape[0])
         largest = max(1, MAX_TRANSITIONS_PER_CALL // self.n_joint)
         largest = 1 << (largest.bit_length() - 1)
-        # Two fixed batch sizes: each compilation costs about a second, far more than padding.
+        # Two fixed batch sizes, as each compilation costs about a second of CPU: far more than
+        # padding a few small batches. The small one is only compiled once small batches recur.
         self.batch_sizes = sorted({max(1, largest // 16), largest})
+        self.small_batches = 0
         _, start = core.reset(jax.random.PRNGKey(_STEP_KEY_SEED), params)
         self.start_cells = np.asarray(start.positions[:, 0] * params.width + start.positions[:, 1])
 
     def encode(self, cells: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        return cells.astype(np.int64) @ self.place + mask.astype(np.int64) * self.mask_place
+        # A loop over the few agents: numpy's integer matmul is far slower.
+        code = mask.astype(np.int64) * self.mask_place
+        for k in range(self.n):
+            code += cells[:, k].astype(np.int64) * self.place[k]
+        return code
 
     def decode(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(positions (B, n, 2), consumed (B, R))``."""
@@ -216,7 +226,11 @@ class _Instance:
     def expand(self, codes: np.ndarray, times: np.ndarray) -> tuple[Any, ...]:
         """Dispatch one device call for up to ``batch_sizes[-1]`` states (not waited for)."""
         rows = codes.size
-        size = next(s for s in self.batch_sizes if s >= rows)
+        size = self.batch_sizes[-1]
+        if rows <= self.batch_sizes[0]:
+            self.small_batches += 1
+            if self.small_batches > _SMALL_BATCHES_BEFORE_COMPILING:
+                size = self.batch_sizes[0]
         positions, consumed = self.decode(codes)
         pad = size - rows
         return _expand(  # type: ignore[no-any-return]
@@ -296,14 +310,118 @@ class _Plan:
         )
 
 
+#: The tour bound (weighted searches) is built for at most this many resources.
+MAX_RESOURCES_FOR_TOUR_BOUND = 5
+
+
+class _TourBound:
+    """An admissible lower bound on the cost still to come under unequal weights (A*).
+
+    Write ``c_top = c_max`` for the top agents and ``c_rest`` for the largest other coefficient.
+    Of the ``U`` resources left, say the top agents eat ``m``: each of the other ``U - m`` costs
+    at least ``rho * (c_max - c_rest)`` (eaten by another agent, or left at truncation). A top
+    agent ``j`` that eats ``r_1 .. r_k`` in this order travels at most one cell per step (moves
+    and pushes alike), so the visit fits in the steps left only if the Manhattan tour does, and
+    every step that ends off a resource cell costs it ``penalty * c_j * U`` with ``U`` at least
+    its own targets still uneaten: ``>= penalty * c_j * sum_i off(r_{i-1}, r_i) * (k - i + 1)``,
+    where ``off(a, b)`` is the fewest non-resource cells entered on a path from ``a`` to ``b``.
+    The bound is the least total over ``m`` and over the top agents' shares of ``m``.
+    """
+
+    def __init__(self, inst: _Instance, coeff: np.ndarray) -> None:
+        params = inst.params
+        self.inst = inst
+        self.rho = float(params.resource_reward)
+        self.penalty = float(params.step_penalty)
+        c_max = float(coeff.max())
+        self.top = np.flatnonzero(coeff >= c_max)
+        self.top_coeff = coeff[self.top]
+        self.consume_gap = self.rho * (c_max - float(coeff[coeff < c_max].max()))
+        self.table = self._tour_table(params)  # [cell, mask, k, steps left] -> weighted offs
+
+    @staticmethod
+    def _tour_table(params: core.EnvParams) -> np.ndarray:
+        height, width, n_res = params.height, params.width, params.n_resources
+        n_cells, horizon = height * width, params.max_steps + 1
+        resources = [int(r) * width + int(c) for r, c in np.asarray(params.resources).tolist()]
+        is_resource = np.zeros(n_cells, bool)
+        is_resource[resources] = True
+        rows, cols = np.divmod(np.arange(n_cells), width)
+        manhattan = np.abs(rows[:, None] - rows[None, :]) + np.abs(cols[:, None] - cols[None, :])
+        # off[a, b]: the fewest non-resource cells entered on a 4-neighbour path (0-1 costs).
+        off = np.full((n_cells, n_cells), np.inf)
+        for source in range(n_cells):
+            dist = off[source]
+            dist[source] = 0.0
+            frontier = deque([source])
+            while frontier:
+                cell = frontier.popleft()
+                r, c = divmod(cell, width)
+                for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+                    if 0 <= nr < height and 0 <= nc < width:
+                        nxt = nr * width + nc
+                        step = 0.0 if is_resource[nxt] else 1.0
+                        if dist[cell] + step < dist[nxt]:
+                            dist[nxt] = dist[cell] + step
+                            # 0-1 BFS: free steps go first.
+                            frontier.appendleft(nxt) if step == 0.0 else frontier.append(nxt)
+        table = np.full((n_cells, 2**n_res, n_res + 1, horizon), np.inf)
+        table[:, :, 0, :] = 0.0
+        for mask in range(2**n_res):
+            left = [i for i in range(n_res) if not (mask >> i) & 1]
+            for k in range(1, len(left) + 1):
+                for order in itertools.permutations(left, k):
+                    cells = [resources[i] for i in order]
+                    for start in range(n_cells):
+                        length, cost, here = 0, 0.0, start
+                        for i, cell in enumerate(cells):
+                            length += int(manhattan[here, cell])
+                            cost += off[here, cell] * (k - i)
+                            here = cell
+                        if length < horizon:
+                            slot = table[start, mask, k, length:]
+                            np.minimum(slot, cost, out=slot)
+        return table
+
+    def __call__(self, codes: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """Lower bounds for nodes ``(codes, times)``."""
+        inst = self.inst
+        positions, consumed = inst.decode(codes)
+        mask = (consumed.astype(np.int64) << np.arange(inst.r, dtype=np.int64)).sum(axis=1)
+        left = inst.r - consumed.sum(axis=1)
+        steps_left = inst.params.max_steps - times
+        shares = None  # [node, m]: the least penalty of the top agents eating m together
+        for j, c_j in zip(self.top, self.top_coeff, strict=True):
+            cells = positions[:, j, 0] * inst.width + positions[:, j, 1]
+            own = self.penalty * c_j * self.table[cells, mask, :, steps_left]
+            if shares is None:
+                shares = own
+            else:  # min-plus convolution over the split of m between agents
+                combined = np.full_like(shares, np.inf)
+                for a in range(inst.r + 1):
+                    for b in range(inst.r + 1 - a):
+                        np.minimum(
+                            combined[:, a + b], shares[:, a] + own[:, b], out=combined[:, a + b]
+                        )
+                shares = combined
+        assert shares is not None
+        m = np.arange(inst.r + 1)[None, :]
+        rest = self.consume_gap * (left[:, None] - m)
+        total = np.where(m <= left[:, None], shares + rest, np.inf)
+        return np.round(total.min(axis=1), _COST_DECIMALS)
+
+
 def _search(
     inst: _Instance,
     coeff: np.ndarray,
     incumbent: _Plan | None,
     max_states: int,
+    bound: _TourBound | None = None,
 ) -> tuple[_Plan | None, int]:
     """One uniform-cost search under the reward coefficients ``coeff``: a plan that beats
-    ``incumbent`` (or None) and the number of expanded states."""
+    ``incumbent`` (or None) and the number of expanded states. With a ``bound`` on the cost to
+    come it is A*: nodes are taken by cost plus bound, and a node reached more cheaply after its
+    expansion is expanded again, so an admissible bound keeps the search exact."""
     params = inst.params
     n, n_res, n_joint, horizon = inst.n, inst.r, inst.n_joint, inst.horizon
     rho = float(params.resource_reward)
@@ -321,6 +439,8 @@ def _search(
     exact.store(start_code * horizon, np.zeros((1, 2)))
     open_code, open_time = start_code, np.zeros(1, np.int64)
     open_cost, open_plain, open_id = np.zeros(1), np.zeros(1), np.zeros(1, np.int64)
+    # The key a node is taken by: its cost plus the bound on the cost still to come.
+    open_key = np.zeros(1) if bound is None else bound(start_code, open_time)
 
     def as_cost(plan: _Plan) -> tuple[float, float, int]:
         return (
@@ -334,9 +454,9 @@ def _search(
     visited = 0
 
     while open_code.size:
-        low_cost = open_cost.min()
-        low_plain = open_plain[open_cost == low_cost].min()
-        take = (open_cost == low_cost) & (open_plain == low_plain)
+        low_cost = open_key.min()
+        low_plain = open_plain[open_key == low_cost].min()
+        take = (open_key == low_cost) & (open_plain == low_plain)
         if best is not None:
             if (low_cost, low_plain) > best[:2]:
                 break
@@ -348,7 +468,7 @@ def _search(
         b_code, b_time = open_code[take], open_time[take]
         b_cost, b_plain, b_id = open_cost[take], open_plain[take], open_id[take]
         keep = ~take
-        open_code, open_time = open_code[keep], open_time[keep]
+        open_code, open_time, open_key = open_code[keep], open_time[keep], open_key[keep]
         open_cost, open_plain, open_id = open_cost[keep], open_plain[keep], open_id[keep]
         # Stale entries: the node was queued again, more cheaply, after these.
         same = exact.lookup(b_code * horizon + b_time)
@@ -429,6 +549,13 @@ def _search(
             # Keep only improvements on what was queued before.
             same = exact.lookup(key[pick])
             pick = pick[~_lex_le(same[:, 0], same[:, 1], cost[pick], plain[pick])]
+            if bound is None:
+                key_pick = cost[pick]
+            else:
+                key_pick = np.round(cost[pick] + bound(code[pick], time[pick]), _COST_DECIMALS)
+                if best is not None:
+                    promising = _lex_le(key_pick, plain[pick], best[0], best[1])
+                    pick, key_pick = pick[promising], key_pick[promising]
             if pick.size == 0:
                 continue
             exact.store(key[pick], np.stack([cost[pick], plain[pick]], axis=1))
@@ -436,6 +563,7 @@ def _search(
             node_action.append(action[pick])
             open_code = np.concatenate([open_code, code[pick]])
             open_time = np.concatenate([open_time, time[pick]])
+            open_key = np.concatenate([open_key, key_pick])
             open_cost = np.concatenate([open_cost, cost[pick]])
             open_plain = np.concatenate([open_plain, plain[pick]])
             open_id = np.concatenate([open_id, np.arange(n_nodes, n_nodes + pick.size)])
@@ -471,6 +599,10 @@ def solve(
     ``w_ij`` or a :class:`coadapt.relations.RelationalNetwork` (paper eq. 2: agent ``j``'s
     reward counts ``sum_i w_ij`` times). ``max_states`` bounds the expanded states; past it a
     :class:`CoadaptError` is raised. Erratic malfunctions are refused (not deterministic).
+
+    Sizes on the paper's world (25 steps): 324 expanded states without malfunction, 156 with
+    ``agent_3`` immobile (a few seconds, mostly compilation); under ``support:agent_3`` about
+    100k with ``agent_3`` immobile (about 15 s of CPU) and far more with every agent healthy.
     """
     check_deterministic(params)
     coeff = reward_coefficients(weights, params.n_agents)
@@ -485,7 +617,12 @@ def solve(
         returns = inst.replay_returns(plan.indices)
         plan = _Plan(float(coeff @ returns), plan.plain, plan.length, plan.indices)
         if not np.allclose(coeff, coeff[0]):
-            found, count = _search(inst, coeff, plan, max_states - visited)
+            bound = (
+                _TourBound(inst, coeff)
+                if params.n_resources <= MAX_RESOURCES_FOR_TOUR_BOUND
+                else None
+            )
+            found, count = _search(inst, coeff, plan, max_states - visited, bound)
             visited += count
             if found is not None and found.beats(plan):
                 plan = found
