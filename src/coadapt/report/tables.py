@@ -6,7 +6,7 @@ Table I (paper, "Results & Discussion") gives each agent's average greedy test r
 set of algorithms; :func:`paper_table_one` holds the published values for comparison.
 
 The metrics DataFrame is long: one row per ``(algorithm, seed, episode, agent)``, with the
-columns listed in :data:`METRICS_COLUMNS`; ``test_reward`` is NaN outside test episodes.
+columns listed in :data:`coadapt.experiment.metrics.COLUMNS`; ``test_reward`` is NaN outside test episodes.
 """
 
 from __future__ import annotations
@@ -32,24 +32,6 @@ from coadapt.report.stats import (
     t_to_normal_half_width,
 )
 
-#: The trainer's metrics schema (long format).
-METRICS_COLUMNS = (
-    "algorithm",
-    "seed",
-    "episode",
-    "agent",
-    "label",
-    "train_reward",
-    "test_reward",
-    "epsilon",
-    "episode_length",
-    "team_reward",
-    "relational_team_reward",
-    "malfunctioning",
-    "trigger_fired",
-    "trigger_named",
-    "relation_row",
-)
 #: The columns of :func:`table_one`'s result, in order.
 TABLE_COLUMNS = ("algorithm", "agent", "phase", "mean", "ci95_low", "ci95_high", "n")
 PHASES = ("before", "after")
