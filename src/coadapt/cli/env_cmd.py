@@ -50,8 +50,10 @@ def layout_spec(text: str) -> str:
     return text.replace("\\n", "\n").replace("/", "\n")
 
 
-def parse_malfunctions(specs: list[str]) -> dict[str, str]:
+def parse_malfunctions(specs: list[str], n_agents: int) -> dict[str, str]:
     """``["agent_3:immobile", "agent_1:one-way:up"]`` to ``{"agent_3": "immobile", ...}``."""
+    from coadapt.env import core
+
     out: dict[str, str] = {}
     for spec in specs:
         agent, sep, kind = spec.partition(":")
@@ -60,21 +62,23 @@ def parse_malfunctions(specs: list[str]) -> dict[str, str]:
                 f"bad --malfunction {spec!r}; use AGENT:KIND, e.g. agent_3:immobile, "
                 "agent_1:one-way:up or agent_2:erratic:0.3"
             )
-        agent = agent.strip()
-        if agent in out:
-            raise CoadaptError(f"--malfunction names {agent} twice; give one malfunction per agent")
-        out[agent] = kind.strip()
+        name = f"agent_{core.agent_index(agent.strip(), n_agents)}"
+        if name in out:
+            raise CoadaptError(f"--malfunction names {name} twice; give one malfunction per agent")
+        out[name] = kind.strip()
     return out
 
 
 def make_instance(layout: str, max_steps: int | None, malfunctions: list[str]) -> Any:
     """Validated :class:`~coadapt.env.core.EnvParams` from the command-line options."""
     from coadapt.env import core
+    from coadapt.env.layouts import get_layout
 
+    grid = get_layout(layout_spec(layout))
     return core.make_params(
-        layout=layout_spec(layout),
+        layout=grid,
         max_steps=max_steps,
-        malfunctions=parse_malfunctions(malfunctions),
+        malfunctions=parse_malfunctions(malfunctions, grid.n_agents),
     )
 
 

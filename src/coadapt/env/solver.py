@@ -479,7 +479,7 @@ def _search(
         if visited > max_states:
             raise CoadaptError(
                 f"the exact search passed max_states={max_states} expanded states; use a "
-                "smaller layout or max_steps, or raise max_states"
+                "smaller layout or max_steps, or raise max_states (--max-states)"
             )
         b_left = n_res - inst.decode(b_code)[1].sum(axis=1)
 
