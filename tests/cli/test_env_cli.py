@@ -84,8 +84,10 @@ def test_solve_weights_change_the_objective(
 def test_solve_prints_frames_and_returns(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    status, out, err = run_cli(monkeypatch, capsys, "env", "solve", "--layout", TINY)
+    args = ("env", "solve", "--layout", TINY, "-m", "1:one-way:left")
+    status, out, err = run_cli(monkeypatch, capsys, *args)
     assert status == 0, err
+    assert "malfunctions: agent_1 one-way:left; weights: self" in out
     assert "0.*\n*.1\nstep 0/25" in out  # the first frame is the layout
     assert "-- actions: agent_0 " in out
     assert "agent_0 (blue): " in out and "agent_1 (red): " in out

@@ -83,13 +83,22 @@ def make_instance(layout: str, max_steps: int | None, malfunctions: list[str]) -
 
 
 def _describe_malfunctions(params: Any) -> str:
-    from coadapt.env import render
+    """``agent_3 immobile, agent_1 one-way:up`` or ``none``."""
+    import numpy as np
 
-    parts = [
-        f"agent_{k} {text}"
-        for k in range(params.n_agents)
-        if (text := render._malfunction_text(params, k))
-    ]
+    from coadapt.env import rules
+
+    m = params.malfunctions
+    parts = []
+    for k, (kind, direction, prob) in enumerate(
+        zip(np.asarray(m.kind), np.asarray(m.direction), np.asarray(m.prob), strict=True)
+    ):
+        if kind == rules.ONE_WAY:
+            parts.append(f"agent_{k} one-way:{rules.ACTION_NAMES[int(direction)]}")
+        elif kind == rules.ERRATIC:
+            parts.append(f"agent_{k} erratic:{float(prob):g}")
+        elif kind != rules.HEALTHY:
+            parts.append(f"agent_{k} {rules.MALFUNCTION_NAMES[int(kind)]}")
     return ", ".join(parts) if parts else "none"
 
 
