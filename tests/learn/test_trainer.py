@@ -77,7 +77,10 @@ def test_qmix_loss_uses_the_target_mixer_on_next_states():
     q_tot = np.asarray(tr.mixer.apply(params["mixer"], q_taken, batch["obs"]))
     q_next = _q(tr, target, batch["next_obs"]).max(-1)
     q_tot_next = np.asarray(tr.mixer.apply(target["mixer"], q_next, batch["next_obs"]))
-    y = np.asarray(batch["rewards"]).sum(-1) + 0.99 * (1 - np.asarray(batch["terminated"], float)) * q_tot_next
+    y = (
+        np.asarray(batch["rewards"]).sum(-1)
+        + 0.99 * (1 - np.asarray(batch["terminated"], float)) * q_tot_next
+    )
     np.testing.assert_allclose(loss, np.mean((q_tot - y) ** 2), rtol=1e-5)
 
 
@@ -150,7 +153,9 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching():
         {k: np.asarray(v)[:, 0] for k, v in alone.items()},
     )
     # Different seeds really differ.
-    assert not np.array_equal(np.asarray(whole["train_reward"])[:, 0], np.asarray(whole["train_reward"])[:, 1])
+    assert not np.array_equal(
+        np.asarray(whole["train_reward"])[:, 0], np.asarray(whole["train_reward"])[:, 1]
+    )
 
 
 def test_vdn_learns_the_paper_world_to_near_the_optimum():
