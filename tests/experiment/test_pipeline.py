@@ -15,7 +15,6 @@ from coadapt.env import rules
 from coadapt.errors import CoadaptError
 from coadapt.experiment import pipeline, runner
 from coadapt.experiment.config import load_config
-from coadapt.experiment.runner import AlgorithmResult, Results
 
 from ..cli import test_reproduce_cli as reproduce_tests
 
@@ -198,13 +197,9 @@ def test_write_outputs_is_a_function_of_the_results(
 ) -> None:
     """The checkpoints' metrics written again give the same metrics.parquet and table.csv."""
     config = pipeline.read_run_config(tiny_run)
-    results = Results(config=config, wall_seconds=1.0)
-    for algorithm in config.algorithms:
-        shards = pipeline.existing_shards(tiny_run / "checkpoints", algorithm)
-        parts = [runner.load_checkpoint(path) for path in shards.values()]
-        seeds = [s for meta, _, _ in parts for s in meta["seeds"]]
-        metrics = {k: np.concatenate([m[k] for _, _, m in parts], axis=1) for k in parts[0][2]}
-        results.algorithms[algorithm] = AlgorithmResult(algorithm, seeds, metrics)
+    results = pipeline.results_from_checkpoints(tiny_run, config)
+    assert results.algorithms["vdn"].seeds == config.seed_list
+    results.wall_seconds = 1.0
     # The exact optimum as the run computed it (the solver itself is tested in tests/env).
     table = pd.read_csv(tiny_run / "table.csv")
     rows = table[(table["algorithm"] == "optimal") & (table["agent"] != "team")]
@@ -250,6 +245,8 @@ def test_resume_keeps_the_seed_sharding_of_the_checkpoints(tmp_path: Path) -> No
     )
     # Asked for 3 workers, it keeps the 2 shards the checkpoints were written for.
     assert pipeline._resume_point(tmp_path, config, 3)[0] == 2
+    with pytest.raises(CoadaptError, match="trained only 100 of 300 episodes"):
+        pipeline.results_from_checkpoints(tmp_path, config)
     _fake_checkpoint(tmp_path, config, "vdn", [0, 0], 10)  # another split of the seeds
     with pytest.raises(CoadaptError, match="do not split the seeds"):
         pipeline._resume_point(tmp_path, config, 2)

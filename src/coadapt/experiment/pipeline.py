@@ -406,23 +406,58 @@ def run_experiment(
             highlight=False,
             soft_wrap=True,
         )
-    display = ProgressDisplay(config, shards, start, enabled=show_progress)
-    with display:
-        results = train(
-            config,
-            workers=n_workers,
-            checkpoint_dir=out / "checkpoints",
-            resume=resume,
-            progress=display,
-        )
+    finished = len(start) == len(config.algorithms) * len(shards) and all(
+        done >= config.episodes for done in start.values()
+    )
+    if finished:
+        # Nothing left to train: the outputs come from the checkpoints (what the runner would
+        # return), without starting a worker.
+        results = results_from_checkpoints(out, config)
+    else:
+        display = ProgressDisplay(config, shards, start, enabled=show_progress)
+        with display:
+            results = train(
+                config,
+                workers=n_workers,
+                checkpoint_dir=out / "checkpoints",
+                resume=resume,
+                progress=display,
+            )
     info = {"workers": str(n_workers), "seed shards": ", ".join(_shard_name(s) for s in shards)}
-    if start:
+    if finished:
+        info["resumed"] = "training had finished: outputs rewritten from the checkpoints"
+    elif start:
         info["resumed"] = "; ".join(
             f"{a} seeds {_shard_name(list(s))} from episode {d}"
             for (a, s), d in sorted(start.items())
         )
     write_outputs(results, out, run_info=info)
     return out
+
+
+def results_from_checkpoints(out_dir: str | os.PathLike[str], config: ExperimentConfig) -> Results:
+    """The results of a finished run, read back from its shard checkpoints (wall time NaN)."""
+    from coadapt.experiment.runner import AlgorithmResult
+
+    results = Results(config=config, wall_seconds=math.nan)
+    for algorithm in config.algorithms:
+        parts = [
+            load_checkpoint(p)
+            for p in existing_shards(Path(out_dir) / "checkpoints", algorithm).values()
+        ]
+        if not parts:
+            raise CoadaptError(f"{str(out_dir)!r} has no checkpoints of {algorithm}")
+        parts.sort(key=lambda part: part[0]["seeds"][0])
+        for meta, _, _ in parts:
+            if int(meta["episodes_done"]) < config.episodes:
+                raise CoadaptError(
+                    f"{algorithm} seeds {_shard_name(meta['seeds'])} trained only "
+                    f"{meta['episodes_done']} of {config.episodes} episodes; resume the run"
+                )
+        seeds = [int(s) for meta, _, _ in parts for s in meta["seeds"]]
+        metrics = {k: np.concatenate([m[k] for _, _, m in parts], axis=1) for k in parts[0][2]}
+        results.algorithms[algorithm] = AlgorithmResult(algorithm, seeds, metrics)
+    return results
 
 
 def _shard_name(seeds: Sequence[int]) -> str:
@@ -704,7 +739,7 @@ def write_outputs(
         detection_plot=detection_paths["png"].read_bytes(),
         extra_tables=extra,
         config_toml=toml_text,
-        run_time_s=results.wall_seconds,
+        run_time_s=results.wall_seconds if math.isfinite(results.wall_seconds) else None,
         machine=machine_info(facts),
         discussion=discussion(table, optimum, config, paper),
         paper=paper,
