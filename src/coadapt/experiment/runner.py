@@ -301,6 +301,8 @@ def _run_in_processes(jobs: list[tuple], n_procs: int, progress: Progress | None
                         event = events.get(timeout=0.2)
                     except queue.Empty:
                         continue
+                    except (EOFError, BrokenPipeError, ConnectionError):
+                        return  # the manager is gone: progress stops, results still arrive
                     if progress is not None:
                         progress(event)
 
@@ -316,7 +318,7 @@ def _run_in_processes(jobs: list[tuple], n_procs: int, progress: Progress | None
                 while True:  # deliver what arrived after the pump stopped
                     try:
                         event = events.get_nowait()
-                    except queue.Empty:
+                    except (queue.Empty, EOFError, BrokenPipeError, ConnectionError):
                         break
                     if progress is not None:
                         progress(event)
