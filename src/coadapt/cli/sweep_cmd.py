@@ -59,6 +59,12 @@ def sweep_command(
     connect_timeout: float = typer.Option(
         5.0, "--connect-timeout", help="Seconds to wait for the Ray cluster's port."
     ),
+    seeds_per_shard: int | None = typer.Option(
+        None,
+        "--seeds-per-shard",
+        help="Seeds per shard, overriding the file's [sweep] seeds_per_shard (resume with the "
+        "same value).",
+    ),
     dry_run: bool = typer.Option(
         False, "--dry-run", help="Validate and list the cells and shards; run nothing."
     ),
@@ -76,7 +82,7 @@ def sweep_command(
     from coadapt.experiment.sweeps import default_out, load_sweep, run_sweep
     from coadapt.report.html import format_duration
 
-    sweep = load_sweep(file)
+    sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
     root = out if out is not None else default_out(sweep)
     if dry_run:
         typer.echo(

@@ -199,10 +199,13 @@ def sweep_source(name_or_path: str | Path) -> tuple[str, str, Path | None]:
     )
 
 
-def load_sweep(name_or_path: str | Path) -> Sweep:
-    """Read, validate and expand a sweep file (or a shipped sweep by name)."""
+def load_sweep(name_or_path: str | Path, seeds_per_shard: int | None = None) -> Sweep:
+    """Read, validate and expand a sweep file (or a shipped sweep by name).
+
+    ``seeds_per_shard`` overrides the file's ``[sweep] seeds_per_shard``.
+    """
     text, label, folder = sweep_source(name_or_path)
-    return parse_sweep(text, source=label, base_dir=folder)
+    return parse_sweep(text, source=label, base_dir=folder, seeds_per_shard=seeds_per_shard)
 
 
 def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -344,7 +347,12 @@ def _base_data(base: Mapping[str, Any], where: str, base_dir: Path | None) -> di
     return data
 
 
-def parse_sweep(text: str, source: str = "sweep", base_dir: Path | None = None) -> Sweep:
+def parse_sweep(
+    text: str,
+    source: str = "sweep",
+    base_dir: Path | None = None,
+    seeds_per_shard: int | None = None,
+) -> Sweep:
     """Validate a sweep file's text and expand it; any problem is one :class:`CoadaptError`."""
     label = f"sweep {source!r}"
     try:
@@ -367,7 +375,7 @@ def parse_sweep(text: str, source: str = "sweep", base_dir: Path | None = None) 
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
         raise CoadaptError(f"{label}: [sweep] name must be letters, digits, '.', '_' or '-'")
     description = str(meta.get("description", ""))
-    per_shard = meta.get("seeds_per_shard")
+    per_shard = meta.get("seeds_per_shard") if seeds_per_shard is None else seeds_per_shard
     if per_shard is not None and (
         not isinstance(per_shard, int) or isinstance(per_shard, bool) or per_shard < 1
     ):
@@ -769,6 +777,14 @@ def _check_out(root: Path, sweep: Sweep, resume: bool) -> dict[str, Any] | None:
     return None
 
 
+def _previous_cell(previous: dict[str, Any] | None, cell_id: str) -> dict[str, Any] | None:
+    """The cell's entry in the index of an earlier run, if it was marked done there."""
+    for entry in (previous or {}).get("cells", []):
+        if entry.get("cell") == cell_id and entry.get("status") == "done":
+            return dict(entry)
+    return None
+
+
 @dataclass
 class SweepSummary:
     root: Path
@@ -846,20 +862,11 @@ def run_sweep(
             if all(
                 index.shards[s.shard_id]["status"] == "done" for s in sweep.shards_of(cell.cell_id)
             ):
-                done_before = (
-                    previous is not None
-                    and any(
-                        c.get("cell") == cell.cell_id and c.get("status") == "done"
-                        for c in previous.get("cells", [])
-                    )  # fmt: skip
-                    and (root / cell.cell_id / "metrics.parquet").is_file()
-                )
-                if done_before:
-                    prev_cell = next(c for c in previous["cells"] if c["cell"] == cell.cell_id)  # type: ignore[index]
+                before = _previous_cell(previous, cell.cell_id)
+                if before is not None and (root / cell.cell_id / "metrics.parquet").is_file():
+                    # Written in an earlier run (its status is set only after the write).
                     index.cells[cell.cell_id].update(
-                        status="done",
-                        report=prev_cell.get("report"),
-                        seconds=prev_cell.get("seconds"),
+                        status="done", report=before.get("report"), seconds=before.get("seconds")
                     )
                 else:
                     write_cell(root, sweep, cell, index)
