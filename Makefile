@@ -26,8 +26,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
+# The Ray tests run in a pytest process of their own, last: a Ray session that goes down can
+# take its driver process with it, and must not take the rest of the suite along.
 pytest: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -m "not ray"
+	$(BIN)/python -m pytest -m ray
 
 test: lint typecheck pytest
 
