@@ -7,6 +7,7 @@ shared by the local, resume and Ray tests.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -75,6 +76,9 @@ def ray_instance():
     """One local Ray instance (2 CPUs) for the whole test run."""
     ray = pytest.importorskip("ray")
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        with warnings.catch_warnings():
+            # JAX warns about any fork; Ray's daemons are fork+exec'd, which is safe.
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()

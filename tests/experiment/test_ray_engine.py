@@ -14,9 +14,14 @@ import numpy as np
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.engines import RayEngine, ShardJob, ShardOutcome, execute_shard
-from coadapt.experiment.sweeps import (
+from coadapt.experiment.engines import (
+    RayEngine,
+    ShardJob,
+    ShardOutcome,
     check_reachable,
+    execute_shard,
+)
+from coadapt.experiment.sweeps import (
     load_shard_result,
     load_sweep,
     read_index,
@@ -131,7 +136,7 @@ def test_a_silent_host_times_out_within_the_connect_timeout(monkeypatch):
         raise TimeoutError("timed out")
 
     monkeypatch.setattr(socket, "create_connection", never_answers)
-    with pytest.raises(CoadaptError, match=r"timed out within 0\.2 s"):
+    with pytest.raises(CoadaptError, match=r"timed out, waited up to 0\.2 s"):
         check_reachable("10.0.0.1:6379", 0.2)
 
 

@@ -26,7 +26,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -66,6 +66,20 @@ class ShardOutcome:
 
 
 OnResult = Callable[[ShardOutcome], None]
+
+
+class Engine(Protocol):
+    """What ``sweeps.run_sweep`` needs of an engine."""
+
+    name: str
+    #: Whether the workers see the driver's disk (then shards keep chunk checkpoints there).
+    shares_disk: bool
+
+    def start(self) -> None: ...
+
+    def run(self, jobs: Sequence[ShardJob], on_result: OnResult) -> None: ...
+
+    def close(self) -> None: ...
 
 
 def _prepare_worker_env(single_thread: bool) -> None:
@@ -194,6 +208,79 @@ def import_ray() -> Any:
     return ray
 
 
+def ray_endpoint(address: str) -> tuple[str, int] | None:
+    """The TCP endpoint behind a Ray address (``host[:6379]``, ``ray://host[:10001]``, ``auto``).
+
+    ``auto`` is resolved as Ray does (``RAY_ADDRESS``, then the last ``ray start`` on this
+    machine); None when Ray cannot resolve it here (``ray.init`` then reports it).
+    """
+    text = address.strip()
+    if text == "auto":
+        text = os.environ.get("RAY_ADDRESS", "").strip() or text
+    if text == "auto":
+        try:
+            from ray._private.services import canonicalize_bootstrap_address
+        except Exception:  # pragma: no cover - private API moved: let ray.init decide
+            return None
+        try:
+            resolved = canonicalize_bootstrap_address("auto")
+        except ConnectionError:
+            raise CoadaptError(
+                "--address auto: no running Ray cluster found on this machine; start one with "
+                "`ray start --head`, or pass --address HEAD:6379 (or leave --address out to "
+                "start a local Ray instance)"
+            ) from None
+        if not resolved:
+            return None
+        text = resolved
+    default_port = 6379
+    if text.startswith("ray://"):
+        text, default_port = text[len("ray://") :], 10001
+    text = text.split("/", 1)[0]
+    if text.startswith("["):  # [ipv6]:port
+        host, _, rest = text[1:].partition("]")
+        port_text = rest.removeprefix(":")
+    elif text.count(":") == 1:
+        host, port_text = text.split(":")
+    else:
+        host, port_text = text, ""
+    if not host:
+        raise CoadaptError(
+            f"--address {address!r}: no host; use HOST:6379, ray://HOST:10001 or auto"
+        )
+    try:
+        port = int(port_text) if port_text else default_port
+    except ValueError:
+        raise CoadaptError(
+            f"--address {address!r}: the port {port_text!r} is not a number"
+        ) from None
+    return host, port
+
+
+def check_reachable(address: str, timeout: float) -> None:
+    """Fail within ``timeout`` seconds, in one line, if nothing listens at the Ray address.
+
+    ``ray.init`` on a dead GCS address was still retrying after 100 s (Ray 2.61), and it takes
+    30 s to give up on a dead ``ray://`` client address, so the sweep probes the TCP port first.
+    """
+    endpoint = ray_endpoint(address)
+    if endpoint is None:
+        return
+    host, port = endpoint
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        if isinstance(exc, TimeoutError | socket.timeout):
+            reason = "timed out"
+        raise CoadaptError(
+            f"cannot reach the Ray cluster at {address} ({host}:{port}: {reason.lower()}, "
+            f"waited up to {timeout:g} s); start its head with `ray start --head`, or check "
+            "--address"
+        ) from None
+
+
 class RayEngine:
     """Shards as Ray tasks on an existing cluster (``address``) or a local Ray instance.
 
@@ -235,8 +322,6 @@ class RayEngine:
 
     def start(self) -> None:
         """Connect (or start a local instance); a one-line error and nothing started if not."""
-        from coadapt.experiment.sweeps import check_reachable
-
         ray = import_ray()
         self._ray = ray
         if self.address is not None:

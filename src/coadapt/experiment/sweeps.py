@@ -32,9 +32,7 @@ import io
 import itertools
 import json
 import math
-import os
 import re
-import socket
 import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
@@ -42,7 +40,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import BaseModel
@@ -57,6 +55,9 @@ from coadapt.experiment.config import (
     validate,
 )
 from coadapt.experiment.runner import AlgorithmResult, Results, config_fingerprint
+
+if TYPE_CHECKING:
+    from coadapt.experiment.engines import Engine
 
 #: The tables a sweep file may have.
 SWEEP_TABLES = ("sweep", "base", "grid", "scenarios")
@@ -806,7 +807,7 @@ class SweepSummary:
 def run_sweep(
     sweep: Sweep,
     out: str | Path,
-    engine: Any,
+    engine: Engine,
     *,
     resume: bool = False,
     progress: Progress | None = None,
@@ -970,83 +971,6 @@ def run_sweep(
         shard_cpu_seconds=shard_cpu_seconds,
         seed_episodes_run=seed_episodes,
     )
-
-
-# ============================================================================================
-# Reaching a Ray cluster
-# ============================================================================================
-
-
-def ray_endpoint(address: str) -> tuple[str, int] | None:
-    """The TCP endpoint behind a Ray address (``host[:6379]``, ``ray://host[:10001]``, ``auto``).
-
-    ``auto`` is resolved as Ray does (``RAY_ADDRESS``, then the last ``ray start`` on this
-    machine); None when Ray cannot resolve it here (``ray.init`` then reports it).
-    """
-    text = address.strip()
-    if text == "auto":
-        text = os.environ.get("RAY_ADDRESS", "").strip() or text
-    if text == "auto":
-        try:
-            from ray._private.services import canonicalize_bootstrap_address
-        except Exception:  # pragma: no cover - private API moved: let ray.init decide
-            return None
-        try:
-            resolved = canonicalize_bootstrap_address("auto")
-        except ConnectionError:
-            raise CoadaptError(
-                "--address auto: no running Ray cluster found on this machine; start one with "
-                "`ray start --head`, or pass --address HEAD:6379 (or leave --address out to "
-                "start a local Ray instance)"
-            ) from None
-        if not resolved:
-            return None
-        text = resolved
-    default_port = 6379
-    if text.startswith("ray://"):
-        text, default_port = text[len("ray://") :], 10001
-    text = text.split("/", 1)[0]
-    if text.startswith("["):  # [ipv6]:port
-        host, _, rest = text[1:].partition("]")
-        port_text = rest.removeprefix(":")
-    elif text.count(":") == 1:
-        host, port_text = text.split(":")
-    else:
-        host, port_text = text, ""
-    if not host:
-        raise CoadaptError(
-            f"--address {address!r}: no host; use HOST:6379, ray://HOST:10001 or auto"
-        )
-    try:
-        port = int(port_text) if port_text else default_port
-    except ValueError:
-        raise CoadaptError(
-            f"--address {address!r}: the port {port_text!r} is not a number"
-        ) from None
-    return host, port
-
-
-def check_reachable(address: str, timeout: float) -> None:
-    """Fail within ``timeout`` seconds, in one line, if nothing listens at the Ray address.
-
-    ``ray.init`` on a dead GCS address retries for about two minutes (and 30 s for a
-    ``ray://`` client address) before it gives up, so the sweep probes the TCP port first.
-    """
-    endpoint = ray_endpoint(address)
-    if endpoint is None:
-        return
-    host, port = endpoint
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            pass
-    except OSError as exc:
-        reason = exc.strerror or type(exc).__name__
-        if isinstance(exc, TimeoutError | socket.timeout):
-            reason = "timed out"
-        raise CoadaptError(
-            f"cannot reach the Ray cluster at {address} ({host}:{port}: {reason} within "
-            f"{timeout:g} s); start its head with `ray start --head`, or check --address"
-        ) from None
 
 
 # ============================================================================================
