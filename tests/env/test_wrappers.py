@@ -188,8 +188,8 @@ def test_unknown_and_missing_agents_are_clear_errors() -> None:
 
 
 def test_bad_construction_and_use_are_clear_errors() -> None:
-    with pytest.raises(CoadaptError, match="unknown render_mode 'human'"):
-        wrappers.parallel_env(render_mode="human")
+    with pytest.raises(CoadaptError, match="unknown render_mode 'rgb'; use None, 'ansi'"):
+        wrappers.parallel_env(render_mode="rgb")
     with pytest.raises(CoadaptError, match="unknown layout"):
         wrappers.parallel_env(layout="nowhere")
     with pytest.raises(CoadaptError, match="unknown malfunction"):
@@ -257,13 +257,13 @@ def test_gymnasium_make(env_id: str) -> None:
     obs, info = env.reset(seed=0)
     assert isinstance(obs, tuple) and len(obs) == 4
     assert env.observation_space.contains(obs)
-    assert info == {"resources_left": 4, "resources_consumed": 0}
+    assert info == {"resources_left": 4}
     obs, rewards, terminated, truncated, info = env.step([2, 4, 4, 4])
     assert env.observation_space.contains(obs)
     assert isinstance(rewards, list) and len(rewards) == 4
     assert all(type(r) is float for r in rewards)
     assert type(terminated) is bool and type(truncated) is bool
-    assert set(info) == {"resources_left", "resources_consumed"}
+    assert info == {"resources_left": 4}
     env.close()
 
 
@@ -304,15 +304,17 @@ def test_gym_step_errors() -> None:
 def test_gymma_style_use() -> None:
     """What EPyMARL's ``envs/gymma.py`` does with the env, step by step."""
     time_limit = 25
-    env = gymnasium.make("coadapt/GridWorld-Paper-v0", max_episode_steps=time_limit)
+    env = gymnasium.make("coadapt:coadapt/GridWorld-Paper-v0")
     env = gymnasium.wrappers.TimeLimit(env, max_episode_steps=time_limit)
     n_agents = env.unwrapped.n_agents
     longest_action_space = max(env.action_space, key=lambda x: x.n)
     longest_observation_space = max(env.observation_space, key=lambda x: x.shape)
     assert (n_agents, longest_action_space.n, flatdim(longest_observation_space)) == (4, 5, 12)
+    # gymma's get_state_size: the env's state_size if it has one, else n * obs; its get_state
+    # is always the concatenation, so a state_size would have to equal n * obs anyway.
+    assert not hasattr(env.unwrapped, "state_size")
     env.unwrapped.seed(5)  # gymma tries the old seed() first
     obs, _ = env.reset()
-    stats: dict[str, float] = {}
     returns = np.zeros(n_agents)
     rng = np.random.default_rng(0)
     steps = 0
@@ -326,10 +328,8 @@ def test_gymma_style_use() -> None:
         if done or truncated:
             break
     assert steps <= time_limit
-    # gymma adds info values up over episodes: they must be numbers.
-    stats.update({k: stats.get(k, 0) + info.get(k, 0) for k in set(stats) | set(info)})
-    assert set(stats) == {"resources_left", "resources_consumed"}
     assert returns.shape == (4,)
+    assert all(isinstance(v, (int, float, bool)) for v in info.values())
 
 
 def test_gym_seed_reproduces_erratic_runs() -> None:

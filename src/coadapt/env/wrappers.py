@@ -1,13 +1,13 @@
-"""Standard interfaces over the functional core: a PettingZoo ``ParallelEnv`` and a Gymnasium
-multi-agent ``Env`` in the form EPyMARL's ``gymma`` wrapper loads.
+"""Standard interfaces over the functional core: a PettingZoo ``ParallelEnv`` (and its AEC
+view), and a Gymnasium multi-agent ``Env`` in the form EPyMARL's ``gymma`` wrapper loads.
 
 Both hold an :class:`~coadapt.env.core.EnvState` and call one jitted
 :func:`coadapt.env.core.step`, shared by every instance in the process (params travel as an
 argument, so a new instance, layout of the same shape or malfunction never recompiles).
 
-EPyMARL: ``env_args.key="coadapt/GridWorld-Paper-v0"`` (or
-``"coadapt.env.wrappers:coadapt/GridWorld-v0"`` so that gymnasium imports this module first) and
-``env_args.time_limit`` equal to the env's ``max_steps`` (25 for the paper's world).
+EPyMARL: ``env_args.key="coadapt:coadapt/GridWorld-Paper-v0"`` (the ``coadapt:`` prefix makes
+gymnasium import coadapt, which registers the ids) and ``env_args.time_limit=25``, the env's
+``max_steps``. The full command line is in docs/interop.md.
 """
 
 from __future__ import annotations
@@ -21,26 +21,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
 
+import coadapt
 from coadapt.env import core, render, rules
 from coadapt.errors import CoadaptError
 
-RENDER_MODES = ("ansi", "rgb_array")
+#: ``human`` prints the text frame (:func:`render.render_text`) to stdout on every reset and
+#: step, so a team evaluated by another library (EPyMARL's ``evaluate=True``) can be watched.
+RENDER_MODES = ("ansi", "rgb_array", "human")
 ENV_NAME = "coadapt_gridworld_v0"
 
-#: Gymnasium ids registered by :func:`register_envs` with their constructor kwargs.
-GYM_IDS: dict[str, dict[str, Any]] = {
-    "coadapt/GridWorld-v0": {},
-    # The paper's world before the malfunction (section "Environment", Fig. 1a).
-    "coadapt/GridWorld-Paper-v0": {"layout": "paper", "max_steps": 25},
-    # ... and after it: the green agent (agent_3) can no longer move (section "Results").
-    "coadapt/GridWorld-Paper-Immobile-v0": {
-        "layout": "paper",
-        "max_steps": 25,
-        "malfunctions": {"agent_3": "immobile"},
-    },
-}
+#: Gymnasium ids with their constructor kwargs, registered on ``import coadapt``.
+GYM_IDS = coadapt.GYM_IDS
+
+#: Keys of the Gymnasium env's ``info`` on the step that ends an episode, and only there:
+#: EPyMARL reads the last step's ``info`` once per episode, a per-step logger never sees them.
+EPISODE_INFO_KEYS = ("episode_limit", "episode_resources_consumed")
 
 
 def _step_and_pack(
@@ -146,7 +144,7 @@ class _GridWorldCore:
     ) -> None:
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise CoadaptError(
-                f"unknown render_mode {render_mode!r}; use None, 'ansi' or 'rgb_array'"
+                f"unknown render_mode {render_mode!r}; use None, 'ansi', 'rgb_array' or 'human'"
             )
         self.render_mode = render_mode
         self.params = core.make_params(layout, max_steps=max_steps, malfunctions=malfunctions)
@@ -174,6 +172,7 @@ class _GridWorldCore:
         obs, positions = jax.device_get((obs, self._state.positions))
         self._obs = obs
         self._positions = [(int(r), int(c)) for r, c in positions.tolist()]
+        self._render_human()
         return self._obs
 
     def _step_core(self, joint: list[int]) -> _Unpacked:
@@ -184,7 +183,12 @@ class _GridWorldCore:
         )
         out = _unpack(np.asarray(packed), self.params.obs_dim, self.n_agents)
         self._obs, self._positions = out.obs, out.positions
+        self._render_human()
         return out
+
+    def _render_human(self) -> None:
+        if self.render_mode == "human" and self._state is not None:
+            print(render.render_text(self.params, self._state), flush=True)
 
     def state(self) -> np.ndarray:
         """The global state for mixers: the same flat vector as every agent's observation."""
@@ -206,9 +210,12 @@ class _GridWorldCore:
         return list(self._positions)
 
     def render(self) -> str | np.ndarray | None:
-        """``ansi``: :func:`render.render_text`; ``rgb_array``: :func:`render.render_rgb`."""
+        """``ansi``: :func:`render.render_text`; ``rgb_array``: :func:`render.render_rgb`;
+        ``human``: ``None``, the frame was already printed by ``reset`` or ``step``."""
         if self.render_mode is None:
             gymnasium.logger.warn("render() called with render_mode=None; nothing to render")
+            return None
+        if self.render_mode == "human":
             return None
         if self.render_mode == "ansi":
             return render.render_text(self.params, self.env_state)
@@ -340,14 +347,30 @@ def parallel_env(
     )
 
 
+def aec_env(
+    layout: str = "paper",
+    max_steps: int | None = None,
+    malfunctions: Mapping[str, str] | None = None,
+    render_mode: str | None = None,
+) -> AECEnv:
+    """The same world as a PettingZoo ``AECEnv``: agents choose in turn, and the joint step runs
+    once the last live agent has chosen (PettingZoo's own ``parallel_to_aec``, which passes
+    ``api_test`` on this env; the moves are simultaneous, as in the paper)."""
+    return parallel_to_aec(parallel_env(layout, max_steps, malfunctions, render_mode))
+
+
 class GridWorldGymEnv(_GridWorldCore, gymnasium.Env):
     """The grid world as one Gymnasium env over all agents, as EPyMARL's ``gymma`` expects.
 
     ``action_space`` is a ``Tuple`` of ``Discrete(5)``, ``observation_space`` a ``Tuple`` of
     ``Box``; ``step(actions)`` returns ``(obs tuple, rewards list, terminated, truncated,
-    info)``. EPyMARL sums ``info`` values over episodes, so ``info`` holds only numbers
-    (``resources_left``, ``resources_consumed``); per-agent detail is in :meth:`positions`.
-    No ``state_size`` attribute: gymma's ``get_state`` concatenates the observations.
+    info)``. ``info`` holds numbers only, as EPyMARL adds them up: ``resources_left`` on every
+    step and, on the step that ends the episode only, ``episode_limit`` (``True`` on truncation,
+    so EPyMARL bootstraps there as our trainer does) and ``episode_resources_consumed``.
+
+    :meth:`get_state` is the global state, once (``state_space``, ``2 n + R`` values).
+    Deliberately no ``state_size``: gymma's own ``get_state`` always concatenates the
+    observations, and a ``state_size`` that disagrees with it breaks its replay buffer.
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 3}
@@ -368,6 +391,11 @@ class GridWorldGymEnv(_GridWorldCore, gymnasium.Env):
             [spaces.Discrete(rules.N_ACTIONS) for _ in range(self.n_agents)]
         )
         self.agent_ids = core.agent_ids(self.n_agents)
+        self.state_space = spaces.Box(0.0, 1.0, box.shape, np.float32)
+
+    def get_state(self) -> np.ndarray:
+        """The global state for mixers, once (the same vector as every agent's observation)."""
+        return self.state()
 
     def seed(self, seed: int | None = None) -> list[int | None]:
         """Old-style seeding (gymma calls it): the next ``reset`` starts from this seed."""
@@ -382,7 +410,7 @@ class GridWorldGymEnv(_GridWorldCore, gymnasium.Env):
         del options
         super().reset(seed=seed)
         obs = self._reset_core(seed)
-        info = {"resources_left": self.params.n_resources, "resources_consumed": 0}
+        info = {"resources_left": self.params.n_resources}
         return tuple(obs.copy() for _ in range(self.n_agents)), info
 
     def step(  # type: ignore[override]
@@ -400,23 +428,20 @@ class GridWorldGymEnv(_GridWorldCore, gymnasium.Env):
             )
         joint = [_check_action(self.agent_ids[k], a) for k, a in enumerate(values)]
         out = self._step_core(joint)
-        info = {"resources_left": out.resources_left, "resources_consumed": sum(out.consumed)}
+        info: dict[str, Any] = {"resources_left": out.resources_left}
+        if out.terminated or out.truncated:
+            # Every episode starts with all resources unconsumed.
+            info["episode_resources_consumed"] = self.params.n_resources - out.resources_left
+            info["episode_limit"] = out.truncated
         observations = tuple(out.obs.copy() for _ in range(self.n_agents))
         return observations, out.rewards.tolist(), out.terminated, out.truncated, info
 
 
 def register_envs() -> None:
-    """Register :data:`GYM_IDS` with gymnasium; calling it again does nothing."""
-    for env_id, kwargs in GYM_IDS.items():
-        if env_id in gymnasium.registry:
-            continue
-        gymnasium.register(
-            id=env_id,
-            entry_point="coadapt.env.wrappers:GridWorldGymEnv",
-            kwargs=dict(kwargs),
-            # The passive checker expects one scalar reward; this env returns one per agent.
-            disable_env_checker=True,
-        )
+    """Register :data:`GYM_IDS` with gymnasium; calling it again does nothing.
+
+    ``import coadapt`` already does this; the call stays for code written against it."""
+    coadapt.register_gym_envs()
 
 
 register_envs()
