@@ -1,9 +1,58 @@
-"""Shared test setup: headless matplotlib and single-threaded, deterministic XLA."""
+"""Shared test setup: headless matplotlib, single-threaded deterministic XLA, one compile.
+
+JAX's persistent compilation cache lives in a temporary folder for the session (set before
+JAX is imported, and handed to every CLI subprocess), so each trainer is compiled once per
+session, whichever process asks first. The session fixtures here (``cli_env``, ``tiny_run``)
+are shared by the CLI and the experiment tests.
+"""
+
+from __future__ import annotations
 
 import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 )
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+_CACHE = Path(tempfile.mkdtemp(prefix="coadapt-jax-cache-"))
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def cli_env() -> dict:
+    """Environment of a CLI subprocess: CPU, headless, single-threaded XLA, the shared cache."""
+    from coadapt.experiment.shards import SINGLE_THREAD_XLA
+
+    env = dict(os.environ)
+    env.update(
+        JAX_PLATFORMS="cpu",
+        MPLBACKEND="Agg",
+        XLA_FLAGS=SINGLE_THREAD_XLA,
+        JAX_COMPILATION_CACHE_DIR=os.environ["JAX_COMPILATION_CACHE_DIR"],
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        PYTHONWARNINGS="ignore",
+    )
+    return env
+
+
+@pytest.fixture(scope="session")
+def tiny_run(cli_env: dict, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished `coadapt reproduce --preset tiny --workers 2` run folder (one per session)."""
+    from tests.helpers import coadapt
+
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    result = coadapt("reproduce", "--preset", "tiny", "--out", out, "--workers", "2", env=cli_env)
+    assert result.returncode == 0, result.stderr[-4000:]
+    assert "Table I" in result.stdout
+    return out

@@ -23,86 +23,15 @@ import pandas as pd
 import pytest
 from PIL import Image, ImageSequence
 
-from coadapt.cli import main
-from coadapt.experiment import runner
+from coadapt.experiment import checkpoints
 from coadapt.experiment.config import load_config
 from coadapt.experiment.metrics import COLUMNS
 from coadapt.report.tables import TABLE_COLUMNS
+from tests.helpers import assert_refused, coadapt, run_main
 
 LABELS = ["blue", "red", "orange", "green"]
 TINY = load_config(preset="tiny")
 MALFUNCTION = TINY.malfunctions[0].episode
-
-
-# ----- shared fixtures (also used by test_train_cli.py and tests/experiment/test_pipeline.py) --
-@pytest.fixture(scope="session")
-def cli_env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """Environment of a CLI subprocess: CPU, headless, single-threaded XLA, a shared cache."""
-    cache = getattr(request.config, "cache", None)
-    folder = (
-        Path(cache.mkdir("coadapt-jax-compilation-cache"))
-        if cache is not None
-        else tmp_path_factory.mktemp("jax-cache")
-    )
-    env = dict(os.environ)
-    env.update(
-        JAX_PLATFORMS="cpu",
-        MPLBACKEND="Agg",
-        XLA_FLAGS=runner.SINGLE_THREAD_XLA,
-        JAX_COMPILATION_CACHE_DIR=str(folder),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        PYTHONWARNINGS="ignore",
-    )
-    return env
-
-
-def coadapt(*args: str | Path, env: dict, timeout: float = 900) -> subprocess.CompletedProcess:
-    """``python -m coadapt ARGS`` in a subprocess."""
-    return subprocess.run(
-        [sys.executable, "-m", "coadapt", *map(str, args)],
-        env=env, capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
-
-
-#: The finished tiny run of this session (both fixture copies, see test_pipeline, share it).
-_TINY_RUNS: dict[str, Path] = {}
-
-
-@pytest.fixture(scope="session")
-def tiny_run(cli_env: dict, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A finished `coadapt reproduce --preset tiny --workers 2` run folder."""
-    if "tiny" not in _TINY_RUNS:
-        out = tmp_path_factory.mktemp("tiny") / "run"
-        result = coadapt(
-            "reproduce", "--preset", "tiny", "--out", out, "--workers", "2", env=cli_env
-        )
-        assert result.returncode == 0, result.stderr[-4000:]
-        assert "Table I" in result.stdout
-        _TINY_RUNS["tiny"] = out
-    return _TINY_RUNS["tiny"]
-
-
-def run_main(
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str | Path
-) -> tuple[int, str, str]:
-    """The CLI's ``main()`` in-process: (exit status, stdout, stderr)."""
-    monkeypatch.setattr(sys, "argv", ["coadapt", *map(str, args)])
-    with pytest.raises(SystemExit) as exit_info:
-        main()
-    captured = capsys.readouterr()
-    code = exit_info.value.code
-    return (code if isinstance(code, int) else 1), captured.out, captured.err
-
-
-def assert_refused(code: int, err: str, *needles: str) -> None:
-    """Exit status 2 and one stderr line, no traceback, that names the problem."""
-    assert code == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("coadapt: error: ")
-    assert "Traceback" not in err
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -119,11 +48,11 @@ def test_reproduce_writes_every_output(tiny_run: Path) -> None:
     for algorithm in TINY.algorithms:
         for seed in TINY.seed_list:  # two workers: one shard per seed
             ckpt = tiny_run / "checkpoints" / algorithm / f"seeds-{seed}-{seed}.npz"
-            meta, _, metrics = runner.load_checkpoint(ckpt)
+            meta, _, metrics = checkpoints.load_checkpoint(ckpt)
             assert meta["episodes_done"] == TINY.episodes
             assert metrics["train_reward"].shape == (TINY.episodes, 1, 4)
-            snap = runner.snapshot_path(ckpt, MALFUNCTION)
-            assert runner.load_params_snapshot(snap)[0]["episodes_done"] == MALFUNCTION
+            snap = checkpoints.snapshot_path(ckpt, MALFUNCTION)
+            assert checkpoints.load_params_snapshot(snap)[0]["episodes_done"] == MALFUNCTION
     leftovers = [p for p in tiny_run.rglob("*") if ".tmp" in p.name]
     assert leftovers == []
 
@@ -187,7 +116,7 @@ def test_config_toml_round_trips_with_provenance(tiny_run: Path) -> None:
     text = (tiny_run / "config.toml").read_text()
     assert text.startswith("# coadapt experiment config")
     assert "# provenance: coadapt " in text
-    assert f"# fingerprint: {runner.config_fingerprint(TINY)}" in text
+    assert f"# fingerprint: {checkpoints.config_fingerprint(TINY)}" in text
     assert load_config(tiny_run / "config.toml") == TINY
 
 
@@ -237,7 +166,9 @@ def test_evaluate_writes_per_agent_intervals(
         assert by_agent["team"] == pytest.approx(by_agent[LABELS].sum())
 
     # The snapshot at the malfunction episode is evaluated in the healthy world.
-    snap = runner.snapshot_path(tiny_run / "checkpoints" / "vdn" / "seeds-0-0.npz", MALFUNCTION)
+    snap = checkpoints.snapshot_path(
+        tiny_run / "checkpoints" / "vdn" / "seeds-0-0.npz", MALFUNCTION
+    )
     code, out, err = run_main(
         monkeypatch, capsys, "evaluate", tiny_run, "--episodes", "3", "--checkpoint", snap
     )
@@ -361,10 +292,10 @@ def test_a_checkpoint_of_another_config_is_refused(
 ) -> None:
     out = _resumable_copy(tiny_run, tmp_path / "run")
     ckpt = out / "checkpoints" / "vdn" / "seeds-0-0.npz"
-    meta, leaves, metrics = runner.load_checkpoint(ckpt)
+    meta, leaves, metrics = checkpoints.load_checkpoint(ckpt)
     other = load_config(preset="tiny", overrides=["learning.lr=0.01"])
-    meta["fingerprint"] = runner.config_fingerprint(other)
-    runner.save_checkpoint(ckpt, meta, leaves, metrics)
+    meta["fingerprint"] = checkpoints.config_fingerprint(other)
+    checkpoints.save_checkpoint(ckpt, meta, leaves, metrics)
     code, _, err = run_main(
         monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
     )

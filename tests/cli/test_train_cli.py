@@ -9,13 +9,7 @@ import pandas as pd
 import pytest
 
 from coadapt.experiment.config import preset_text
-
-from . import test_reproduce_cli as reproduce_tests
-from .test_reproduce_cli import assert_refused, coadapt, run_main
-
-# The session fixtures of the reproduce tests (one tiny run for the whole session).
-cli_env = reproduce_tests.cli_env
-tiny_run = reproduce_tests.tiny_run
+from tests.helpers import assert_refused, coadapt, run_main
 
 
 def test_train_resumes_a_finished_run_from_its_config_toml(

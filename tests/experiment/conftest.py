@@ -52,6 +52,30 @@ malfunction.stagger = 50
 """
 
 
+#: A run small enough to train in seconds: one algorithm, 2 seeds, 40 episodes in 2 chunks.
+SMALL_RUN = [
+    "episodes=40",
+    "seeds=2",
+    "algorithms=['ca-vdn']",
+    "network.hidden=[16]",
+    "learning.buffer_size=200",
+    "learning.updates_per_episode=2",
+    "exploration.decay_episodes=10",
+    "evaluation.test_every=10",
+    "trigger.mode='oracle'",
+    "malfunctions=[{agent='agent_3', type='immobile', episode=25}]",
+    "run.chunk_episodes=20",
+]
+
+
+@pytest.fixture(scope="session")
+def small_config():
+    """Factory: the small run's config with extra overrides (``small_config("seeds=3")``)."""
+    from coadapt.experiment.config import load_config
+
+    return lambda *extra: load_config(preset="paper", overrides=SMALL_RUN + list(extra))
+
+
 @pytest.fixture(scope="session")
 def tiny_sweep_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("sweep-file") / "tiny.toml"
@@ -63,7 +87,7 @@ def tiny_sweep_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def local_run(tiny_sweep_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The tiny sweep, uninterrupted, on the local engine with two worker processes."""
     from coadapt.experiment.engines import LocalEngine
-    from coadapt.experiment.sweeps import load_sweep, run_sweep
+    from coadapt.experiment.sweep import load_sweep, run_sweep
 
     out = tmp_path_factory.mktemp("local") / "out"
     summary = run_sweep(load_sweep(tiny_sweep_file), out, LocalEngine(workers=2))

@@ -14,15 +14,10 @@ import numpy as np
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.engines import (
-    RayEngine,
-    ShardJob,
-    ShardOutcome,
-    check_reachable,
-    execute_shard,
-)
-from coadapt.experiment.sweeps import (
-    load_shard_result,
+from coadapt.experiment.checkpoints import load_shard_result
+from coadapt.experiment.engines import ShardJob, ShardOutcome, execute_shard
+from coadapt.experiment.ray_engine import RayEngine, check_reachable
+from coadapt.experiment.sweep import (
     load_sweep,
     read_index,
     run_sweep,
@@ -110,16 +105,18 @@ def test_an_unreachable_cluster_fails_fast_and_starts_nothing(scheme, tiny_sweep
     assert not out.exists()
 
 
+@pytest.mark.parametrize("command", ["sweep", "reproduce"])
 def test_the_cli_reports_an_unreachable_cluster_in_one_line(
-    tiny_sweep_file, tmp_path, monkeypatch, capsys
+    command, tiny_sweep_file, tmp_path, monkeypatch, capsys
 ):
     from coadapt.cli import main
 
     out = tmp_path / "out"
     address = f"127.0.0.1:{closed_port()}"
+    what = [str(tiny_sweep_file)] if command == "sweep" else ["--preset", "tiny"]
     monkeypatch.setattr(
         sys, "argv",
-        ["coadapt", "sweep", str(tiny_sweep_file), "--out", str(out), "--engine", "ray",
+        ["coadapt", command, *what, "--out", str(out), "--engine", "ray",
          "--address", address, "--connect-timeout", "1"],
     )  # fmt: skip
     with pytest.raises(SystemExit) as info:
@@ -150,3 +147,28 @@ def test_auto_without_a_cluster_says_how_to_start_one(monkeypatch):
     monkeypatch.setattr(services, "canonicalize_bootstrap_address", nothing_running)
     with pytest.raises(CoadaptError, match="ray start --head"):
         check_reachable("auto", 1.0)
+
+
+# ----- coadapt reproduce --engine ray: a run folder is a one-cell sweep on any engine ---------
+def test_a_run_folder_on_ray_equals_the_local_run(ray_instance, small_config, tmp_path):
+    """The same run folder from Ray tasks (checkpoints returned to the driver, no shared disk)
+    as from the local engine: the same metrics and checkpoints, so evaluate/render work."""
+    import pandas as pd
+
+    from coadapt.experiment.checkpoints import load_checkpoint, snapshot_path
+    from coadapt.experiment.run import run_experiment
+
+    config = small_config()
+    local = run_experiment(config, tmp_path / "local", workers=2, show_progress=False)
+    ray = run_experiment(
+        config, tmp_path / "ray", workers=2, show_progress=False, engine=RayEngine(workers=2)
+    )
+    a = pd.read_parquet(local / "metrics.parquet").drop(columns=["loss", "relation_row"])
+    b = pd.read_parquet(ray / "metrics.parquet").drop(columns=["loss", "relation_row"])
+    pd.testing.assert_frame_equal(a, b)
+    for seed in config.seed_list:
+        path = ray / "checkpoints" / "ca-vdn" / f"seeds-{seed}-{seed}.npz"
+        assert load_checkpoint(path)[0]["episodes_done"] == config.episodes
+        assert snapshot_path(path, 25).is_file()
+    assert "ray" in (ray / "report.html").read_text()
+    assert not list(ray.rglob("*.tmp"))

@@ -16,18 +16,11 @@ import pandas as pd
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.engines import LocalEngine, import_ray, make_engine
-from coadapt.experiment.runner import config_fingerprint
-from coadapt.experiment.sweeps import (
-    INDEX_COLUMNS,
-    load_shard_result,
-    load_sweep,
-    parse_sweep,
-    read_index,
-    run_sweep,
-)
-
-from .conftest import TINY_SWEEP
+from coadapt.experiment.checkpoints import config_fingerprint, load_shard_result
+from coadapt.experiment.engines import LocalEngine, make_engine
+from coadapt.experiment.ray_engine import import_ray
+from coadapt.experiment.sweep import load_sweep, parse_sweep, read_index, run_sweep
+from coadapt.experiment.sweep.store import INDEX_COLUMNS
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -37,8 +30,8 @@ def expand(text: str):
 
 
 # ----- expansion -----------------------------------------------------------------------------
-def test_tiny_sweep_expands_into_cells_and_shards():
-    sweep = expand(TINY_SWEEP)
+def test_tiny_sweep_expands_into_cells_and_shards(tiny_sweep_file):
+    sweep = expand(tiny_sweep_file.read_text())
     assert [c.cell_id for c in sweep.cells] == ["one-fail", "two-fail"]
     assert [s.shard_id for s in sweep.shards] == [
         "one-fail/vdn/seeds-0-1",
@@ -336,14 +329,30 @@ def test_resume_of_a_finished_sweep_runs_nothing(local_run, tmp_path, tiny_sweep
     assert {p: p.stat().st_mtime_ns for p in copy.rglob("shards/*.npz")} == before
 
 
-def test_an_existing_sweep_folder_needs_resume_and_the_same_file(local_run, tmp_path):
+def test_an_existing_sweep_folder_needs_resume_and_the_same_file(
+    local_run, tmp_path, tiny_sweep_file
+):
+    text = tiny_sweep_file.read_text()
     copy = tmp_path / "copy"
     shutil.copytree(local_run, copy)
-    with pytest.raises(CoadaptError, match="pass --resume"):
-        run_sweep(expand(TINY_SWEEP), copy, LocalEngine(1))
-    changed = expand(TINY_SWEEP.replace("episodes = 200", "episodes = 250"))
+    with pytest.raises(CoadaptError, match=r"not empty; add --resume to continue the sweep"):
+        run_sweep(expand(text), copy, LocalEngine(1))
+    changed = expand(text.replace("episodes = 200", "episodes = 250"))
     with pytest.raises(CoadaptError, match="different sweep file"):
         run_sweep(changed, copy, LocalEngine(1), resume=True)
+
+
+def test_the_out_guard_refuses_what_is_not_a_sweep_folder(tmp_path, tiny_sweep_file):
+    """The run folders' guard (rundir.guard_out_dir), for sweeps: nothing is written."""
+    sweep = expand(tiny_sweep_file.read_text())
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(CoadaptError, match="not empty; add --resume"):
+        run_sweep(sweep, tmp_path, LocalEngine(1))
+    with pytest.raises(CoadaptError, match=r"holds no coadapt sweep \(no index.json\)"):
+        run_sweep(sweep, tmp_path, LocalEngine(1), resume=True)
+    with pytest.raises(CoadaptError, match="is a file; give a folder"):
+        run_sweep(sweep, tmp_path / "notes.txt", LocalEngine(1))
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
 
 
 def test_resume_after_sigkill_matches_an_uninterrupted_run(local_run, tiny_sweep_file, tmp_path):

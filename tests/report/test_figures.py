@@ -13,6 +13,7 @@ from matplotlib.colors import to_hex
 from matplotlib.figure import Figure
 
 from coadapt.errors import CoadaptError
+from coadapt.relations import RelationalNetwork
 from coadapt.report import figures, tables
 
 LEGEND = ["Blue Agent", "Red Agent", "Orange Agent", "Green Agent"]
@@ -122,8 +123,7 @@ def test_relations_inset(small: pd.DataFrame) -> None:
 
 
 def test_relations_inset_with_the_real_network(small: pd.DataFrame) -> None:
-    relations = pytest.importorskip("coadapt.relations")
-    network = relations.RelationalNetwork.self_interested(4)
+    network = RelationalNetwork.self_interested(4)
     fig = figures.learning_curves(small, malfunction_episode=300, relations={"vdn": network})
     (inset,) = fig.axes[0].child_axes
     assert len(inset.patches) > 0

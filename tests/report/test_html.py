@@ -13,7 +13,7 @@ import pytest
 from matplotlib.figure import Figure
 
 from coadapt.errors import CoadaptError
-from coadapt.report import html, tables
+from coadapt.report import claims, html, run_report, tables
 
 LABELS = ["blue", "red", "orange", "green"]
 OPTIMAL = {
@@ -34,10 +34,10 @@ def _small_figure() -> Figure:
 
 
 def _report_sections(table: pd.DataFrame, detections: pd.DataFrame) -> list[html.Section]:
-    return html.reproduction_sections(
+    return run_report.reproduction_sections(
         table=table,
         figures={"Learning curves": _small_figure()},
-        verdicts=html.verdicts_vs_paper(table),
+        verdicts=claims.verdicts_vs_paper(table),
         detections=detections,
         config_toml='[experiment]\nname = "<paper & co>"\nseeds = 10\n',
         run_time_s=3723.4,
@@ -91,8 +91,11 @@ def test_report_is_deterministic_and_atomic(
     table: pd.DataFrame, detections: pd.DataFrame, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     sections = _report_sections(table, detections)
-    assert html.render_report("R", sections) == html.render_report("R", sections)
+    text = html.render_report("R", sections)
+    # Built again from scratch (a new figure, new verdicts), the page is byte for byte the same.
+    assert html.render_report("R", _report_sections(table.copy(), detections.copy())) == text
     path = html.build_report(tmp_path / "report.html", title="R", sections=sections)
+    assert path.read_text() == text
     old = path.read_bytes()
 
     def fail(src: str, dst: str) -> None:
@@ -140,7 +143,7 @@ def _png_bytes() -> bytes:
 
 
 def test_verdicts_hold_on_paper_like_results(table: pd.DataFrame) -> None:
-    verdicts = html.verdicts_vs_paper(table)
+    verdicts = claims.verdicts_vs_paper(table)
     assert [v.verdict for v in verdicts] == ["yes", "yes", "yes", "yes"]
     measured = table.set_index(["algorithm", "agent", "phase"])
     assert (
@@ -160,30 +163,19 @@ def test_verdicts_fail_when_the_method_does_not_recover(
     # "plain" learns like VDN (no recovery); call it CA-VDN.
     metrics = make_metrics(algorithms=("vdn", "plain"), seeds=(0, 1, 2, 3))
     metrics["algorithm"] = metrics["algorithm"].replace({"plain": "ca-vdn"})
-    verdicts = html.verdicts_vs_paper(tables.table_one(metrics, 1000), optimal=OPTIMAL)
+    verdicts = claims.verdicts_vs_paper(tables.table_one(metrics, 1000), optimal=OPTIMAL)
     assert verdicts[0].verdict == "yes"
     assert verdicts[2].verdict == "no" and "not recovered" in verdicts[2].evidence
     assert verdicts[3].verdict == "no"
 
 
 def test_verdict_options_and_missing_data(table: pd.DataFrame, metrics: pd.DataFrame) -> None:
-    assert html.verdicts_vs_paper(table, margin=0.01)[0].verdict == "no"
+    assert claims.verdicts_vs_paper(table, margin=0.01)[0].verdict == "no"
     plain = tables.table_one(metrics, 1000)  # no optimum: recovery judged against the before level
-    verdicts = html.verdicts_vs_paper(plain)
+    verdicts = claims.verdicts_vs_paper(plain)
     assert verdicts[0].verdict == "cannot tell"
     assert verdicts[2].verdict == "yes" and "before the malfunction" in verdicts[2].evidence
     only_vdn = plain[plain["algorithm"] == "vdn"]
-    assert {v.verdict for v in html.verdicts_vs_paper(only_vdn)} == {"cannot tell"}
+    assert {v.verdict for v in claims.verdicts_vs_paper(only_vdn)} == {"cannot tell"}
     with pytest.raises(CoadaptError, match="recovery_fraction"):
-        html.verdicts_vs_paper(table, recovery_fraction=0.0)
-
-
-def test_sweep_sections(table: pd.DataFrame) -> None:
-    sections = html.sweep_sections(
-        {"immobile": table, "erratic:0.5": table},
-        verdicts={"immobile": html.verdicts_vs_paper(table)},
-    )
-    assert [s.title for s in sections] == ["immobile", "erratic:0.5"]
-    text = html.render_report("Sweep", sections)
-    assert text.count("<caption>Table I</caption>") == 2
-    assert text.count("class='verdict yes'") == 4
+        claims.verdicts_vs_paper(table, recovery_fraction=0.0)

@@ -13,7 +13,8 @@ import pytest
 import scipy.stats
 
 from coadapt.errors import CoadaptError
-from coadapt.report import tables
+from coadapt.report import detections as detections_module
+from coadapt.report import summaries, tables
 
 LABELS = ["blue", "red", "orange", "green"]
 
@@ -198,7 +199,7 @@ def test_recovery_table(
     make_metrics: Callable[..., pd.DataFrame], detections: pd.DataFrame
 ) -> None:
     metrics = make_metrics(seeds=(0, 1, 2, 3), recovery=200)
-    recovery = tables.recovery_table(metrics, 1000, detections=detections)
+    recovery = summaries.recovery_table(metrics, 1000, detections=detections)
     assert len(recovery) == 2 * 4 * 5
     team = recovery[recovery["agent"] == "team"].set_index(["algorithm", "seed"])
     assert team.loc["vdn", "episodes_to_recovery"].isna().all()
@@ -206,25 +207,25 @@ def test_recovery_table(
     assert ca.notna().all() and (ca >= 100).all() and (ca <= 250).all()
     assert (team.loc["vdn", "drop_depth"] > 50).all()
     assert team.loc[("ca-vdn", 2), "detection_delay"] == 40.0
-    summary = tables.recovery_summary(recovery).set_index(["algorithm", "agent", "metric"])
+    summary = summaries.recovery_summary(recovery).set_index(["algorithm", "agent", "metric"])
     assert summary.loc[("vdn", "team", "episodes_to_recovery"), "n"] == 0
     assert summary.loc[("ca-vdn", "team", "episodes_to_recovery"), "n"] == 4
     assert summary.loc[("ca-vdn", "team", "episodes_to_recovery"), "runs"] == 4
 
 
 def test_detection_summary(detections: pd.DataFrame) -> None:
-    summary = tables.detection_summary(detections).set_index("algorithm")
+    summary = detections_module.detection_summary(detections).set_index("algorithm")
     assert list(summary.index) == ["vdn", "ca-vdn"]
     assert summary.loc["vdn", "runs"] == 4 and summary.loc["vdn", "false_alarms"] == 2
     assert summary.loc["vdn", "delay_mean"] == pytest.approx(np.mean([30, 40, 50, 60]))
     assert summary.loc["ca-vdn", "delay_median"] == pytest.approx(35.0)
     with pytest.raises(CoadaptError, match="kind"):
-        tables.detection_summary(detections.assign(kind="maybe"))
+        detections_module.detection_summary(detections.assign(kind="maybe"))
 
 
 def test_robust_summary(metrics: pd.DataFrame) -> None:
     scores = tables.per_run_scores(metrics, 1000)
-    summary = tables.robust_summary(scores, reps=300, seed=0).set_index("algorithm")
+    summary = summaries.robust_summary(scores, reps=300, seed=0).set_index("algorithm")
     assert summary.loc["ca-vdn>vdn", "statistic"] == "P(X>Y)"
     assert summary.loc["ca-vdn>vdn", "estimate"] == 1.0
     team_after = scores[
@@ -235,38 +236,9 @@ def test_robust_summary(metrics: pd.DataFrame) -> None:
     assert summary.loc["ca-vdn", "estimate"] == pytest.approx(
         scipy.stats.trim_mean(team_after["value"], 0.25)
     )
-    before = tables.robust_summary(
+    before = summaries.robust_summary(
         scores, phase="before", tasks=LABELS, reps=300, seed=0
     ).set_index("algorithm")
     assert 0.0 < before.loc["ca-vdn>vdn", "estimate"] < 1.0
     with pytest.raises(CoadaptError, match="tasks"):
-        tables.robust_summary(scores, tasks=("purple",), reps=10)
-
-
-def test_aggregate_tables(metrics: pd.DataFrame) -> None:
-    table = tables.table_one(metrics, 1000)
-    stacked = tables.aggregate_tables({"immobile": table, "erratic": table})
-    assert list(stacked.columns) == ["condition", *tables.TABLE_COLUMNS]
-    assert stacked["condition"].value_counts().to_dict() == {
-        "immobile": len(table),
-        "erratic": len(table),
-    }
-    with pytest.raises(CoadaptError, match="no tables"):
-        tables.aggregate_tables({})
-
-
-def test_detections_from_metrics(make_metrics: Callable[..., pd.DataFrame]) -> None:
-    metrics = make_metrics(seeds=(0, 1))
-    # A false alarm: seed 1 of VDN fires at episode 300 and names red (healthy).
-    at = (metrics["algorithm"] == "vdn") & (metrics["seed"] == 1) & (metrics["episode"] == 300)
-    metrics.loc[at, "trigger_fired"] = True
-    metrics.loc[at & (metrics["label"] == "red"), "trigger_named"] = True
-    detections = tables.detections_from_metrics(metrics)
-    assert list(detections.columns) == ["algorithm", "seed", "episode", "agents", "kind", "delay"]
-    assert len(detections) == 5
-    hits = detections[detections["kind"] == "detection"]
-    assert (hits["episode"] == 1020).all() and (hits["delay"] == 20).all()
-    assert all(agents == ["green"] for agents in hits["agents"])
-    (alarm,) = detections[detections["kind"] == "false_alarm"].itertuples()
-    assert (alarm.algorithm, alarm.seed, alarm.episode, alarm.agents) == ("vdn", 1, 300, ["red"])
-    assert math.isnan(alarm.delay)
+        summaries.robust_summary(scores, tasks=("purple",), reps=10)

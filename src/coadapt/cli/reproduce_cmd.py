@@ -1,13 +1,12 @@
 """``coadapt reproduce``, ``coadapt evaluate`` and ``coadapt render``: the paper's main job.
 
 ``reproduce`` runs VDN and CA-VDN under the paper's protocol (a shipped preset) into a run
-folder (see :mod:`coadapt.experiment.pipeline`); ``evaluate`` and ``render`` replay the greedy
+folder (see :mod:`coadapt.experiment.run`); ``evaluate`` and ``render`` replay the greedy
 policies of a run folder's checkpoints.
 """
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -87,29 +86,21 @@ def _rich_frame(frame: pd.DataFrame, title: str, index_name: str | None = None) 
 
 
 def print_summary(out: Path, console: Console | None = None) -> None:
-    """Table I (from table.csv), the verdicts against the paper and where the outputs are."""
-    import pandas as pd
-
-    from coadapt.experiment.pipeline import algorithm_pairs, optimal_returns, read_run_config
+    """Table I, the verdicts against the paper (both from analysis.json) and where the outputs
+    are."""
+    from coadapt.report.analysis import read_analysis
     from coadapt.report.tables import format_table_one
 
     console = console if console is not None else _console()
-    config = read_run_config(out)
-    table = pd.read_csv(out / "table.csv")
+    analysis = read_analysis(out)
     console.print(
         _rich_frame(
-            format_table_one(table, "t"),
+            format_table_one(analysis.table, "t"),
             "Table I: average greedy test reward (mean ± 95% CI over runs)",
         )
     )
-    from coadapt.experiment.pipeline import verdicts_for
-
-    optimum = optimal_returns(config)
-    for pair in algorithm_pairs(config.algorithms):
-        if len(pair) != 2:
-            continue
-        for verdict in verdicts_for(table, optimum, pair[0], pair[1]):
-            console.print(f"[bold]{verdict.verdict:>11}[/bold]  {verdict.claim}")
+    for verdict in analysis.verdicts:
+        console.print(f"[bold]{verdict.verdict:>11}[/bold]  {verdict.claim}")
     console.print(
         f"Outputs in {out}: report.html, table.csv, table.md, metrics.parquet, figures/, "
         "config.toml, checkpoints/"
@@ -123,11 +114,12 @@ def run_and_report(
     resume: bool,
     force: bool,
     workers: int | None,
+    engine: Any = None,
 ) -> None:
-    from coadapt.experiment.pipeline import run_experiment
+    from coadapt.experiment.run import run_experiment
 
     _positive(workers, "--workers")
-    run_experiment(config, out, resume=resume, force=force, workers=workers)
+    run_experiment(config, out, resume=resume, force=force, workers=workers, engine=engine)
     print_summary(out)
 
 
@@ -150,22 +142,44 @@ def reproduce(
     workers: Annotated[
         int | None, typer.Option(help="Processes (default: one per CPU core).")
     ] = None,
+    engine: Annotated[
+        str, typer.Option(help="local (processes) or ray (one Ray task per shard).")
+    ] = "local",
+    address: Annotated[
+        str | None,
+        typer.Option(
+            help="Ray cluster: auto, HOST:6379 or ray://HOST:10001. Without it, --engine ray "
+            "starts a local Ray instance."
+        ),
+    ] = None,
+    gpus_per_shard: Annotated[
+        float, typer.Option(help="GPUs each Ray task requests (fractions allowed).")
+    ] = 0.0,
+    max_retries: Annotated[int, typer.Option(help="Ray retries of a shard whose worker died.")] = 3,
+    connect_timeout: Annotated[
+        float, typer.Option(help="Seconds to wait for the Ray cluster's port.")
+    ] = 5.0,
 ) -> None:
     """Reproduce the paper: VDN vs CA-VDN, the green robot immobile mid-training.
 
     Writes config.toml, metrics.parquet, Table I, figures, report.html and checkpoints to --out.
     """
+    from coadapt.experiment.engines import make_engine
+
     config = preset_config(preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at)
     target = out if out is not None else Path("runs") / preset
-    run_and_report(config, target, resume=resume, force=force, workers=workers)
-
-
-def _format_interval(mean: float, low: float, high: float) -> str:
-    if not math.isfinite(mean):
-        return "–"
-    if not (math.isfinite(low) and math.isfinite(high)):
-        return f"{mean:.2f}"
-    return f"{mean:.2f} ± {(high - low) / 2:.2f}"
+    runner = None
+    if engine != "local" or address is not None:
+        _positive(workers, "--workers")
+        runner = make_engine(
+            engine,
+            workers=workers,
+            address=address,
+            num_gpus=gpus_per_shard,
+            max_retries=max_retries,
+            connect_timeout=connect_timeout,
+        )
+    run_and_report(config, target, resume=resume, force=force, workers=workers, engine=runner)
 
 
 def evaluate(
@@ -184,8 +198,9 @@ def evaluate(
     """
     import pandas as pd
 
-    from coadapt.experiment.pipeline import evaluate_run
-    from coadapt.report.tables import agent_name, algorithm_name
+    from coadapt.experiment.evaluate import evaluate_run
+    from coadapt.report.format import format_interval
+    from coadapt.report.names import agent_name, algorithm_name
 
     _positive(episodes, "--episodes")
     frame = evaluate_run(run_dir, episodes=episodes, checkpoint=checkpoint)
@@ -195,10 +210,11 @@ def evaluate(
     for algorithm, part in frame.groupby("algorithm", sort=False):
         by_agent = part.set_index("agent")
         wide[f"{algorithm_name(str(algorithm))} (n={int(part['n'].iloc[0])})"] = [
-            _format_interval(
+            format_interval(
                 float(by_agent.loc[a, "mean"]),
                 float(by_agent.loc[a, "ci95_low"]),
                 float(by_agent.loc[a, "ci95_high"]),
+                style="pm",
             )
             for a in agents
         ]
@@ -239,7 +255,8 @@ def render(
     fps: Annotated[int, typer.Option(help="Frames per second.")] = 3,
 ) -> None:
     """Write an animated GIF of one greedy episode of a trained policy."""
-    from coadapt.experiment.pipeline import read_run_config, render_episode
+    from coadapt.experiment.evaluate import render_episode
+    from coadapt.experiment.provenance import read_run_config
 
     config = read_run_config(run_dir)
     chosen = seed if seed is not None else config.seed_list[0]

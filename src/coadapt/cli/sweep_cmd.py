@@ -79,8 +79,8 @@ def sweep_command(
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
     from coadapt.experiment.engines import make_engine
-    from coadapt.experiment.sweeps import default_out, load_sweep, run_sweep
-    from coadapt.report.html import format_duration
+    from coadapt.experiment.sweep import default_out, load_sweep, run_sweep
+    from coadapt.report.format import format_duration
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
     root = out if out is not None else default_out(sweep)
@@ -131,7 +131,7 @@ def sweep_command(
         )
         raise typer.Exit(1)
     if report:
-        from coadapt.experiment.sweeps import sweep_report
+        from coadapt.experiment.sweep import sweep_report
 
         path = sweep_report(root)
         _echo(f"report: {path}")
@@ -144,7 +144,7 @@ def report_command(
     ),
 ) -> None:
     """Build report.html for a sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum."""
-    from coadapt.experiment.sweeps import sweep_report
+    from coadapt.experiment.sweep import sweep_report
 
     if not directory.is_dir():
         raise CoadaptError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from coadapt.env.core import agent_ids, agent_label
+from coadapt.agents import agent_ids, agent_label
 
 COLUMNS = [
     "algorithm",

@@ -30,22 +30,20 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from coadapt.agents import AGENT_LABELS, agent_color
 from coadapt.errors import CoadaptError
-from coadapt.report import atomic_write_bytes
-from coadapt.report.tables import (
+from coadapt.io import atomic_write_bytes
+from coadapt.report.detections import check_detections
+from coadapt.report.names import (
     OPTIMAL,
     PHASE_NAMES,
     PHASES,
     TEAM,
-    agent_labels,
     agent_name,
     algorithm_name,
     algorithm_sort_key,
-    check_detections,
-    check_table,
-    validate_metrics,
-    wide_test_rewards,
 )
+from coadapt.report.tables import agent_labels, check_table, validate_metrics, wide_test_rewards
 
 #: seaborn's "darkgrid" style with the paper's font sizes, as plain rcParams.
 PAPER_STYLE: dict[str, Any] = {
@@ -117,16 +115,14 @@ def paper_style() -> Iterator[None]:
 
 
 def agent_colors(labels: Sequence[str]) -> dict[str, str]:
-    """The paper's colour of each label (``coadapt.env.core.AGENT_COLORS``); team is dark grey."""
-    from coadapt.env import core  # lazy: the environment module imports JAX
-
+    """The paper's colour of each label (:data:`coadapt.agents.AGENT_COLORS`); team is dark grey."""
     colors = {}
     for position, label in enumerate(labels):
         if label == TEAM:
             colors[label] = "#333333"
             continue
-        k = core.AGENT_LABELS.index(label) if label in core.AGENT_LABELS else position
-        colors[label] = core.agent_color(k)
+        k = AGENT_LABELS.index(label) if label in AGENT_LABELS else position
+        colors[label] = agent_color(k)
     return colors
 
 
@@ -430,11 +426,9 @@ def detection_figure(
 
 
 def _label_rank(label: str) -> tuple[int, str]:
-    from coadapt.env import core
-
-    if label in core.AGENT_LABELS:
-        return (core.AGENT_LABELS.index(label), "")
-    return (len(core.AGENT_LABELS), label)
+    if label in AGENT_LABELS:
+        return (AGENT_LABELS.index(label), "")
+    return (len(AGENT_LABELS), label)
 
 
 # --------------------------------------------------------------------------------------------

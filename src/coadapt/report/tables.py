@@ -16,60 +16,29 @@ import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from coadapt.errors import CoadaptError
-from coadapt.report import atomic_write_text
+from coadapt.io import atomic_write_text
+from coadapt.report.format import format_interval
+from coadapt.report.names import (
+    OPTIMAL,
+    PHASE_NAMES,
+    PHASES,
+    TEAM,
+    agent_name,
+    algorithm_name,
+    algorithm_sort_key,
+)
 from coadapt.report.stats import (
-    DEFAULT_REPS,
-    iqm_ci,
     mean_ci,
-    probability_of_improvement_ci,
-    recovery_metrics,
     t_to_normal_half_width,
 )
 
 #: The columns of :func:`table_one`'s result, in order.
 TABLE_COLUMNS = ("algorithm", "agent", "phase", "mean", "ci95_low", "ci95_high", "n")
-PHASES = ("before", "after")
-TEAM = "team"
-OPTIMAL = "optimal"
-#: Display order of the algorithms this project trains.
-ALGORITHM_ORDER = ("vdn", "ca-vdn", "qmix", "ca-qmix", "iql", "ca-iql")
-_ALGORITHM_NAMES = {
-    "vdn": "VDN",
-    "ca-vdn": "CA-VDN",
-    "qmix": "QMIX",
-    "ca-qmix": "CA-QMIX",
-    "iql": "IQL",
-    "ca-iql": "CA-IQL",
-    OPTIMAL: "Optimal",
-}
-PHASE_NAMES = {"before": "Before Malfunction", "after": "After Malfunction"}
-
-
-def algorithm_name(algorithm: str) -> str:
-    """``"ca-vdn"`` -> ``"CA-VDN"`` (the paper's spelling); unknown names are upper-cased."""
-    return _ALGORITHM_NAMES.get(algorithm, algorithm.upper())
-
-
-def agent_name(label: str) -> str:
-    """``"blue"`` -> ``"Blue Agent"`` (Table I's row names); ``"team"`` -> ``"Team (sum)"``."""
-    if label == TEAM:
-        return "Team (sum)"
-    return f"{label.capitalize()} Agent"
-
-
-def algorithm_sort_key(algorithm: str) -> tuple[int, str]:
-    """Known algorithms in :data:`ALGORITHM_ORDER`, then others by name, ``optimal`` last."""
-    if algorithm == OPTIMAL:
-        return (len(ALGORITHM_ORDER) + 1, "")
-    if algorithm in ALGORITHM_ORDER:
-        return (ALGORITHM_ORDER.index(algorithm), "")
-    return (len(ALGORITHM_ORDER), algorithm)
 
 
 def _agent_index(agent: str) -> tuple[int, str]:
@@ -288,14 +257,6 @@ def paper_table_one() -> pd.DataFrame:
 # --------------------------------------------------------------------------------------------
 
 
-def _format_cell(mean: float, half: float, digits: int) -> str:
-    if not math.isfinite(mean):
-        return "–"
-    if not math.isfinite(half):
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {half:.{digits}f}"
-
-
 def format_table_one(
     table: pd.DataFrame, interval: str = "t", digits: int = 2, confidence: float = 0.95
 ) -> pd.DataFrame:
@@ -327,7 +288,8 @@ def format_table_one(
                     half = math.nan  # an exact value: no interval to show
                 elif interval == "normal":
                     half = t_to_normal_half_width(half, int(row["n"]), confidence)
-                cells.append(_format_cell(float(row["mean"]), half, digits))
+                mean = float(row["mean"])
+                cells.append(format_interval(mean, mean - half, mean + half, digits, style="pm"))
             columns[f"{PHASE_NAMES[phase].split()[0]}: {algorithm_name(algorithm)}"] = cells
     return pd.DataFrame(columns, index=pd.Index([agent_name(a) for a in agents], name="Agent"))
 
@@ -422,282 +384,3 @@ def write_table(
     text = table_markdown(df, window=window, malfunction_episode=malfunction_episode, paper=paper)
     md_path = atomic_write_text(out / "table.md", text)
     return {"csv": csv_path, "md": md_path}
-
-
-# --------------------------------------------------------------------------------------------
-# Recovery, detection and robust (rliable) summaries
-# --------------------------------------------------------------------------------------------
-
-
-#: The columns of a detections DataFrame (see :func:`detections_from_metrics`).
-DETECTION_COLUMNS = ("algorithm", "seed", "episode", "agents", "kind", "delay")
-
-
-def detections_from_metrics(metrics: pd.DataFrame) -> pd.DataFrame:
-    """The malfunction trigger's firings, read from the metrics' trigger columns.
-
-    One row per ``(algorithm, seed, episode)`` where ``trigger_fired``; ``agents`` lists the
-    labels with ``trigger_named``. A firing is a ``detection`` if it names an agent whose
-    malfunction is active at that episode (``malfunctioning``), else a ``false_alarm``.
-    ``delay`` (detections only) counts episodes since the run's first malfunctioning episode.
-    """
-    validate_metrics(
-        metrics,
-        (
-            "algorithm",
-            "seed",
-            "episode",
-            "agent",
-            "label",
-            "malfunctioning",
-            "trigger_fired",
-            "trigger_named",
-        ),
-    )
-    labels = agent_labels(metrics)
-    rank = {label: k for k, label in enumerate(labels)}
-    onset = (
-        metrics[metrics["malfunctioning"].astype(bool)]
-        .groupby(["algorithm", "seed"], observed=True)["episode"]
-        .min()
-    )
-    fired = metrics[metrics["trigger_fired"].astype(bool)]
-    rows = []
-    for (algorithm, seed, episode), group in fired.groupby(
-        ["algorithm", "seed", "episode"], observed=True, sort=True
-    ):
-        named = group[group["trigger_named"].astype(bool)]
-        agents = sorted(map(str, named["label"]), key=lambda label: rank.get(label, len(rank)))
-        true_hit = bool(named["malfunctioning"].astype(bool).any())
-        start = onset.get((algorithm, seed))
-        delay = float(episode - start) if true_hit and start is not None else math.nan
-        rows.append(
-            (
-                str(algorithm),
-                int(seed),
-                int(episode),
-                agents,
-                "detection" if true_hit else "false_alarm",
-                delay,
-            )
-        )
-    return pd.DataFrame(rows, columns=list(DETECTION_COLUMNS))
-
-
-def first_detections(detections: pd.DataFrame) -> dict[tuple[str, int], float]:
-    """The episode of each run's first true detection: ``{(algorithm, seed): episode}``."""
-    check_detections(detections)
-    hits = detections[detections["kind"] == "detection"]
-    first = hits.groupby(["algorithm", "seed"])["episode"].min()
-    return {(str(a), int(s)): float(e) for (a, s), e in first.items()}
-
-
-def check_detections(detections: pd.DataFrame) -> None:
-    required = ("algorithm", "seed", "episode", "agents", "kind")
-    if not isinstance(detections, pd.DataFrame) or any(
-        c not in detections.columns for c in required
-    ):
-        raise CoadaptError(
-            f"detections must be a DataFrame with the columns {', '.join(required)} (and "
-            "delay); take it from the trainer's trigger log"
-        )
-    kinds = set(detections["kind"].unique()) - {"detection", "false_alarm"}
-    if kinds:
-        raise CoadaptError(
-            f"detections has unknown kind(s) {sorted(map(str, kinds))}; use 'detection' or "
-            "'false_alarm'"
-        )
-
-
-def recovery_table(
-    metrics: pd.DataFrame,
-    malfunction_episode: int,
-    *,
-    window: int = 10,
-    early_points: int = 3,
-    tolerance: float = 0.1,
-    sustain: int = 3,
-    detections: pd.DataFrame | None = None,
-) -> pd.DataFrame:
-    """:func:`~.stats.recovery_metrics` of every run's test curve, per label and ``team``.
-
-    Columns: ``algorithm, seed, agent`` and the fields of :class:`~.stats.RecoveryMetrics`.
-    ``detections`` supplies each run's first true detection for ``detection_delay``.
-    """
-    wide = wide_test_rewards(metrics)
-    detected = first_detections(detections) if detections is not None else {}
-    rows = []
-    for (algorithm, seed), run in wide.groupby(level=["algorithm", "seed"], sort=True):
-        episodes = run.index.get_level_values("episode").to_numpy(np.float64)
-        for agent in run.columns:
-            result = recovery_metrics(
-                episodes,
-                run[agent].to_numpy(np.float64),
-                malfunction_episode,
-                window=window,
-                early_points=early_points,
-                tolerance=tolerance,
-                sustain=sustain,
-                detection_episode=detected.get((str(algorithm), int(seed))),
-            )
-            rows.append(
-                {"algorithm": algorithm, "seed": int(seed), "agent": agent, **result.as_dict()}
-            )
-    return pd.DataFrame(rows)
-
-
-#: The :func:`recovery_table` columns that :func:`recovery_summary` averages.
-RECOVERY_METRICS = (
-    "pre_level",
-    "drop_depth",
-    "early_drop",
-    "episodes_to_recovery",
-    "post_auc",
-    "detection_delay",
-)
-
-
-def recovery_summary(recovery: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
-    """Mean and Student-t CI over runs of each recovery metric, per algorithm and agent.
-
-    Columns: ``algorithm, agent, metric, mean, ci95_low, ci95_high, n, runs``: ``n`` counts the
-    runs where the metric is defined (for ``episodes_to_recovery``: the runs that recovered),
-    ``runs`` all runs.
-    """
-    rows = []
-    for (algorithm, agent), group in recovery.groupby(["algorithm", "agent"], sort=False):
-        for metric in RECOVERY_METRICS:
-            interval = mean_ci(group[metric].to_numpy(np.float64), confidence)
-            rows.append(
-                (
-                    algorithm,
-                    agent,
-                    metric,
-                    interval.mean,
-                    interval.low,
-                    interval.high,
-                    interval.n,
-                    len(group),
-                )
-            )
-    columns = ["algorithm", "agent", "metric", "mean", "ci95_low", "ci95_high", "n", "runs"]
-    summary = pd.DataFrame(rows, columns=columns)
-    return summary.sort_values(
-        "algorithm", key=lambda s: s.map(algorithm_sort_key), kind="stable"
-    ).reset_index(drop=True)
-
-
-def detection_summary(detections: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
-    """Per algorithm: firings of the malfunction trigger and the detection delay.
-
-    Columns: ``algorithm, runs, runs_detected, detections, false_alarms, delay_mean,
-    delay_ci95_low, delay_ci95_high, delay_median``. ``runs`` counts the seeds present in
-    ``detections``; the delay statistics use each run's first true detection.
-    """
-    check_detections(detections)
-    rows = []
-    for algorithm, group in detections.groupby("algorithm", sort=False):
-        hits = group[group["kind"] == "detection"]
-        first = hits.sort_values("episode").groupby("seed").head(1)
-        if "delay" in first.columns:
-            delays = first["delay"].to_numpy(np.float64)
-        else:
-            delays = np.full(len(first), np.nan)
-        interval = mean_ci(delays, confidence)
-        finite = delays[np.isfinite(delays)]
-        rows.append(
-            {
-                "algorithm": algorithm,
-                "runs": int(group["seed"].nunique()),
-                "runs_detected": int(first["seed"].nunique()),
-                "detections": int(len(hits)),
-                "false_alarms": int((group["kind"] == "false_alarm").sum()),
-                "delay_mean": interval.mean,
-                "delay_ci95_low": interval.low,
-                "delay_ci95_high": interval.high,
-                "delay_median": float(np.median(finite)) if finite.size else math.nan,
-            }
-        )
-    summary = pd.DataFrame(rows)
-    if summary.empty:
-        return summary
-    return summary.sort_values(
-        "algorithm", key=lambda s: s.map(algorithm_sort_key), kind="stable"
-    ).reset_index(drop=True)
-
-
-def _score_matrix(
-    scores: pd.DataFrame, algorithm: str, phase: str, tasks: Sequence[str]
-) -> np.ndarray:
-    part = scores[(scores["algorithm"] == algorithm) & (scores["phase"] == phase)]
-    wide = part.pivot(index="seed", columns="agent", values="value")
-    missing = [task for task in tasks if task not in wide.columns]
-    if missing:
-        raise CoadaptError(
-            f"{algorithm} has no scores for {missing}; choose tasks among {list(wide.columns)}"
-        )
-    return wide[list(tasks)].dropna().to_numpy(np.float64)
-
-
-def robust_summary(
-    scores: pd.DataFrame,
-    *,
-    phase: str = "after",
-    tasks: Sequence[str] = (TEAM,),
-    pairs: Sequence[tuple[str, str]] | None = None,
-    reps: int = DEFAULT_REPS,
-    confidence: float = 0.95,
-    seed: int = 0,
-) -> pd.DataFrame:
-    """rliable-style aggregates (Agarwal et al. 2021) of :func:`per_run_scores` in one phase.
-
-    The score matrix of an algorithm is runs x ``tasks`` (labels and/or ``team``; runs with a
-    missing task are dropped). Rows: ``statistic="iqm"`` per algorithm, and
-    ``statistic="P(X>Y)"`` per pair ``(X, Y)`` (default: every ``ca-<name>`` against
-    ``<name>``), each with a percentile stratified-bootstrap interval. Columns: ``statistic,
-    algorithm, estimate, ci_low, ci_high, n_runs`` (``n_runs`` of X for a pair).
-    """
-    if phase not in PHASES:
-        raise CoadaptError(f"phase must be 'before' or 'after', got {phase!r}")
-    algorithms = sorted(set(scores["algorithm"]), key=algorithm_sort_key)
-    if pairs is None:
-        pairs = [(a, a[3:]) for a in algorithms if a.startswith("ca-") and a[3:] in algorithms]
-    matrices = {a: _score_matrix(scores, a, phase, tasks) for a in algorithms}
-    rows: list[dict[str, Any]] = []
-    for algorithm in algorithms:
-        matrix = matrices[algorithm]
-        if matrix.shape[0] == 0:
-            continue
-        estimate = iqm_ci(matrix, reps=reps, confidence=confidence, seed=seed)
-        rows.append(
-            {"statistic": "iqm", "algorithm": algorithm, "estimate": estimate.point,
-             "ci_low": estimate.low, "ci_high": estimate.high, "n_runs": matrix.shape[0]}
-        )  # fmt: skip
-    for x, y in pairs:
-        if x not in matrices or y not in matrices:
-            raise CoadaptError(f"cannot compare {x} with {y}: the scores hold {algorithms}")
-        if matrices[x].shape[0] == 0 or matrices[y].shape[0] == 0:
-            continue
-        estimate = probability_of_improvement_ci(
-            matrices[x], matrices[y], reps=reps, confidence=confidence, seed=seed
-        )
-        rows.append(
-            {"statistic": "P(X>Y)", "algorithm": f"{x}>{y}", "estimate": estimate.point,
-             "ci_low": estimate.low, "ci_high": estimate.high, "n_runs": matrices[x].shape[0]}
-        )  # fmt: skip
-    columns = ["statistic", "algorithm", "estimate", "ci_low", "ci_high", "n_runs"]
-    return pd.DataFrame(rows, columns=columns)
-
-
-def aggregate_tables(tables: Mapping[str, pd.DataFrame], key: str = "condition") -> pd.DataFrame:
-    """Stack several tables (e.g. one Table I per sweep condition) with a leading ``key`` column."""
-    if not tables:
-        raise CoadaptError("no tables to aggregate; run at least one condition of the sweep")
-    parts = []
-    for name, table in tables.items():
-        if key in table.columns:
-            raise CoadaptError(f"the tables already have a {key!r} column; choose another key")
-        part = table.copy()
-        part.insert(0, key, name)
-        parts.append(part)
-    return pd.concat(parts, ignore_index=True)

@@ -6,33 +6,8 @@ import numpy as np
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.config import load_config
-from coadapt.experiment.runner import (
-    load_checkpoint,
-    run_shard,
-    shard_checkpoint_path,
-    shard_seeds,
-    snapshot_path,
-    train,
-)
-
-OVERRIDES = [
-    "episodes=40",
-    "seeds=2",
-    "algorithms=['ca-vdn']",
-    "network.hidden=[16]",
-    "learning.buffer_size=200",
-    "learning.updates_per_episode=2",
-    "exploration.decay_episodes=10",
-    "evaluation.test_every=10",
-    "trigger.mode='oracle'",
-    "malfunctions=[{agent='agent_3', type='immobile', episode=25}]",
-    "run.chunk_episodes=20",
-]
-
-
-def _config(*extra):
-    return load_config(preset="paper", overrides=OVERRIDES + list(extra))
+from coadapt.experiment.checkpoints import load_checkpoint, shard_checkpoint_path, snapshot_path
+from coadapt.experiment.shards import run_shard, shard_seeds, train
 
 
 def _assert_same(a: dict, b: dict) -> None:
@@ -45,8 +20,8 @@ def _assert_same(a: dict, b: dict) -> None:
 
 
 @pytest.fixture(scope="module")
-def one_process():
-    return train(_config(), workers=1)
+def one_process(small_config):
+    return train(small_config(), workers=1)
 
 
 def test_shards_are_contiguous_and_cover_every_seed():
@@ -54,16 +29,16 @@ def test_shards_are_contiguous_and_cover_every_seed():
     assert shard_seeds([4, 5], 8) == [[4], [5]]
 
 
-def test_two_processes_give_the_one_process_result(one_process):
-    two = train(_config(), workers=2)
+def test_two_processes_give_the_one_process_result(one_process, small_config):
+    two = train(small_config(), workers=2)
     a, b = one_process.algorithms["ca-vdn"], two.algorithms["ca-vdn"]
     assert a.seeds == b.seeds == [0, 1]
     assert a.metrics["train_reward"].shape == (40, 2, 4)
     _assert_same(a.metrics, b.metrics)
 
 
-def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, one_process):
-    cfg = _config()
+def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, one_process, small_config):
+    cfg = small_config()
     cfg_json = json.dumps(cfg.model_dump(mode="json"))
     ckpt = shard_checkpoint_path(tmp_path, "ca-vdn", [0, 1])
     # Stop after the first chunk, as a killed run would, then resume.
@@ -76,19 +51,19 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, one_proc
     assert snapshot_path(ckpt, 25).exists()
 
 
-def test_a_checkpoint_of_another_config_is_refused(tmp_path):
+def test_a_checkpoint_of_another_config_is_refused(tmp_path, small_config):
     ckpt = shard_checkpoint_path(tmp_path, "ca-vdn", [0, 1])
-    cfg_json = json.dumps(_config().model_dump(mode="json"))
+    cfg_json = json.dumps(small_config().model_dump(mode="json"))
     run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), False, stop_after_chunks=1)
-    other = json.dumps(_config("learning.lr=0.01").model_dump(mode="json"))
+    other = json.dumps(small_config("learning.lr=0.01").model_dump(mode="json"))
     with pytest.raises(CoadaptError, match="another config"):
         run_shard(other, "ca-vdn", [0, 1], str(ckpt), True)
 
 
-def test_a_corrupt_checkpoint_is_refused(tmp_path):
+def test_a_corrupt_checkpoint_is_refused(tmp_path, small_config):
     ckpt = shard_checkpoint_path(tmp_path, "ca-vdn", [0, 1])
     ckpt.parent.mkdir(parents=True)
     ckpt.write_bytes(b"PK\x03\x04 truncated")
-    cfg_json = json.dumps(_config().model_dump(mode="json"))
+    cfg_json = json.dumps(small_config().model_dump(mode="json"))
     with pytest.raises(CoadaptError, match="corrupt"):
         run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), True)

@@ -1,8 +1,9 @@
-"""The pipeline's API: refusals, the exact optimum's plumbing, progress and write_outputs."""
+"""A run folder's API: refusals, the exact optimum's plumbing, progress and write_outputs."""
 
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -13,14 +14,19 @@ from rich.console import Console
 
 from coadapt.env import rules
 from coadapt.errors import CoadaptError
-from coadapt.experiment import pipeline, runner
+from coadapt.experiment import (
+    analysis,
+    checkpoints,
+    optimum,
+    outputs,
+    progress,
+    provenance,
+    run,
+    rundir,
+    schedule,
+)
 from coadapt.experiment.config import load_config
-
-from ..cli import test_reproduce_cli as reproduce_tests
-
-# The session fixtures of the reproduce tests (one tiny run for the whole session).
-cli_env = reproduce_tests.cli_env
-tiny_run = reproduce_tests.tiny_run
+from coadapt.report.names import algorithm_pairs
 
 TINY = load_config(preset="tiny")
 
@@ -28,12 +34,12 @@ TINY = load_config(preset="tiny")
 def test_a_nonempty_out_dir_is_refused_without_resume_or_force(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(CoadaptError, match=r"not empty.*--resume.*--force"):
-        pipeline.run_experiment(TINY, tmp_path, show_progress=False)
+        run.run_experiment(TINY, tmp_path, show_progress=False)
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
     with pytest.raises(CoadaptError, match="no config.toml"):
-        pipeline.run_experiment(TINY, tmp_path, resume=True, show_progress=False)
+        run.run_experiment(TINY, tmp_path, resume=True, show_progress=False)
     with pytest.raises(CoadaptError, match="exclude each other"):
-        pipeline.run_experiment(TINY, tmp_path, resume=True, force=True, show_progress=False)
+        run.run_experiment(TINY, tmp_path, resume=True, force=True, show_progress=False)
 
 
 def test_force_removes_only_what_a_run_writes(tmp_path: Path) -> None:
@@ -43,18 +49,18 @@ def test_force_removes_only_what_a_run_writes(tmp_path: Path) -> None:
     (tmp_path / "checkpoints" / "vdn" / "seeds-0-1.npz").write_text("old")
     (tmp_path / "figures").mkdir()
     (tmp_path / "notes.txt").write_text("mine")
-    pipeline._check_out_dir(tmp_path, TINY, resume=False, force=True)
+    rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
 
 
 def test_resume_refuses_a_folder_of_another_config(tmp_path: Path) -> None:
-    (tmp_path / "config.toml").write_text(pipeline.config_text(TINY))
+    (tmp_path / "config.toml").write_text(provenance.config_text(TINY))
     other = load_config(preset="tiny", overrides=["episodes=400", "learning.lr=0.01"])
     with pytest.raises(CoadaptError, match=r"another config \(episodes: 300 -> 400; learning"):
-        pipeline.run_experiment(other, tmp_path, resume=True, show_progress=False)
+        run.run_experiment(other, tmp_path, resume=True, show_progress=False)
     # The name and the [run] section do not change results: resuming with them is fine.
     same = load_config(preset="tiny", overrides=["name='renamed'", "run.chunk_episodes=25"])
-    pipeline._check_out_dir(tmp_path, same, resume=True, force=False)
+    rundir.check_out_dir(tmp_path, same, resume=True, force=False)
 
 
 def test_config_text_loads_back_to_the_same_config(tmp_path: Path) -> None:
@@ -62,13 +68,13 @@ def test_config_text_loads_back_to_the_same_config(tmp_path: Path) -> None:
         preset="paper",
         overrides=["relations.before='support:agent_1@0.5'", "malfunctions=[]", "seeds=3"],
     )
-    (tmp_path / "config.toml").write_text(pipeline.config_text(config))
-    assert pipeline.read_run_config(tmp_path) == config
+    (tmp_path / "config.toml").write_text(provenance.config_text(config))
+    assert provenance.read_run_config(tmp_path) == config
 
 
 def test_algorithm_pairs_put_each_base_next_to_its_ca_variant() -> None:
-    assert pipeline.algorithm_pairs(["vdn", "ca-vdn"]) == [("vdn", "ca-vdn")]
-    assert pipeline.algorithm_pairs(["ca-qmix", "iql", "qmix", "ca-vdn"]) == [
+    assert algorithm_pairs(["vdn", "ca-vdn"]) == [("vdn", "ca-vdn")]
+    assert algorithm_pairs(["ca-qmix", "iql", "qmix", "ca-vdn"]) == [
         ("qmix", "ca-qmix"),
         ("iql",),
         ("ca-vdn",),
@@ -85,15 +91,15 @@ def test_malfunction_schedule_helpers() -> None:
             " {agent='agent_0', type='immobile', episode=500}]"
         ],
     )
-    assert pipeline.malfunction_episode(config) == 100  # agent_0's at 500 never happens
-    assert pipeline.malfunctions_in_force(config, 99) == {}
-    assert pipeline.malfunctions_in_force(config, 160) == {
+    assert schedule.malfunction_episode(config) == 100  # agent_0's at 500 never happens
+    assert schedule.malfunctions_in_force(config, 99) == {}
+    assert schedule.malfunctions_in_force(config, 160) == {
         "agent_3": "immobile",
         "agent_1": "one-way:up",
     }
-    assert pipeline.malfunctions_in_force(config, 299) == {"agent_1": "one-way:up"}
+    assert schedule.malfunctions_in_force(config, 299) == {"agent_1": "one-way:up"}
     healthy = load_config(preset="tiny", overrides=["malfunctions=[]"])
-    assert pipeline.malfunction_episode(healthy) is None
+    assert schedule.malfunction_episode(healthy) is None
 
 
 class _FakeSolver:
@@ -116,40 +122,40 @@ def test_optimal_returns_solve_the_world_without_and_with_its_malfunction(
 
     fake = _FakeSolver()
     monkeypatch.setattr(solver, "solve", fake)
-    pipeline._solve_cached.cache_clear()
-    result = pipeline.optimal_returns(TINY)
+    optimum._solve_cached.cache_clear()
+    result = optimum.optimal_returns(TINY)
     assert result == {
         "before": {"blue": 6.0, "red": 6.0, "orange": 6.0, "green": 6.0},
         "after": {"blue": 6.0, "red": 6.0, "orange": 6.0, "green": 4.0},
     }
     assert [list(kind) for kind in fake.calls] == [[0, 0, 0, 0], [0, 0, 0, rules.IMMOBILE]]
     # Cached per (layout, malfunctions): another config of the same world solves nothing new.
-    assert pipeline.optimal_returns(load_config(preset="tiny", overrides=["seeds=5"])) == result
+    assert optimum.optimal_returns(load_config(preset="tiny", overrides=["seeds=5"])) == result
     assert len(fake.calls) == 2
     healthy = load_config(preset="tiny", overrides=["malfunctions=[]"])
-    assert pipeline.optimal_returns(healthy) == {"before": result["before"]}
+    assert optimum.optimal_returns(healthy) == {"before": result["before"]}
     # A stochastic world has no exact optimum; the solver is not even asked.
     erratic = load_config(
         preset="tiny",
         overrides=["malfunctions=[{agent='agent_3', type='erratic:0.3', episode=150}]"],
     )
-    assert pipeline.optimal_returns(erratic) is None
+    assert optimum.optimal_returns(erratic) is None
     assert len(fake.calls) == 2
 
     def too_large(params: object, weights: object = None) -> None:
         raise CoadaptError("too large for the exact solver")
 
     monkeypatch.setattr(solver, "solve", too_large)
-    pipeline._solve_cached.cache_clear()
-    assert pipeline.optimal_returns(TINY) is None
-    pipeline._solve_cached.cache_clear()
+    optimum._solve_cached.cache_clear()
+    assert optimum.optimal_returns(TINY) is None
+    optimum._solve_cached.cache_clear()
 
 
 def test_progress_aggregates_shards_into_one_line_per_tenth() -> None:
     buffer = io.StringIO()
     console = Console(file=buffer, width=200, force_terminal=False)
     config = load_config(preset="tiny", overrides=["seeds=3", "episodes=100"])
-    display = pipeline.ProgressDisplay(config, [[0, 1], [2]], console=console)
+    display = progress.ProgressDisplay(config, [[0, 1], [2]], console=console)
     with display:
 
         def event(algorithm: str, seeds: list[int], done: int, reward: float) -> None:
@@ -179,7 +185,7 @@ def test_progress_bars_on_a_terminal_show_speed_and_reward() -> None:
     buffer = io.StringIO()
     console = Console(file=buffer, width=160, force_terminal=True, color_system=None)
     config = load_config(preset="tiny", overrides=["episodes=100"])
-    display = pipeline.ProgressDisplay(config, [[0], [1]], {("vdn", (0,)): 50}, console=console)
+    display = progress.ProgressDisplay(config, [[0], [1]], {("vdn", (0,)): 50}, console=console)
     with display:
         assert display.progress.tasks[0].completed == 25  # resumed: shard 0 had 50 of 100
         display(
@@ -196,8 +202,8 @@ def test_write_outputs_is_a_function_of_the_results(
     tiny_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The checkpoints' metrics written again give the same metrics.parquet and table.csv."""
-    config = pipeline.read_run_config(tiny_run)
-    results = pipeline.results_from_checkpoints(tiny_run, config)
+    config = provenance.read_run_config(tiny_run)
+    results = outputs.results_from_checkpoints(tiny_run, config)
     assert results.algorithms["vdn"].seeds == config.seed_list
     results.wall_seconds = 1.0
     # The exact optimum as the run computed it (the solver itself is tested in tests/env).
@@ -207,15 +213,18 @@ def test_write_outputs_is_a_function_of_the_results(
         phase: dict(zip(part["agent"], part["mean"], strict=True))
         for phase, part in rows.groupby("phase")
     }
-    monkeypatch.setattr(pipeline, "optimal_returns", lambda _config: optimum)
+    monkeypatch.setattr(analysis, "optimal_returns", lambda _config: optimum)
     out = tmp_path / "again"
-    pipeline.write_outputs(results, out)
+    outputs.write_outputs(results, out)
     pd.testing.assert_frame_equal(
         pd.read_parquet(out / "metrics.parquet").drop(columns="relation_row"),
         pd.read_parquet(tiny_run / "metrics.parquet").drop(columns="relation_row"),
     )
     assert (out / "table.csv").read_text() == (tiny_run / "table.csv").read_text()
-    assert pipeline.read_run_config(out) == pipeline.read_run_config(tiny_run)
+    assert json.loads((out / "analysis.json").read_text()) == json.loads(
+        (tiny_run / "analysis.json").read_text()
+    )
+    assert provenance.read_run_config(out) == provenance.read_run_config(tiny_run)
     for stem in ("curves-vdn-ca-vdn", "detections", "table"):
         assert (out / "figures" / f"{stem}.png").is_file()
     assert "1.0 s" in (out / "report.html").read_text()  # the run time comes from the results
@@ -225,35 +234,35 @@ def _fake_checkpoint(
     out: Path, config: object, algorithm: str, seeds: list[int], done: int
 ) -> None:
     meta = {
-        "fingerprint": runner.config_fingerprint(config),  # type: ignore[arg-type]
+        "fingerprint": checkpoints.config_fingerprint(config),  # type: ignore[arg-type]
         "algorithm": algorithm,
         "seeds": seeds,
         "episodes_done": done,
         "n_leaves": 0,
     }
-    path = runner.shard_checkpoint_path(out / "checkpoints", algorithm, seeds)
-    runner.save_checkpoint(path, meta, [], {})
+    path = checkpoints.shard_checkpoint_path(out / "checkpoints", algorithm, seeds)
+    checkpoints.save_checkpoint(path, meta, [], {})
 
 
 def test_resume_keeps_the_seed_sharding_of_the_checkpoints(tmp_path: Path) -> None:
     config = load_config(preset="tiny", overrides=["seeds=4"])
     _fake_checkpoint(tmp_path, config, "vdn", [0, 1], 100)
     _fake_checkpoint(tmp_path, config, "ca-vdn", [2, 3], 50)
-    assert pipeline._resume_point(tmp_path, config, 2) == (
+    assert rundir.resume_point(tmp_path, config, 2) == (
         2,
         {("vdn", (0, 1)): 100, ("ca-vdn", (2, 3)): 50},
     )
     # Asked for 3 workers, it keeps the 2 shards the checkpoints were written for.
-    assert pipeline._resume_point(tmp_path, config, 3)[0] == 2
+    assert rundir.resume_point(tmp_path, config, 3)[0] == 2
     with pytest.raises(CoadaptError, match="trained only 100 of 300 episodes"):
-        pipeline.results_from_checkpoints(tmp_path, config)
+        outputs.results_from_checkpoints(tmp_path, config)
     _fake_checkpoint(tmp_path, config, "vdn", [0, 0], 10)  # another split of the seeds
     with pytest.raises(CoadaptError, match="do not split the seeds"):
-        pipeline._resume_point(tmp_path, config, 2)
+        rundir.resume_point(tmp_path, config, 2)
 
 
 def test_resume_refuses_a_checkpoint_of_another_config(tmp_path: Path) -> None:
     other = load_config(preset="tiny", overrides=["learning.lr=0.01"])
     _fake_checkpoint(tmp_path, other, "vdn", [0, 1], 100)
     with pytest.raises(CoadaptError, match=r"seeds-0-1\.npz.*another config"):
-        pipeline._resume_point(tmp_path, TINY, 1)
+        rundir.resume_point(tmp_path, TINY, 1)

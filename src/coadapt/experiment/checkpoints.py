@@ -1,0 +1,151 @@
+"""The files of a shard, and the one check that a file belongs to a config.
+
+Three formats, all ``.npz`` with a JSON ``meta`` entry (written by :mod:`coadapt.io`):
+
+* the shard checkpoint ``checkpoints/<algorithm>/seeds-<a>-<b>.npz``: the full training state
+  (``state/<i>``) and the metrics so far (``metrics/<name>``), rewritten after every chunk;
+* its parameter snapshot ``seeds-<a>-<b>.params-ep<M>.npz`` at a malfunction episode ``M``
+  (``params/<i>``): the policy "before" for ``evaluate`` and ``render``;
+* a sweep's landed shard result ``<cell>/shards/<algorithm>-seeds-<a>-<b>.npz`` (metrics only).
+
+Every ``meta`` holds the config's :func:`config_fingerprint`; :func:`check_fingerprint` is the
+one place that compares it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coadapt.errors import CoadaptError
+from coadapt.experiment.config import ExperimentConfig
+from coadapt.io import write_npz_with_meta
+
+_SHARD_FILE = re.compile(r"^seeds-(\d+)-(\d+)\.npz$")
+#: What to do about a checkpoint of another config, by default.
+START_OVER = "use a new --out folder or --force to start over"
+
+
+def config_fingerprint(config: ExperimentConfig) -> str:
+    """A hash of everything that changes a result (the ``run`` section and name do not)."""
+    data = config.model_dump(mode="json")
+    data.pop("run", None)
+    data.pop("name", None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def check_fingerprint(
+    meta: Mapping[str, Any],
+    config: ExperimentConfig | str,
+    path: Path,
+    *,
+    seeds: Sequence[int] | None = None,
+    what: str = "checkpoint",
+    fix: str = START_OVER,
+) -> None:
+    """Refuse ``path`` unless its ``meta`` was written for ``config`` (and ``seeds``)."""
+    expected = config if isinstance(config, str) else config_fingerprint(config)
+    if meta.get("fingerprint") != expected or (
+        seeds is not None and [int(s) for s in meta.get("seeds", [])] != list(seeds)
+    ):
+        raise CoadaptError(f"{what} {str(path)!r} belongs to another config or seed set; {fix}")
+
+
+def shard_checkpoint_path(root: Path, algorithm: str, seeds: Sequence[int]) -> Path:
+    return root / algorithm / f"seeds-{seeds[0]}-{seeds[-1]}.npz"
+
+
+def snapshot_path(checkpoint: Path, episode: int) -> Path:
+    """Where the online parameters of a shard are kept at a malfunction episode."""
+    return checkpoint.with_name(f"{checkpoint.stem}.params-ep{episode}.npz")
+
+
+def existing_shards(checkpoints: Path, algorithm: str) -> dict[tuple[int, ...], Path]:
+    """The shard checkpoint files of ``algorithm`` (``seeds-<a>-<b>.npz``), by seed range."""
+    folder = checkpoints / algorithm
+    out: dict[tuple[int, ...], Path] = {}
+    if folder.is_dir():
+        for path in sorted(folder.iterdir()):
+            match = _SHARD_FILE.match(path.name)
+            if match:
+                out[(int(match.group(1)), int(match.group(2)))] = path
+    return out
+
+
+def _unreadable(path: Path, exc: BaseException, what: str, fix: str) -> CoadaptError:
+    return CoadaptError(
+        f"{what} {str(path)!r} is corrupt or unreadable ({type(exc).__name__}); {fix}"
+    )
+
+
+def save_checkpoint(
+    path: Path,
+    meta: Mapping[str, Any],
+    state_leaves: Sequence[np.ndarray],
+    metrics: Mapping[str, np.ndarray],
+) -> None:
+    arrays = {f"state/{i}": leaf for i, leaf in enumerate(state_leaves)}
+    arrays.update({f"metrics/{k}": v for k, v in metrics.items()})
+    write_npz_with_meta(path, meta, arrays)
+
+
+def load_checkpoint(path: Path) -> tuple[dict[str, Any], list[np.ndarray], dict[str, np.ndarray]]:
+    """Read a shard checkpoint; a truncated or foreign file is refused clearly."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            leaves = [data[f"state/{i}"] for i in range(int(meta["n_leaves"]))]
+            metrics = {k[8:]: data[k] for k in data.files if k.startswith("metrics/")}
+    except Exception as exc:
+        raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None
+    return meta, leaves, metrics
+
+
+def save_params_snapshot(path: Path, meta: Mapping[str, Any], params: Sequence[np.ndarray]) -> None:
+    write_npz_with_meta(path, meta, {f"params/{i}": p for i, p in enumerate(params)})
+
+
+def load_params_snapshot(path: Path) -> tuple[dict[str, Any], list[np.ndarray]]:
+    """``(meta, leaves)`` of :func:`snapshot_path`; unflatten with ``TrainState.params``."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            n = sum(1 for k in data.files if k.startswith("params/"))
+            return meta, [data[f"params/{i}"] for i in range(n)]
+    except Exception as exc:
+        raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None
+
+
+def is_params_snapshot(path: Path) -> bool:
+    """Whether ``path`` is a parameter snapshot (else a shard checkpoint)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return "params/0" in data.files
+    except Exception as exc:
+        raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None
+
+
+def save_shard_result(
+    path: Path, meta: Mapping[str, Any], metrics: Mapping[str, np.ndarray]
+) -> None:
+    """One shard's metrics and provenance, written atomically (temp file, then rename)."""
+    write_npz_with_meta(path, meta, {f"metrics/{k}": np.asarray(v) for k, v in metrics.items()})
+
+
+def load_shard_result(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            metrics = {k[8:]: data[k] for k in data.files if k.startswith("metrics/")}
+    except Exception as exc:
+        raise CoadaptError(
+            f"shard result {str(path)!r} is unreadable ({type(exc).__name__}); delete it and "
+            "rerun with --resume to recompute that shard"
+        ) from None
+    return meta, metrics

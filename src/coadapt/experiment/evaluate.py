@@ -1,0 +1,279 @@
+"""Greedy replays of a run's policies: ``coadapt evaluate`` (evaluation.csv) and ``render`` (a GIF).
+
+Evaluation episode ``i`` of seed ``s`` has the key ``fold_in(fold_in(K, s), i)``, the same for
+every algorithm; the rendered episode of a seed is its evaluation episode 0.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from coadapt.agents import agent_index, agent_label
+from coadapt.errors import CoadaptError
+from coadapt.experiment.checkpoints import config_fingerprint
+from coadapt.experiment.config import ExperimentConfig
+from coadapt.experiment.policies import Policy, load_policies, read_policy_file
+from coadapt.experiment.provenance import read_run_config
+from coadapt.experiment.schedule import describe_malfunctions, is_stochastic, malfunctions_in_force
+from coadapt.io import write_gif
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+
+#: Base of the keys of evaluation episodes (distinct from every training key).
+_EVALUATION_KEY = 2**20
+
+
+def _evaluation_env(config: ExperimentConfig, algorithm: str, episodes_done: int) -> Any:
+    """The trainer and the environment as it is at the last episode the policy trained."""
+    import jax.numpy as jnp
+
+    from coadapt.learn.trainer import Trainer
+
+    trainer = Trainer(config, algorithm)
+    n = trainer.spec.n_agents
+    episode = jnp.int32(max(0, episodes_done - 1))
+    env_params = trainer.env_params.with_malfunctions(trainer.schedule.malfunctions_at(episode, n))
+    return trainer, env_params
+
+
+#: One jitted greedy evaluator per config (fingerprint): see :func:`_greedy_returns`.
+_EVALUATORS: dict[str, Any] = {}
+
+
+def _greedy_returns(config: ExperimentConfig, algorithm: str) -> Any:
+    """A jitted ``(params (S, ...), env_params, keys (S, E)) -> returns (S, E, n)`` of greedy
+    episodes. The acting networks are the same for every algorithm of a config (algorithms
+    differ in mixer and relational network only), so one compilation serves them all."""
+    import jax
+
+    from coadapt.learn.trainer import Trainer
+
+    key = config_fingerprint(config)
+    if key not in _EVALUATORS:
+        trainer = Trainer(config, algorithm)
+
+        def returns(params: Any, env_params: Any, episode_key: jax.Array) -> jax.Array:
+            return trainer.rollout(params, env_params, episode_key, jax.numpy.float32(0.0))[2]
+
+        over_episodes = jax.vmap(returns, in_axes=(None, None, 0))
+        _EVALUATORS[key] = jax.jit(jax.vmap(over_episodes, in_axes=(0, None, 0)))
+    return _EVALUATORS[key]
+
+
+def _episode_keys(seeds: Sequence[int], episodes: int) -> Any:
+    """``(seeds, episodes)`` keys ``fold_in(fold_in(K, seed), i)``."""
+    import jax
+
+    base = jax.random.PRNGKey(_EVALUATION_KEY)
+
+    def key(seed: jax.Array, i: jax.Array) -> jax.Array:
+        return jax.random.fold_in(jax.random.fold_in(base, seed), i)
+
+    over_episodes = jax.vmap(key, in_axes=(None, 0))
+    return jax.vmap(over_episodes, in_axes=(0, None))(
+        jax.numpy.asarray(list(seeds)), jax.numpy.arange(episodes)
+    )
+
+
+def evaluate_policies(
+    config: ExperimentConfig, policies: Sequence[Policy], episodes: int
+) -> dict[tuple[str, int], np.ndarray]:
+    """``{(algorithm, seed): returns (episodes, agents)}`` of greedy episodes under the
+    malfunctions in force at each policy's last trained episode. The key of episode ``i`` of
+    ``seed`` is ``fold_in(fold_in(K, seed), i)``: the same for every algorithm."""
+
+    if episodes < 1:
+        raise CoadaptError(f"--episodes must be at least 1, got {episodes}")
+    out: dict[tuple[str, int], np.ndarray] = {}
+    for policy in policies:
+        _, env_params = _evaluation_env(config, policy.algorithm, policy.episodes_done)
+        batched = _greedy_returns(config, policy.algorithm)
+        keys = _episode_keys(policy.seeds, episodes)
+        values = np.asarray(batched(policy.params, env_params, keys), dtype=np.float64)
+        for k, seed in enumerate(policy.seeds):
+            out[(policy.algorithm, seed)] = values[k]
+    return out
+
+
+def evaluate_run(
+    out_dir: str | os.PathLike[str],
+    episodes: int = 100,
+    checkpoint: str | os.PathLike[str] | None = None,
+) -> pd.DataFrame:
+    """Greedy re-evaluation of a run's final (or one given) checkpoint; writes evaluation.csv.
+
+    Per algorithm and agent (and ``team``): the mean over seeds of each seed's mean return over
+    ``episodes`` greedy episodes, with a Student-t 95% CI over seeds. Columns: ``algorithm,
+    agent, mean, ci95_low, ci95_high, n, episodes, checkpoint_episode, malfunctions,
+    deterministic``. Without an ``erratic`` malfunction the greedy episodes are deterministic:
+    every episode of a seed is the same, and the interval is the spread across seeds.
+    """
+    import pandas as pd
+
+    from coadapt.io import atomic_write_text
+    from coadapt.report.stats import mean_ci
+
+    out = Path(out_dir)
+    config = read_run_config(out)
+    if checkpoint is not None:
+        single = read_policy_file(Path(checkpoint), config)
+        groups = {single.algorithm: [single]}
+    else:
+        groups = {a: load_policies(out, a, "after", config=config) for a in config.algorithms}
+    rows = []
+    for algorithm, policies in groups.items():
+        returns = evaluate_policies(config, policies, episodes)
+        stacked = np.stack([returns[(algorithm, s)] for p in policies for s in p.seeds])
+        done = policies[0].episodes_done
+        active = malfunctions_in_force(config, max(0, done - 1))
+        deterministic = not is_stochastic(active)
+        per_seed = stacked.mean(axis=1)  # (seeds, n)
+        labels = [agent_label(k) for k in range(stacked.shape[-1])]
+        columns = [*labels, "team"]
+        values = np.concatenate([per_seed, per_seed.sum(axis=1, keepdims=True)], axis=1)
+        for j, label in enumerate(columns):
+            interval = mean_ci(values[:, j])
+            rows.append(
+                {
+                    "algorithm": algorithm,
+                    "agent": label,
+                    "mean": interval.mean,
+                    "ci95_low": interval.low,
+                    "ci95_high": interval.high,
+                    "n": interval.n,
+                    "episodes": episodes,
+                    "checkpoint_episode": done,
+                    "malfunctions": describe_malfunctions(active),
+                    "deterministic": deterministic,
+                }
+            )
+    frame = pd.DataFrame(rows)
+    atomic_write_text(out / "evaluation.csv", frame.to_csv(index=False))
+    return frame
+
+
+#: Jitted (greedy action, environment step) per config fingerprint, for :func:`render_episode`.
+_ACTORS: dict[str, tuple[Any, Any]] = {}
+
+
+def _greedy_actor(config: ExperimentConfig, trainer: Any) -> tuple[Any, Any]:
+    """``act(params, obs) -> actions`` (argmax of every agent's Q) and ``core.step``, jitted
+    once per config (the acting networks are the same for all its algorithms)."""
+    import jax
+    import jax.numpy as jnp
+
+    from coadapt.env import core
+
+    key = config_fingerprint(config)
+    if key not in _ACTORS:
+        networks = trainer.networks
+
+        def act(params: Any, obs: jax.Array) -> jax.Array:
+            return jnp.argmax(networks.apply(params["agents"], obs), axis=-1).astype(jnp.int32)
+
+        _ACTORS[key] = (jax.jit(act), jax.jit(core.step))
+    return _ACTORS[key]
+
+
+@dataclass
+class Rendering:
+    """What :func:`render_episode` wrote and saw."""
+
+    path: Path
+    frames: int
+    returns: dict[str, float]
+    malfunctions: str
+    #: Per malfunctioning agent: ``moves`` (steps in which it changed cell: pushes, for an
+    #: immobile agent) and ``on_resource`` (whether it ends the episode on a resource).
+    broken: dict[str, dict[str, Any]]
+    episodes_done: int
+    recomputed: bool
+
+
+def render_episode(
+    out_dir: str | os.PathLike[str],
+    algorithm: str,
+    seed: int,
+    when: str,
+    gif: str | os.PathLike[str] | None = None,
+    *,
+    force: bool = False,
+    fps: int = 3,
+    log: Callable[[str], None] | None = None,
+) -> Rendering:
+    """An animated GIF of one greedy episode of ``algorithm``'s policy for ``seed``.
+
+    ``before``: the parameters at the first malfunction episode in the healthy world; ``after``:
+    the final parameters under the malfunctions in force at the end of training. An existing
+    ``gif`` is refused unless ``force``.
+    """
+    import jax
+
+    from coadapt.env import core, render
+
+    out = Path(out_dir)
+    config = read_run_config(out)
+    if seed not in config.seed_list:
+        raise CoadaptError(
+            f"seed {seed} is not in this run; choose one of "
+            f"{config.seed_list[0]}..{config.seed_list[-1]}"
+        )
+    target = Path(gif) if gif is not None else out / f"{algorithm}-seed{seed}-{when}.gif"
+    if target.exists() and not force:
+        raise CoadaptError(f"{str(target)!r} exists; pass --force to overwrite it or another --gif")
+    policies = load_policies(out, algorithm, when, config=config, log=log, seed=seed)
+    policy = next((p for p in policies if seed in p.seeds), None)
+    if policy is None:
+        raise CoadaptError(f"{str(out)!r} has no checkpoint of {algorithm} for seed {seed}")
+    trainer, env_params = _evaluation_env(config, algorithm, policy.episodes_done)
+    params = policy.for_seed(seed)
+    act, step = _greedy_actor(config, trainer)
+    # Evaluation episode 0 of this seed: its key, split as the trainer's rollout splits it
+    # (reset on the episode key; step t on the third part of split(key, max_steps)[t]).
+    key = _episode_keys([seed], 1)[0, 0]
+    obs, state = core.reset(key, env_params)
+    step_keys = jax.random.split(key, env_params.max_steps)
+    states = [state]
+    total = np.zeros(env_params.n_agents)
+    on_resource = np.zeros(env_params.n_agents, bool)
+    moves = np.zeros(env_params.n_agents, np.int64)
+    for t in range(env_params.max_steps):
+        step_key = jax.random.split(step_keys[t], 3)[2]
+        actions = act(params, obs)
+        obs, state, rewards, terminated, truncated, info = step(
+            step_key, state, actions, env_params
+        )
+        moves += np.any(np.asarray(state.positions) != np.asarray(states[-1].positions), axis=-1)
+        states.append(state)
+        total += np.asarray(rewards, dtype=np.float64)
+        on_resource = np.asarray(info["on_resource"], bool)
+        if bool(terminated) or bool(truncated):
+            break
+    frames = [render.render_rgb(env_params, s) for s in states]
+    write_gif(frames, target, fps=fps)
+    active = malfunctions_in_force(config, max(0, policy.episodes_done - 1))
+
+    n = env_params.n_agents
+    return Rendering(
+        path=target,
+        frames=len(frames),
+        returns={agent_label(k): float(total[k]) for k in range(n)},
+        malfunctions=describe_malfunctions(active),
+        broken={
+            a: {
+                "moves": int(moves[agent_index(a, n)]),
+                "on_resource": bool(on_resource[agent_index(a, n)]),
+            }
+            for a in active
+        },
+        episodes_done=policy.episodes_done,
+        recomputed=policy.recomputed,
+    )

@@ -1,0 +1,165 @@
+"""Every output of a run folder, written from a run's :class:`~.shards.Results`.
+
+A run folder holds::
+
+    config.toml       the fully resolved config (provenance in a comment header)
+    metrics.parquet   one row per (algorithm, seed, episode, agent)  (Results.to_frame())
+    table.csv/.md     Table I (paper, "Results & Discussion") plus the exact optimum's rows
+    analysis.json     the run's analysis (experiment.analysis), read by every report
+    figures/          learning curves per algorithm pair, trigger detections, Table I bars
+    report.html       one self-contained page: table, figures, verdicts vs the paper, run facts
+    checkpoints/      one .npz per (algorithm, seed shard), rewritten after every chunk, and
+                      the shard's online parameters at the malfunction episode
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coadapt.errors import CoadaptError
+from coadapt.experiment.analysis import analyse
+from coadapt.experiment.checkpoints import existing_shards, load_checkpoint
+from coadapt.experiment.config import ExperimentConfig
+from coadapt.experiment.provenance import config_text, git_revision, package_version
+from coadapt.experiment.schedule import describe_malfunctions, malfunctions_in_force
+from coadapt.experiment.shards import AlgorithmResult, Results, shard_name
+from coadapt.io import atomic_write_text, write_parquet
+
+#: Files and folders of a run folder that a run writes (and --force replaces).
+OUTPUT_FILES = (
+    "config.toml",
+    "metrics.parquet",
+    "table.csv",
+    "table.md",
+    "analysis.json",
+    "report.html",
+    "evaluation.csv",
+)
+OUTPUT_DIRS = ("checkpoints", "figures")
+
+
+def final_network(results: Results, algorithm: str) -> tuple[Any, int, int]:
+    """The relational network in force at the last episode in most seeds: (net, seeds, of)."""
+    from coadapt.relations import RelationalNetwork
+
+    weights = np.asarray(results.algorithms[algorithm].metrics["relation_weights"][-1])
+    flat = weights.reshape(weights.shape[0], -1)
+    unique, counts = np.unique(flat, axis=0, return_counts=True)
+    best = int(np.argmax(counts))
+    n = weights.shape[-1]
+    return RelationalNetwork.from_matrix(unique[best].reshape(n, n)), int(counts[best]), len(flat)
+
+
+def write_outputs(
+    results: Results,
+    out_dir: str | os.PathLike[str],
+    *,
+    run_info: Mapping[str, str] | None = None,
+) -> None:
+    """Write config.toml, metrics.parquet, table.csv/.md, analysis.json, figures/ and
+    report.html.
+
+    ``run_info`` adds facts to the report's "Run" section (workers, resumed shards, ...).
+    """
+    from coadapt.report.analysis import write_analysis
+    from coadapt.report.figures import (
+        detection_figure,
+        learning_curves,
+        save_figure,
+        table_bar_chart,
+    )
+    from coadapt.report.names import algorithm_name, algorithm_pairs
+    from coadapt.report.run_report import write_run_report
+    from coadapt.report.tables import paper_table_one, write_table
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    config = results.config
+    toml_text = config_text(config)
+    atomic_write_text(out / "config.toml", toml_text)
+    frame = results.to_frame()
+    write_parquet(out / "metrics.parquet", frame)
+
+    analysis = analyse(frame, config)
+    write_table(analysis.table, out, paper=paper_table_one())
+    write_analysis(out, analysis)
+    split = analysis.malfunction_episode
+
+    figures_dir = out / "figures"
+    figures: dict[str, str | os.PathLike[str]] = {}
+    for pair in algorithm_pairs(config.algorithms):
+        nets = {}
+        notes = []
+        for algorithm in pair:
+            net, count, of = final_network(results, algorithm)
+            nets[algorithm] = net
+            notes.append(f"{algorithm_name(algorithm)}: in {count} of {of} seeds")
+        fig = learning_curves(
+            frame,
+            algorithms=pair,
+            malfunction_episode=split,
+            optimum=analysis.optimum,
+            relations=nets,
+        )
+        paths = save_figure(fig, figures_dir, "curves-" + "-".join(pair))
+        figures[
+            f"Learning curves, {' | '.join(algorithm_name(a) for a in pair)}: training reward "
+            "(band: mean ± 95% CI over seeds, smoothed over 50 episodes) and greedy test reward "
+            "(lines); dashed: the exact optimum per agent; dotted: the malfunction; inset: the "
+            f"relational network at the end of training ({'; '.join(notes)})"
+        ] = paths["png"]
+    fig = detection_figure(analysis.detections, split, algorithms=list(config.algorithms))
+    detection_paths = save_figure(fig, figures_dir, "detections")
+    fig = table_bar_chart(analysis.table)
+    figures["Table I as bars (95% CI; dashed: the exact optimum)"] = save_figure(
+        fig, figures_dir, "table"
+    )["png"]
+
+    facts = {"coadapt": package_version()}
+    revision = git_revision()
+    if revision:
+        facts["git revision"] = revision
+    facts.update(run_info or {})
+    write_run_report(
+        out / "report.html",
+        analysis,
+        name=config.name,
+        algorithms=config.algorithms,
+        seeds=config.seeds,
+        episodes=config.episodes,
+        malfunction=describe_malfunctions(malfunctions_in_force(config, config.episodes - 1)),
+        figures=figures,
+        detection_plot=detection_paths["png"].read_bytes(),
+        config_toml=toml_text,
+        run_time_s=results.wall_seconds if math.isfinite(results.wall_seconds) else None,
+        facts=facts,
+    )
+
+
+def results_from_checkpoints(out_dir: str | os.PathLike[str], config: ExperimentConfig) -> Results:
+    """The results of a finished run, read back from its shard checkpoints (wall time NaN)."""
+    results = Results(config=config, wall_seconds=math.nan)
+    for algorithm in config.algorithms:
+        parts = [
+            load_checkpoint(p)
+            for p in existing_shards(Path(out_dir) / "checkpoints", algorithm).values()
+        ]
+        if not parts:
+            raise CoadaptError(f"{str(out_dir)!r} has no checkpoints of {algorithm}")
+        parts.sort(key=lambda part: part[0]["seeds"][0])
+        for meta, _, _ in parts:
+            if int(meta["episodes_done"]) < config.episodes:
+                raise CoadaptError(
+                    f"{algorithm} seeds {shard_name(meta['seeds'])} trained only "
+                    f"{meta['episodes_done']} of {config.episodes} episodes; resume the run"
+                )
+        seeds = [int(s) for meta, _, _ in parts for s in meta["seeds"]]
+        metrics = {k: np.concatenate([m[k] for _, _, m in parts], axis=1) for k in parts[0][2]}
+        results.algorithms[algorithm] = AlgorithmResult(algorithm, seeds, metrics)
+    return results

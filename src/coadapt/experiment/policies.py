@@ -1,0 +1,157 @@
+"""Trained greedy policies read back from a run folder's checkpoints (or retrained to them)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coadapt.errors import CoadaptError
+from coadapt.experiment.checkpoints import (
+    check_fingerprint,
+    existing_shards,
+    is_params_snapshot,
+    load_checkpoint,
+    load_params_snapshot,
+    snapshot_path,
+)
+from coadapt.experiment.config import ExperimentConfig
+from coadapt.experiment.provenance import read_run_config
+from coadapt.experiment.schedule import malfunction_episode
+from coadapt.experiment.shards import shard_name
+
+
+@dataclass
+class Policy:
+    """Greedy policies of one shard: ``params`` batched over ``seeds`` (TrainState.params),
+    trained for ``episodes_done`` episodes; ``source`` is the file they came from."""
+
+    algorithm: str
+    seeds: list[int]
+    params: Any
+    episodes_done: int
+    source: Path
+    recomputed: bool = False
+
+    def for_seed(self, seed: int) -> Any:
+        import jax
+
+        index = self.seeds.index(seed)
+        return jax.tree_util.tree_map(lambda x: x[index], self.params)
+
+
+def _state_structure(config: ExperimentConfig, algorithm: str, seeds: list[int]) -> Any:
+    import jax
+
+    from coadapt.learn.trainer import Trainer
+
+    trainer = Trainer(config, algorithm)
+    return trainer, jax.eval_shape(lambda: trainer.init_batch(seeds))
+
+
+def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None = None) -> Policy:
+    """A shard checkpoint (``seeds-*.npz``) or a parameter snapshot (``*.params-ep*.npz``)."""
+    import jax
+
+    if not path.is_file():
+        raise CoadaptError(f"checkpoint {str(path)!r} does not exist; check the path")
+    is_snapshot = is_params_snapshot(path)
+    if is_snapshot:
+        meta, leaves = load_params_snapshot(path)
+    else:
+        meta, leaves, _ = load_checkpoint(path)
+    check_fingerprint(meta, config, path, fix="pass a checkpoint of this run folder")
+    name = str(meta["algorithm"])
+    if algorithm is not None and name != algorithm:
+        raise CoadaptError(f"checkpoint {str(path)!r} holds {name}, not {algorithm}")
+    seeds = [int(s) for s in meta["seeds"]]
+    _, structure = _state_structure(config, name, seeds)
+    target = structure.params if is_snapshot else structure
+    treedef = jax.tree_util.tree_structure(target)
+    shapes = [x.shape for x in jax.tree_util.tree_leaves(target)]
+    if len(leaves) != len(shapes) or any(a.shape != b for a, b in zip(leaves, shapes, strict=True)):
+        raise CoadaptError(f"checkpoint {str(path)!r} does not match this run's trainer")
+    tree = jax.tree_util.tree_unflatten(treedef, [np.asarray(x) for x in leaves])
+    params = tree if is_snapshot else tree.params
+    return Policy(name, seeds, params, int(meta["episodes_done"]), path)
+
+
+def _retrain_params(config: ExperimentConfig, algorithm: str, seeds: list[int], until: int) -> Any:
+    """Train one shard from scratch to episode ``until`` (chunked like the runner)."""
+    from coadapt.learn.trainer import Trainer
+
+    trainer = Trainer(config, algorithm)
+    state = trainer.init_batch(seeds)
+    done = 0
+    while done < until:
+        length = min(config.run.chunk_episodes, until - done)
+        state, _ = trainer.run_chunk(state, done, length)
+        done += length
+    return state.params
+
+
+def load_policies(
+    out_dir: str | os.PathLike[str],
+    algorithm: str,
+    when: str = "after",
+    *,
+    config: ExperimentConfig | None = None,
+    log: Callable[[str], None] | None = None,
+    seed: int | None = None,
+) -> list[Policy]:
+    """Every shard's policies of ``algorithm`` (only the shard of ``seed`` if given): ``after``
+    = the final checkpoints (training must have finished), ``before`` = the parameters at the
+    first malfunction episode (the runner's snapshot; retrained from scratch, deterministically,
+    if the snapshot is missing).
+    """
+    out = Path(out_dir)
+    config = config if config is not None else read_run_config(out)
+    if algorithm not in config.algorithms:
+        raise CoadaptError(
+            f"this run has no {algorithm!r}; choose one of {', '.join(config.algorithms)}"
+        )
+    if when not in ("before", "after"):
+        raise CoadaptError(f"--when must be 'before' or 'after', got {when!r}")
+    shards = existing_shards(out / "checkpoints", algorithm)
+    if not shards:
+        raise CoadaptError(
+            f"{str(out)!r} has no checkpoints of {algorithm}; train it first (or --resume)"
+        )
+    split = malfunction_episode(config)
+    policies = []
+    for (first, last), path in shards.items():
+        if seed is not None and not first <= seed <= last:
+            continue
+        if when == "after":
+            policy = read_policy_file(path, config, algorithm)
+            if policy.episodes_done < config.episodes:
+                raise CoadaptError(
+                    f"{algorithm} seeds {shard_name(policy.seeds)} trained only "
+                    f"{policy.episodes_done} of {config.episodes} episodes; finish the run "
+                    "with --resume first"
+                )
+            policies.append(policy)
+            continue
+        if split is None:
+            raise CoadaptError(
+                "this run schedules no malfunction during training, so there is no 'before'; "
+                "use --when after"
+            )
+        snapshot = snapshot_path(path, split)
+        if snapshot.is_file():
+            policies.append(read_policy_file(snapshot, config, algorithm))
+            continue
+        meta, _, _ = load_checkpoint(path)
+        seeds = [int(s) for s in meta["seeds"]]
+        if log is not None:
+            log(
+                f"no parameter snapshot at episode {split} for {algorithm} seeds "
+                f"{shard_name(seeds)}; retraining them to it from scratch (deterministic)"
+            )
+        params = _retrain_params(config, algorithm, seeds, split)
+        policies.append(Policy(algorithm, seeds, params, split, path, recomputed=True))
+    return policies

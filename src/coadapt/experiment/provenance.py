@@ -1,0 +1,93 @@
+"""Where a run came from: the package and git revision, and the ``config.toml`` it writes.
+
+``config.toml`` is the fully resolved config under a comment header (provenance and the
+config's fingerprint); :func:`read_run_config` reads a run folder's back.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from coadapt.errors import CoadaptError
+from coadapt.experiment.checkpoints import config_fingerprint
+from coadapt.experiment.config import ExperimentConfig, load_toml, validate
+
+
+def package_version() -> str:
+    try:
+        return metadata.version("coadapt")
+    except metadata.PackageNotFoundError:  # pragma: no cover - the package is installed
+        return "unknown"
+
+
+def git_revision() -> str | None:
+    """``"<12 hex>"`` or ``"<12 hex> (with uncommitted changes)"`` from a checkout, else None."""
+    root = Path(__file__).resolve().parents[3]
+    if not (root / ".git").exists():
+        return None
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()  # fmt: skip
+        status = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{rev} (with uncommitted changes)" if status else rev
+
+
+def config_text(config: ExperimentConfig) -> str:
+    """``config.toml``: a comment header (provenance, ignored by every TOML reader) + the config."""
+    parts = [f"coadapt {package_version()}"]
+    revision = git_revision()
+    if revision:
+        parts.append(f"git {revision}")
+    parts.append(f"python {sys.version.split()[0]}")
+    header = [
+        "# coadapt experiment config, fully resolved (every key, defaults included).",
+        "# Run it again with `coadapt train --config <this file>`; # lines are comments.",
+        f"# provenance: {'; '.join(parts)}",
+        f"# fingerprint: {config_fingerprint(config)} (what --resume checks; name and [run] "
+        "do not count)",
+        "",
+    ]
+    return "\n".join(header) + config.to_toml()
+
+
+def read_run_config(out_dir: str | os.PathLike[str]) -> ExperimentConfig:
+    """The config of a run folder (its ``config.toml``)."""
+    path = Path(out_dir) / "config.toml"
+    if not path.is_file():
+        raise CoadaptError(
+            f"{str(out_dir)!r} holds no coadapt run (no config.toml); pass the --out folder of "
+            "`coadapt reproduce` or `coadapt train`"
+        )
+    return validate(load_toml(path))
+
+
+def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(data, dict):
+        out: dict[str, Any] = {}
+        for key, value in data.items():
+            out.update(_flat(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: data}
+
+
+def config_differences(old: ExperimentConfig, new: ExperimentConfig) -> list[str]:
+    """``["seeds: 10 -> 4", ...]`` over the keys that change a result (not name, not [run])."""
+    a = _flat({k: v for k, v in old.model_dump(mode="json").items() if k not in ("name", "run")})
+    b = _flat({k: v for k, v in new.model_dump(mode="json").items() if k not in ("name", "run")})
+    return [
+        f"{k}: {a.get(k)!r} -> {b.get(k)!r}"
+        for k in sorted(set(a) | set(b))
+        if a.get(k) != b.get(k)
+    ]

@@ -1,0 +1,142 @@
+"""``coadapt reproduce`` and ``coadapt train``: a run folder, trained as one cell of shards.
+
+A run is a one-cell sweep: its seed shards times its algorithms are :class:`ShardJob` s, run on
+an engine (the local one by default, Ray with ``--engine ray``), checkpointed under
+``checkpoints/``; once all have landed, :func:`~.outputs.write_outputs` writes the folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+from coadapt.experiment.checkpoints import shard_checkpoint_path
+from coadapt.experiment.config import ExperimentConfig
+from coadapt.experiment.engines import Engine, LocalEngine, ShardJob, ShardOutcome
+from coadapt.experiment.outputs import results_from_checkpoints, write_outputs
+from coadapt.experiment.progress import ProgressDisplay, stderr_console
+from coadapt.experiment.provenance import config_text
+from coadapt.experiment.rundir import check_out_dir, effective_workers, resume_point
+from coadapt.experiment.shards import raise_failure, shard_name, shard_seeds
+from coadapt.io import atomic_write_bytes, atomic_write_text
+
+
+def run_experiment(
+    config: ExperimentConfig,
+    out_dir: str | os.PathLike[str],
+    *,
+    resume: bool = False,
+    force: bool = False,
+    workers: int | None = None,
+    show_progress: bool = True,
+    engine: Engine | None = None,
+) -> Path:
+    """Train every algorithm of ``config`` with checkpoints in ``out_dir/checkpoints``, then
+    :func:`write_outputs`. Returns the run folder.
+
+    A non-empty ``out_dir`` is refused unless ``resume`` (continue the run in it: same config,
+    same seed sharding; a finished run only has its outputs rewritten) or ``force`` (remove
+    what a run writes, then start over). Results are a pure function of the config: a resumed
+    run ends with the same metrics as an uninterrupted one. ``engine`` (default: local
+    processes, or this process for one worker) runs the shards; on an engine whose workers do
+    not share the disk (Ray) a shard returns its checkpoint files, and an unfinished shard of
+    a resumed run starts over.
+    """
+    out = Path(out_dir)
+    check_out_dir(out, config, resume, force)
+    n_workers = effective_workers(config, workers)
+    start: dict[tuple[str, tuple[int, ...]], int] = {}
+    if resume:
+        kept, start = resume_point(out, config, n_workers)
+        if kept != n_workers and show_progress:
+            stderr_console().print(
+                f"resuming with the run's own seed sharding: {kept} worker(s) instead of "
+                f"{n_workers}"
+            )
+        n_workers = kept
+    shards = shard_seeds(config.seed_list, n_workers)
+    if engine is None:
+        engine = LocalEngine(n_workers, in_process=len(shards) == 1)
+    finished = len(start) == len(config.algorithms) * len(shards) and all(
+        done >= config.episodes for done in start.values()
+    )
+    root = out / "checkpoints"
+    config_json = json.dumps(config.model_dump(mode="json"))
+    # Shard-major order: the algorithms of one seed shard run side by side, so comparable
+    # results (VDN and CA-VDN on the same seeds) land together.
+    jobs = [
+        ShardJob(
+            shard_id=f"{algorithm}/seeds-{shard_name(shard)}",
+            config_json=config_json,
+            algorithm=algorithm,
+            seeds=tuple(shard),
+            checkpoint=str(shard_checkpoint_path(root, algorithm, shard)),
+            resume=resume,
+            return_files=not engine.shares_disk,
+        )
+        for shard in shards
+        for algorithm in config.algorithms
+        if engine.shares_disk or start.get((algorithm, tuple(shard)), 0) < config.episodes
+    ]
+    began = time.perf_counter()
+    if not finished:
+        engine.start()  # before anything is written: a bad address leaves no trace
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "config.toml", config_text(config))
+        if show_progress:
+            stderr_console().print(
+                f"{config.name}: {', '.join(config.algorithms)}, {config.seeds} seeds x "
+                f"{config.episodes} episodes on {n_workers} worker(s)"
+                + (f" (--engine {engine.name})" if engine.name != "local" else "")
+                + f"; checkpoints in {root}",
+                highlight=False,
+                soft_wrap=True,
+            )
+        if not finished:
+            # Nothing left to train otherwise: the outputs come from the checkpoints.
+            display = ProgressDisplay(config, shards, start, enabled=show_progress)
+            with display:
+                _run_jobs(engine, jobs, root, config.episodes, display)
+    finally:
+        if not finished:
+            engine.close()
+    results = results_from_checkpoints(out, config)
+    if not finished:
+        results.wall_seconds = time.perf_counter() - began
+    info = {"workers": str(n_workers), "seed shards": ", ".join(shard_name(s) for s in shards)}
+    if engine.name != "local":
+        info["engine"] = engine.name
+    if finished:
+        info["resumed"] = "training had finished: outputs rewritten from the checkpoints"
+    elif start:
+        info["resumed"] = "; ".join(
+            f"{a} seeds {shard_name(list(s))} from episode {d}"
+            for (a, s), d in sorted(start.items())
+        )
+    write_outputs(results, out, run_info=info)
+    return out
+
+
+def _run_jobs(
+    engine: Engine, jobs: list[ShardJob], root: Path, episodes: int, display: ProgressDisplay
+) -> None:
+    """Run ``jobs`` on ``engine``; land returned checkpoint files; raise the first failure."""
+    outcomes: list[ShardOutcome] = []
+
+    def landed(outcome: ShardOutcome) -> None:
+        outcomes.append(outcome)
+        job = next(j for j in jobs if j.shard_id == outcome.shard_id)
+        if outcome.error is None and outcome.files:
+            for name, data in outcome.files.items():
+                atomic_write_bytes(root / job.algorithm / name, data)
+            # Workers that do not share the disk report no chunks: the shard is done.
+            display(
+                {"algorithm": job.algorithm, "seeds": list(job.seeds), "episodes_done": episodes}
+            )
+
+    engine.run(jobs, landed, progress=display)
+    for outcome in outcomes:
+        raise_failure(outcome)

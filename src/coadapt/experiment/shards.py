@@ -1,0 +1,261 @@
+"""One shard: an algorithm trained for a batch of seeds, chunk by chunk, with checkpoints.
+
+The host only slices the episode axis into chunks (for progress, checkpoints and I/O) and the
+seed axis into shards (one single-threaded process per CPU core, where XLA runs these small
+batched matrix products best). Neither changes a result: each seed's computation depends only
+on the config and the seed. Where the shards run is :mod:`coadapt.experiment.engines`;
+:func:`train` is the Python API ``coadapt.train`` (the local engine, results in memory).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coadapt.errors import CoadaptError
+from coadapt.experiment.checkpoints import (
+    check_fingerprint,
+    config_fingerprint,
+    load_checkpoint,
+    save_checkpoint,
+    save_params_snapshot,
+    shard_checkpoint_path,
+    snapshot_path,
+)
+from coadapt.experiment.config import ExperimentConfig, validate
+
+#: XLA settings for worker processes: one thread each, since seeds are sharded across cores.
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+#: Accelerator platforms (``JAX_PLATFORMS``): one worker process then, not one per core.
+ACCELERATORS = ("cuda", "gpu", "tpu", "rocm")
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+@dataclass
+class AlgorithmResult:
+    """Per-episode metrics of one algorithm: arrays shaped (episodes, seeds, ...)."""
+
+    algorithm: str
+    seeds: list[int]
+    metrics: dict[str, np.ndarray]
+
+
+@dataclass
+class Results:
+    config: ExperimentConfig
+    algorithms: dict[str, AlgorithmResult] = field(default_factory=dict)
+    wall_seconds: float = 0.0
+
+    def to_frame(self) -> Any:
+        from coadapt.experiment.metrics import results_frame
+
+        return results_frame(self)
+
+
+def on_accelerator() -> bool:
+    """Whether JAX is told (or, once imported, found) to run on an accelerator."""
+    if os.environ.get("JAX_PLATFORMS", "").startswith(ACCELERATORS):
+        return True
+    try:
+        import jax
+
+        return bool(jax.default_backend() != "cpu")
+    except Exception:  # pragma: no cover - jax always imports here
+        return False
+
+
+def worker_count(requested: int | None, n_items: int) -> int:
+    """The worker processes for ``n_items`` shards: ``requested``, or (None or 0) one per core
+    on the CPU and one on an accelerator; never more than ``n_items``, at least 1."""
+    if requested is not None and requested < 0:
+        raise CoadaptError(f"--workers must be 0 (one per core) or more, got {requested}")
+    if requested:
+        chosen = requested
+    else:
+        chosen = 1 if on_accelerator() else (os.cpu_count() or 1)
+    return max(1, min(chosen, n_items))
+
+
+def shard_seeds(seeds: list[int], workers: int) -> list[list[int]]:
+    """Contiguous, near-equal shards of the seed list."""
+    workers = max(1, min(workers, len(seeds)))
+    bounds = np.linspace(0, len(seeds), workers + 1).round().astype(int)
+    return [seeds[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def shard_name(seeds: list[int] | tuple[int, ...]) -> str:
+    return f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
+
+
+def run_shard(
+    config_json: str,
+    algorithm: str,
+    seeds: list[int],
+    checkpoint: str | None,
+    resume: bool,
+    report: Callable[[dict[str, Any]], None] | None = None,
+    stop_after_chunks: int | None = None,
+) -> dict[str, np.ndarray]:
+    """Train ``algorithm`` for ``seeds`` (vmapped) chunk by chunk; returns stacked metrics."""
+    import jax
+
+    from coadapt.learn.trainer import Trainer
+
+    config = validate(json.loads(config_json))
+    fingerprint = config_fingerprint(config)
+    trainer = Trainer(config, algorithm)
+    state = trainer.init_batch(seeds)
+    leaves, treedef = jax.tree_util.tree_flatten(state)
+    done = 0
+    collected: dict[str, list[np.ndarray]] = {}
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt is not None and resume and ckpt.exists():
+        meta, saved, metrics = load_checkpoint(ckpt)
+        check_fingerprint(meta, fingerprint, ckpt, seeds=seeds)
+        if len(saved) != len(leaves) or any(
+            a.shape != b.shape for a, b in zip(saved, leaves, strict=True)
+        ):
+            raise CoadaptError(
+                f"checkpoint {str(ckpt)!r} does not match this trainer; rerun with --force"
+            )
+        state = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in saved])
+        done = int(meta["episodes_done"])
+        collected = {k: [v] for k, v in metrics.items()}
+    total = config.episodes
+    chunk = config.run.chunk_episodes
+    # Chunks also end at each scheduled malfunction episode, where the online parameters are
+    # snapshotted (the policy "before" the malfunction, for render/evaluate). Chunk boundaries
+    # never change results.
+    boundaries = sorted({m.episode for m in config.malfunctions if 0 < m.episode < total})
+    chunks_run = 0
+    while done < total:
+        next_stop = min([b for b in boundaries if b > done] + [total])
+        length = min(chunk, next_stop - done)
+        state, metrics = trainer.run_chunk(state, done, length)
+        host = {k: np.asarray(v) for k, v in metrics.items()}
+        for k, v in host.items():
+            collected.setdefault(k, []).append(v)
+        done += length
+        chunks_run += 1
+        if ckpt is not None:
+            merged = {k: np.concatenate(v) for k, v in collected.items()}
+            collected = {k: [v] for k, v in merged.items()}
+            meta = {
+                "fingerprint": fingerprint,
+                "algorithm": algorithm,
+                "seeds": seeds,
+                "episodes_done": done,
+                "n_leaves": len(leaves),
+            }
+            save_checkpoint(
+                ckpt, meta, [np.asarray(x) for x in jax.tree_util.tree_leaves(state)], merged
+            )
+            if done in boundaries:
+                params = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
+                save_params_snapshot(snapshot_path(ckpt, done), meta, params)
+        if report is not None:
+            tests = host["test_reward"].sum(axis=-1)  # team test reward per (episode, seed)
+            tested = tests[~np.isnan(tests)]
+            report(
+                {
+                    "algorithm": algorithm,
+                    "seeds": seeds,
+                    "episodes_done": done,
+                    "episodes_total": total,
+                    "advanced": length,
+                    "team_test_reward": float(tested[-len(seeds) :].mean())
+                    if tested.size
+                    else float("nan"),
+                }
+            )
+        if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
+            break
+    return {k: np.concatenate(v) for k, v in collected.items()}
+
+
+def merge_results(
+    config: ExperimentConfig, parts: list[tuple[str, list[int], dict[str, np.ndarray]]]
+) -> Results:
+    """``(algorithm, seeds, metrics)`` of every shard as one :class:`Results`, seed order kept
+    as given (metrics are ``(episodes, seeds, ...)``, joined on the seed axis)."""
+    results = Results(config=config)
+    for algorithm in dict.fromkeys(a for a, _, _ in parts):
+        mine = [(s, m) for a, s, m in parts if a == algorithm]
+        merged = {k: np.concatenate([m[k] for _, m in mine], axis=1) for k in mine[0][1]}
+        results.algorithms[algorithm] = AlgorithmResult(
+            algorithm, [seed for s, _ in mine for seed in s], merged
+        )
+    return results
+
+
+def train(
+    config: ExperimentConfig,
+    *,
+    workers: int | None = None,
+    checkpoint_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: Progress | None = None,
+    algorithms: list[str] | None = None,
+) -> Results:
+    """Run every algorithm of ``config`` for every seed; the Python API ``coadapt.train``.
+
+    ``workers``: processes (default: ``config.run.workers``, 0 meaning one per core on the CPU
+    and one on an accelerator). ``checkpoint_dir``: write a checkpoint per shard after every
+    chunk; with ``resume``, continue from them.
+    """
+    from coadapt.experiment.engines import LocalEngine, ShardJob, ShardOutcome
+
+    if not isinstance(config, ExperimentConfig):
+        config = validate(dict(config))
+    seeds = config.seed_list
+    n_workers = worker_count(workers if workers is not None else config.run.workers, len(seeds))
+    shards = shard_seeds(seeds, n_workers)
+    config_json = json.dumps(config.model_dump(mode="json"))
+    root = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    algos = list(algorithms or config.algorithms)
+    # Shard-major order: the algorithms of one seed shard run side by side, so comparable
+    # results (VDN and CA-VDN on the same seeds) land together.
+    jobs = [
+        ShardJob(
+            shard_id=f"{algorithm}/seeds-{shard_name(shard)}",
+            config_json=config_json,
+            algorithm=algorithm,
+            seeds=tuple(shard),
+            checkpoint=str(shard_checkpoint_path(root, algorithm, shard)) if root else None,
+            resume=resume,
+        )
+        for shard in shards
+        for algorithm in algos
+    ]
+    outcomes: dict[str, ShardOutcome] = {}
+    start = time.perf_counter()
+    LocalEngine(n_workers, in_process=len(shards) == 1).run(
+        jobs, lambda o: outcomes.__setitem__(o.shard_id, o), progress=progress
+    )
+    for job in jobs:
+        raise_failure(outcomes[job.shard_id])
+    ordered = [
+        (job.algorithm, list(job.seeds), outcomes[job.shard_id].metrics or {})
+        for algorithm in algos
+        for job in jobs
+        if job.algorithm == algorithm
+    ]
+    results = merge_results(config, ordered)
+    results.wall_seconds = time.perf_counter() - start
+    return results
+
+
+def raise_failure(outcome: Any) -> None:
+    """Re-raise a failed shard's error in the driver (its own exception where it has one)."""
+    if outcome.exception is not None:
+        raise outcome.exception
+    if outcome.error is not None or outcome.metrics is None:
+        raise CoadaptError(f"shard {outcome.shard_id} failed: {outcome.error}")

@@ -1,0 +1,116 @@
+"""Files: atomic writers (bytes, text, npz, parquet, GIF) with the mode a plain ``open`` gives.
+
+Every writer goes through :func:`atomic_write_bytes`: a temp file in the target's folder, then
+``os.replace``. A reader never sees a half-written file, a failure leaves the old file (or
+none) and no temp file behind, and the new file gets ``0666 & ~umask`` like ``open(..., "w")``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+
+def _current_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]) -> Path:
+    """Call ``write(handle)`` on a temp file beside ``path``, then move it into place."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        # mkstemp creates the file 0600; give it the mode a plain open() would have.
+        os.chmod(tmp_name, 0o666 & ~_UMASK)
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, target)
+    except BaseException:
+        # Never leave the temp file behind, whatever went wrong.
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return target
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see the module doc)."""
+    return atomic_write(path, lambda handle: handle.write(data))
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def write_npz(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray]) -> Path:
+    """An uncompressed ``.npz`` of ``arrays``, atomically."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def write_npz_with_meta(
+    path: str | os.PathLike[str], meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]
+) -> Path:
+    """``arrays`` plus ``meta`` as a JSON string under the key ``meta``, atomically."""
+    return write_npz(path, {"meta": np.array(json.dumps(dict(meta), sort_keys=True)), **arrays})
+
+
+def write_parquet(path: str | os.PathLike[str], frame: pd.DataFrame) -> Path:
+    """``frame`` as Parquet (pyarrow, no index), atomically."""
+    return atomic_write(
+        path, lambda handle: frame.to_parquet(handle, engine="pyarrow", index=False)
+    )
+
+
+def write_gif(frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: int = 3) -> Path:
+    """``frames`` (RGB uint8 arrays) as a looping animated GIF at ``path``, atomically."""
+    from PIL import Image
+
+    from coadapt.errors import CoadaptError
+
+    if len(frames) == 0:
+        raise CoadaptError("write_gif needs at least one frame; render some states first")
+    if fps <= 0:
+        raise CoadaptError(f"fps must be a positive number of frames per second, got {fps}")
+    images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
+    return atomic_write(
+        path,
+        lambda handle: images[0].save(
+            handle,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=max(1, round(1000 / fps)),
+            loop=0,
+        ),
+    )
+
+
+__all__ = [
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "write_gif",
+    "write_npz",
+    "write_npz_with_meta",
+    "write_parquet",
+]

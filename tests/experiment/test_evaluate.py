@@ -1,0 +1,61 @@
+"""The rendered episode of a seed is its evaluation episode 0, also under a random malfunction."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from coadapt.experiment.checkpoints import (
+    config_fingerprint,
+    save_checkpoint,
+    shard_checkpoint_path,
+)
+from coadapt.experiment.config import load_config
+from coadapt.experiment.evaluate import evaluate_policies, render_episode
+from coadapt.experiment.policies import load_policies
+from coadapt.experiment.provenance import config_text
+from coadapt.learn.trainer import Trainer
+
+ERRATIC = load_config(
+    preset="tiny",
+    overrides=[
+        "episodes=20",
+        "seeds=2",
+        "algorithms=['vdn']",
+        "malfunctions=[{agent='agent_3', type='erratic:0.5', episode=10}]",
+    ],
+)
+
+
+def _finished_run(out: Path) -> None:
+    """A run folder whose checkpoint holds the initial parameters, marked as trained."""
+    out.mkdir()
+    (out / "config.toml").write_text(config_text(ERRATIC))
+    seeds = ERRATIC.seed_list
+    state = Trainer(ERRATIC, "vdn").init_batch(seeds)
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+    meta = {
+        "fingerprint": config_fingerprint(ERRATIC),
+        "algorithm": "vdn",
+        "seeds": seeds,
+        "episodes_done": ERRATIC.episodes,
+        "n_leaves": len(leaves),
+    }
+    save_checkpoint(shard_checkpoint_path(out / "checkpoints", "vdn", seeds), meta, leaves, {})
+
+
+def test_render_shows_evaluation_episode_zero_under_an_erratic_malfunction(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    _finished_run(out)
+    policies = load_policies(out, "vdn", "after")
+    returns = evaluate_policies(ERRATIC, policies, episodes=3)
+    for seed in ERRATIC.seed_list:
+        rendering = render_episode(out, "vdn", seed, "after", tmp_path / f"seed{seed}.gif")
+        assert "erratic" in rendering.malfunctions
+        np.testing.assert_allclose(list(rendering.returns.values()), returns[("vdn", seed)][0])
+    # The episodes differ (the keys matter), so the match above is not a coincidence.
+    assert not np.allclose(returns[("vdn", 0)][0], returns[("vdn", 0)][1]) or not np.allclose(
+        returns[("vdn", 0)][0], returns[("vdn", 1)][0]
+    )

@@ -1,0 +1,42 @@
+"""Helpers of the CLI tests (plain functions; the fixtures are in conftest.py)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from coadapt.cli import main
+
+
+def coadapt(*args: str | Path, env: dict, timeout: float = 900) -> subprocess.CompletedProcess:
+    """``python -m coadapt ARGS`` in a subprocess."""
+    return subprocess.run(
+        [sys.executable, "-m", "coadapt", *map(str, args)],
+        env=env, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+def run_main(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str | Path
+) -> tuple[int, str, str]:
+    """The CLI's ``main()`` in-process: (exit status, stdout, stderr)."""
+    monkeypatch.setattr(sys, "argv", ["coadapt", *map(str, args)])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    captured = capsys.readouterr()
+    code = exit_info.value.code
+    return (code if isinstance(code, int) else 1), captured.out, captured.err
+
+
+def assert_refused(code: int, err: str, *needles: str) -> None:
+    """Exit status 2 and one stderr line, no traceback, that names the problem."""
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("coadapt: error: ")
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], lines[0]

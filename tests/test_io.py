@@ -1,0 +1,89 @@
+"""The io layer: every writer is atomic, gives a plain open()'s mode, and leaves no temp file."""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from coadapt import io
+from coadapt.experiment.checkpoints import load_checkpoint, save_checkpoint
+
+
+def _mode(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def _plain_mode(tmp_path: Path) -> int:
+    probe = tmp_path / "probe"
+    probe.write_bytes(b"")
+    mode = _mode(probe)
+    probe.unlink()
+    return mode
+
+
+WRITERS = {
+    "bytes": lambda p: io.atomic_write_bytes(p, b"abc"),
+    "text": lambda p: io.atomic_write_text(p, "abc"),
+    "npz": lambda p: io.write_npz_with_meta(p, {"a": 1}, {"x": np.arange(3)}),
+    "parquet": lambda p: io.write_parquet(p, pd.DataFrame({"a": [1, 2]})),
+    "gif": lambda p: io.write_gif([np.zeros((4, 4, 3), np.uint8)] * 2, p, fps=2),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(WRITERS))
+def test_writers_give_the_mode_of_a_plain_open(kind: str, tmp_path: Path) -> None:
+    path = WRITERS[kind](tmp_path / f"out.{kind}")
+    assert path.stat().st_size > 0
+    assert _mode(path) == _plain_mode(tmp_path)  # not mkstemp's 0600
+    assert [p.name for p in tmp_path.iterdir()] == [f"out.{kind}"]
+
+
+@pytest.mark.parametrize("kind", sorted(WRITERS))
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temp_file(
+    kind: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / f"out.{kind}"
+    path.write_bytes(b"old")
+
+    def fail(src: str, dst: str) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        WRITERS[kind](path)
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_a_checkpoint_that_cannot_be_written_leaves_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The shard checkpoint (once ``runner._atomic_savez``) cleans up after a failure."""
+    path = tmp_path / "vdn" / "seeds-0-1.npz"
+    meta = {"fingerprint": "f", "n_leaves": 1, "seeds": [0, 1], "episodes_done": 5}
+    save_checkpoint(path, meta, [np.ones(2)], {"loss": np.zeros(5)})
+    assert load_checkpoint(path)[0] == meta
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(np, "savez", fail)
+    with pytest.raises(RuntimeError, match="interrupted"):
+        save_checkpoint(path, {**meta, "episodes_done": 9}, [np.ones(2)], {})
+    assert load_checkpoint(path)[0]["episodes_done"] == 5
+    assert [p.name for p in path.parent.iterdir()] == [path.name]
+
+
+def test_gif_refuses_bad_input_clearly(tmp_path: Path) -> None:
+    from coadapt.errors import CoadaptError
+
+    with pytest.raises(CoadaptError, match="at least one frame"):
+        io.write_gif([], tmp_path / "a.gif")
+    with pytest.raises(CoadaptError, match="fps"):
+        io.write_gif([np.zeros((2, 2, 3), np.uint8)], tmp_path / "a.gif", fps=0)
+    assert list(tmp_path.iterdir()) == []
