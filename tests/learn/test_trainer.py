@@ -66,6 +66,27 @@ def test_iql_trains_each_agent_on_its_relational_reward():
     np.testing.assert_allclose(loss, np.mean(np.sum((q_taken - y) ** 2, -1)), rtol=1e-5)
 
 
+def _qmix_by_hand(params, qs, state):
+    """QMIX's mixer (Rashid et al. 2018) in numpy, from the hypernetworks' weights: monotone
+    in each agent's Q (absolute first-layer and second-layer weights), ELU in between."""
+    p = params["params"]
+
+    def dense(name, x):
+        return x @ np.asarray(p[name]["kernel"]) + np.asarray(p[name]["bias"])
+
+    def relu(x):
+        return np.maximum(x, 0.0)
+
+    n = qs.shape[-1]
+    w1 = np.abs(dense("hyper_w1_out", relu(dense("hyper_w1_in", state))))
+    w1 = w1.reshape(*state.shape[:-1], n, -1)
+    pre = np.einsum("bn,bne->be", qs, w1) + dense("hyper_b1", state)
+    hidden = np.where(pre > 0, pre, np.expm1(np.minimum(pre, 0.0)))
+    w2 = np.abs(dense("hyper_w2_out", relu(dense("hyper_w2_in", state))))
+    b2 = dense("hyper_b2_out", relu(dense("hyper_b2_in", state)))[..., 0]
+    return (hidden * w2).sum(-1) + b2
+
+
 def test_qmix_loss_uses_the_target_mixer_on_next_states():
     tr = Trainer(tiny_config(), "qmix")
     params, target = tr.init(0).params, tr.init(1).params
@@ -74,9 +95,9 @@ def test_qmix_loss_uses_the_target_mixer_on_next_states():
     loss = float(tr.td_loss(params, target, batch, w))
     q = _q(tr, params, batch["obs"])
     q_taken = np.take_along_axis(q, np.asarray(batch["actions"])[..., None], -1)[..., 0]
-    q_tot = np.asarray(tr.mixer.apply(params["mixer"], q_taken, batch["obs"]))
+    q_tot = _qmix_by_hand(params["mixer"], q_taken, np.asarray(batch["obs"]))
     q_next = _q(tr, target, batch["next_obs"]).max(-1)
-    q_tot_next = np.asarray(tr.mixer.apply(target["mixer"], q_next, batch["next_obs"]))
+    q_tot_next = _qmix_by_hand(target["mixer"], q_next, np.asarray(batch["next_obs"]))
     y = (
         np.asarray(batch["rewards"]).sum(-1)
         + 0.99 * (1 - np.asarray(batch["terminated"], float)) * q_tot_next
