@@ -34,6 +34,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -83,6 +84,40 @@ class ShardOutcome:
 
 
 OnResult = Callable[[ShardOutcome], None]
+
+
+def plan_jobs(
+    config_json: str,
+    shards: Sequence[Sequence[int]],
+    algorithms: Sequence[str],
+    checkpoint_root: Path | None,
+    *,
+    resume: bool,
+    return_files: bool = False,
+) -> list[ShardJob]:
+    """The jobs of a run: every seed shard times every algorithm, shard-major (the algorithms
+    of one seed shard run side by side, so comparable results land together), each with its
+    checkpoint ``<root>/<algorithm>/seeds-<a>-<b>.npz`` when ``checkpoint_root`` is given."""
+    from coadapt.experiment.checkpoints import shard_checkpoint_path
+    from coadapt.experiment.shards import shard_name
+
+    return [
+        ShardJob(
+            shard_id=f"{algorithm}/seeds-{shard_name(tuple(shard))}",
+            config_json=config_json,
+            algorithm=algorithm,
+            seeds=tuple(shard),
+            checkpoint=(
+                str(shard_checkpoint_path(checkpoint_root, algorithm, shard))
+                if checkpoint_root is not None
+                else None
+            ),
+            resume=resume,
+            return_files=return_files,
+        )
+        for shard in shards
+        for algorithm in algorithms
+    ]
 
 
 class Engine(Protocol):

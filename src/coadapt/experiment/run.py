@@ -12,9 +12,8 @@ import os
 import time
 from pathlib import Path
 
-from coadapt.experiment.checkpoints import shard_checkpoint_path
 from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.engines import Engine, LocalEngine, ShardJob, ShardOutcome
+from coadapt.experiment.engines import Engine, LocalEngine, ShardJob, ShardOutcome, plan_jobs
 from coadapt.experiment.outputs import results_from_checkpoints, write_outputs
 from coadapt.experiment.progress import ProgressDisplay, stderr_console
 from coadapt.experiment.provenance import config_text
@@ -64,21 +63,18 @@ def run_experiment(
     )
     root = out / "checkpoints"
     config_json = json.dumps(config.model_dump(mode="json"))
-    # Shard-major order: the algorithms of one seed shard run side by side, so comparable
-    # results (VDN and CA-VDN on the same seeds) land together.
     jobs = [
-        ShardJob(
-            shard_id=f"{algorithm}/seeds-{shard_name(shard)}",
-            config_json=config_json,
-            algorithm=algorithm,
-            seeds=tuple(shard),
-            checkpoint=str(shard_checkpoint_path(root, algorithm, shard)),
+        job
+        for job in plan_jobs(
+            config_json,
+            shards,
+            config.algorithms,
+            root,
             resume=resume,
             return_files=not engine.shares_disk,
         )
-        for shard in shards
-        for algorithm in config.algorithms
-        if engine.shares_disk or start.get((algorithm, tuple(shard)), 0) < config.episodes
+        # Workers without the driver's disk rerun only the shards that have not finished.
+        if engine.shares_disk or start.get((job.algorithm, job.seeds), 0) < config.episodes
     ]
     began = time.perf_counter()
     if not finished:

@@ -26,7 +26,6 @@ from coadapt.experiment.checkpoints import (
     load_checkpoint,
     save_checkpoint,
     save_params_snapshot,
-    shard_checkpoint_path,
     snapshot_path,
 )
 from coadapt.experiment.config import ExperimentConfig, validate
@@ -211,7 +210,7 @@ def train(
     and one on an accelerator). ``checkpoint_dir``: write a checkpoint per shard after every
     chunk; with ``resume``, continue from them.
     """
-    from coadapt.experiment.engines import LocalEngine, ShardJob, ShardOutcome
+    from coadapt.experiment.engines import LocalEngine, ShardOutcome, plan_jobs
 
     if not isinstance(config, ExperimentConfig):
         config = validate(dict(config))
@@ -221,20 +220,7 @@ def train(
     config_json = json.dumps(config.model_dump(mode="json"))
     root = Path(checkpoint_dir) if checkpoint_dir is not None else None
     algos = list(algorithms or config.algorithms)
-    # Shard-major order: the algorithms of one seed shard run side by side, so comparable
-    # results (VDN and CA-VDN on the same seeds) land together.
-    jobs = [
-        ShardJob(
-            shard_id=f"{algorithm}/seeds-{shard_name(shard)}",
-            config_json=config_json,
-            algorithm=algorithm,
-            seeds=tuple(shard),
-            checkpoint=str(shard_checkpoint_path(root, algorithm, shard)) if root else None,
-            resume=resume,
-        )
-        for shard in shards
-        for algorithm in algos
-    ]
+    jobs = plan_jobs(config_json, shards, algos, root, resume=resume)
     outcomes: dict[str, ShardOutcome] = {}
     start = time.perf_counter()
     LocalEngine(n_workers, in_process=len(shards) == 1).run(
