@@ -77,12 +77,25 @@ class MixerConfig(_Section):
 
 class LearningConfig(_Section):
     lr: float = Field(default=1e-3, gt=0.0)
+    # Not in the paper, which names Adam and its lr only. 1.0, not Adam's customary 1e-8, keeps
+    # the learners from forgetting the optimum (docs/stability.md); `paper-literal` uses 1e-8.
+    adam_eps: float = Field(default=1.0, gt=0.0)
     gamma: float = Field(default=0.99, ge=0.0, le=1.0)
     batch_size: int = Field(default=32, ge=1)
     updates_per_episode: int = Field(default=10, ge=0)
     buffer_size: int = Field(default=50_000, ge=1)
     target_update_every: int = Field(default=200, ge=1)  # episodes (the paper's k)
     double_q: bool = False
+    # Not in the paper (it says "the squared TD-error"); see docs/stability.md.
+    loss: Literal["squared", "huber"] = "squared"
+    huber_delta: float = Field(default=1.0, gt=0.0)
+    grad_clip_norm: float | None = Field(default=None, gt=0.0)  # None: no clipping
+    # 0: the paper's hard copy every k episodes; > 0: a Polyak update after every episode.
+    target_tau: float = Field(default=0.0, ge=0.0, le=1.0)
+    truncation: Literal["bootstrap", "terminal"] = "bootstrap"
+    # "transition": b transitions per update (the paper); "episode": b whole episodes, the
+    # loss averaged over their valid steps (EPyMARL).
+    sample_unit: Literal["transition", "episode"] = "transition"
 
 
 class ExplorationConfig(_Section):
@@ -91,6 +104,9 @@ class ExplorationConfig(_Section):
     eps_start: float = Field(default=1.0, ge=0.0, le=1.0)
     eps_end: float = Field(default=0.05, ge=0.0, le=1.0)
     decay_episodes: int = Field(default=1500, ge=1)
+    # "episodes" (ours) or "steps": EPyMARL counts its schedule in environment steps.
+    unit: Literal["episodes", "steps"] = "episodes"
+    decay_steps: int = Field(default=50_000, ge=1)
 
 
 class TriggerConfig(_Section):

@@ -73,3 +73,75 @@ def replay_sample(replay: Replay, key: jax.Array, batch_size: int) -> dict[str, 
         "next_obs": replay.next_obs[index],
         "terminated": replay.terminated[index],
     }
+
+
+@struct.dataclass
+class EpisodeReplay:
+    """A ring of whole episodes, padded to ``T`` steps, with a validity mask (EPyMARL's unit).
+
+    ``learning.sample_unit = "episode"``: a batch is ``b`` whole episodes and the loss averages
+    over their valid steps only.
+    """
+
+    obs: jax.Array  # (E, T, obs_dim) float32
+    actions: jax.Array  # (E, T, n) int32
+    rewards: jax.Array  # (E, T, n) float32
+    next_obs: jax.Array  # (E, T, obs_dim)
+    terminated: jax.Array  # (E, T) bool
+    valid: jax.Array  # (E, T) bool: steps before the episode ended
+    ptr: jax.Array  # () int32, next episode slot
+    size: jax.Array  # () int32, filled episode slots
+
+    @property
+    def capacity(self) -> int:
+        return self.obs.shape[0]
+
+
+def episode_replay_init(episodes: int, steps: int, obs_dim: int, n_agents: int) -> EpisodeReplay:
+    return EpisodeReplay(
+        obs=jnp.zeros((episodes, steps, obs_dim), jnp.float32),
+        actions=jnp.zeros((episodes, steps, n_agents), jnp.int32),
+        rewards=jnp.zeros((episodes, steps, n_agents), jnp.float32),
+        next_obs=jnp.zeros((episodes, steps, obs_dim), jnp.float32),
+        terminated=jnp.zeros((episodes, steps), bool),
+        valid=jnp.zeros((episodes, steps), bool),
+        ptr=jnp.int32(0),
+        size=jnp.int32(0),
+    )
+
+
+def episode_replay_add(
+    replay: EpisodeReplay, batch: dict[str, jax.Array], valid: jax.Array
+) -> EpisodeReplay:
+    """Store one episode (leading axis T) in the oldest slot."""
+    slot = replay.ptr
+
+    def put(buf: jax.Array, rows: jax.Array) -> jax.Array:
+        return buf.at[slot].set(rows.astype(buf.dtype))
+
+    return dataclasses.replace(
+        replay,
+        obs=put(replay.obs, batch["obs"]),
+        actions=put(replay.actions, batch["actions"]),
+        rewards=put(replay.rewards, batch["rewards"]),
+        next_obs=put(replay.next_obs, batch["next_obs"]),
+        terminated=put(replay.terminated, batch["terminated"]),
+        valid=put(replay.valid, valid),
+        ptr=(slot + 1) % replay.capacity,
+        size=jnp.minimum(replay.size + 1, replay.capacity),
+    )
+
+
+def episode_replay_sample(
+    replay: EpisodeReplay, key: jax.Array, batch_size: int
+) -> dict[str, jax.Array]:
+    """``batch_size`` whole episodes, uniform with replacement: fields ``(b, T, ...)``."""
+    index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay.size, 1))
+    return {
+        "obs": replay.obs[index],
+        "actions": replay.actions[index],
+        "rewards": replay.rewards[index],
+        "next_obs": replay.next_obs[index],
+        "terminated": replay.terminated[index],
+        "valid": replay.valid[index],
+    }

@@ -27,7 +27,16 @@ from coadapt.env import core, rules
 from coadapt.experiment.config import ExperimentConfig, algorithm_parts
 from coadapt.learn.mixers import Mixer
 from coadapt.learn.networks import AgentNetworks
-from coadapt.learn.replay import Replay, replay_add, replay_init, replay_sample
+from coadapt.learn.replay import (
+    EpisodeReplay,
+    Replay,
+    episode_replay_add,
+    episode_replay_init,
+    episode_replay_sample,
+    replay_add,
+    replay_init,
+    replay_sample,
+)
 
 
 @struct.dataclass
@@ -65,8 +74,10 @@ class TrainState:
     params: Any
     target_params: Any
     opt_state: Any
-    replay: Replay
+    replay: Replay | EpisodeReplay
     eps_anchor: jax.Array  # () int32: episode at which the epsilon schedule last (re)started
+    steps_since_anchor: jax.Array  # () int32: environment steps since then
+    episodes_at_floor: jax.Array  # () int32: episodes since then with epsilon at its floor
     supported: jax.Array  # (n,) bool: agents the CA relational network currently supports
     weights: jax.Array  # (n, n) float32: the relational network in force
     trigger: TriggerState
@@ -88,15 +99,24 @@ class TrainerSpec:
     embed_dim: int
     hypernet_hidden: int
     lr: float
+    adam_eps: float
     gamma: float
     batch_size: int
     updates: int
     buffer_size: int
     target_every: int
     double_q: bool
+    loss: str
+    huber_delta: float
+    grad_clip_norm: float | None
+    target_tau: float
+    truncation: str
+    sample_unit: str
     eps_start: float
     eps_end: float
     eps_decay: int
+    eps_unit: str
+    eps_decay_steps: int
     test_every: int
     support_weight: float
     settle_episodes: int
@@ -124,15 +144,24 @@ class Trainer:
             embed_dim=config.mixer.embed_dim,
             hypernet_hidden=config.mixer.hypernet_hidden,
             lr=config.learning.lr,
+            adam_eps=config.learning.adam_eps,
             gamma=config.learning.gamma,
             batch_size=config.learning.batch_size,
             updates=config.learning.updates_per_episode,
             buffer_size=config.learning.buffer_size,
             target_every=config.learning.target_update_every,
             double_q=config.learning.double_q,
+            loss=config.learning.loss,
+            huber_delta=config.learning.huber_delta,
+            grad_clip_norm=config.learning.grad_clip_norm,
+            target_tau=config.learning.target_tau,
+            truncation=config.learning.truncation,
+            sample_unit=config.learning.sample_unit,
             eps_start=config.exploration.eps_start,
             eps_end=config.exploration.eps_end,
             eps_decay=config.exploration.decay_episodes,
+            eps_unit=config.exploration.unit,
+            eps_decay_steps=config.exploration.decay_steps,
             test_every=config.evaluation.test_every,
             support_weight=config.relations.support_weight,
             settle_episodes=config.trigger.settle_episodes,
@@ -142,7 +171,11 @@ class Trainer:
             s.n_agents, s.obs_dim, rules.N_ACTIONS, s.hidden, s.share_parameters
         )
         self.mixer = Mixer(s.mixer, s.n_agents, s.obs_dim, s.embed_dim, s.hypernet_hidden)
-        self.optimizer = optax.adam(s.lr)
+        self.optimizer = optax.adam(s.lr, eps=s.adam_eps)
+        if s.grad_clip_norm is not None:
+            self.optimizer = optax.chain(
+                optax.clip_by_global_norm(s.grad_clip_norm), self.optimizer
+            )
         t = config.trigger
         self.trigger = MalfunctionTrigger(
             mode=t.mode,
@@ -166,24 +199,41 @@ class Trainer:
             params=params,
             target_params=params,
             opt_state=self.optimizer.init(params),
-            replay=replay_init(s.buffer_size, s.obs_dim, s.n_agents),
+            replay=self._replay_init(),
             eps_anchor=jnp.int32(0),
+            steps_since_anchor=jnp.int32(0),
+            episodes_at_floor=jnp.int32(0),
             supported=jnp.zeros(s.n_agents, bool),
             weights=self.base_weights,
             trigger=self.trigger.init(s.n_agents),
             key=key,
         )
 
+    def _replay_init(self) -> Replay | EpisodeReplay:
+        s = self.spec
+        if s.sample_unit == "episode":
+            # The same step budget, as padded episodes (as EPyMARL's buffer is padded).
+            episodes = max(s.buffer_size // s.max_steps, 1)
+            return episode_replay_init(episodes, s.max_steps, s.obs_dim, s.n_agents)
+        return replay_init(s.buffer_size, s.obs_dim, s.n_agents)
+
     def init_batch(self, seeds: list[int]) -> TrainState:
         states = [self.init(seed) for seed in seeds]
         return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
 
-    def epsilon(self, episode: jax.Array, anchor: jax.Array) -> jax.Array:
-        """Linear decay from ``eps_start`` to ``eps_end`` over ``eps_decay`` episodes since the
-        last (re)start of the schedule (the paper's "reset")."""
+    def decay_fraction(self, state: TrainState, episode: jax.Array) -> jax.Array:
+        """How far the epsilon schedule has run since its last (re)start, in ``[0, 1]``: over
+        ``decay_episodes`` episodes, or (``exploration.unit = "steps"``, EPyMARL's unit)
+        over ``decay_steps`` environment steps."""
         s = self.spec
-        frac = jnp.clip((episode - anchor) / s.eps_decay, 0.0, 1.0)
-        return s.eps_start + (s.eps_end - s.eps_start) * frac
+        if s.eps_unit == "steps":
+            return jnp.clip(state.steps_since_anchor / s.eps_decay_steps, 0.0, 1.0)
+        return jnp.clip((episode - state.eps_anchor) / s.eps_decay, 0.0, 1.0)
+
+    def epsilon(self, state: TrainState, episode: jax.Array) -> jax.Array:
+        """Linear decay from ``eps_start`` to ``eps_end``; the paper's "reset" restarts it."""
+        s = self.spec
+        return s.eps_start + (s.eps_end - s.eps_start) * self.decay_fraction(state, episode)
 
     # ----- acting ------------------------------------------------------------------------
     def rollout(
@@ -207,12 +257,15 @@ class Trainer:
                 k_env, state, action, env_params
             )
             valid = ~done
+            # With ``truncation = "terminal"`` a timeout stops bootstrapping too (EPyMARL's
+            # convention when the env gives no ``episode_limit``).
+            stops = terminated | (truncated & (s.truncation == "terminal"))
             out = {
                 "obs": obs,
                 "actions": action,
                 "rewards": reward,
                 "next_obs": next_obs,
-                "terminated": terminated,
+                "terminated": stops,
             }
             return (next_obs, next_state, done | terminated | truncated), (out, valid)
 
@@ -231,29 +284,42 @@ class Trainer:
         """Squared TD error (paper eq. 1) with ``r_team`` from the relational network (eq. 2).
 
         IQL (mixer ``none``) trains each agent on ``sum_j w_ij r_j``; VDN and QMIX train
-        ``Q_total`` on ``r_team = sum_i sum_j w_ij r_j``. Termination stops bootstrapping;
-        truncation does not.
+        ``Q_total`` on ``r_team = sum_i sum_j w_ij r_j``. Termination stops bootstrapping.
+        The batch may have any leading shape (``(b,)`` transitions or ``(b, T)`` episode
+        steps); with a ``valid`` mask the mean runs over the valid steps only.
         """
         s = self.spec
-        q = self.networks.apply(params["agents"], batch["obs"])  # (b, n, A)
+        q = self.networks.apply(params["agents"], batch["obs"])  # (..., n, A)
         q_taken = jnp.take_along_axis(q, batch["actions"][..., None], axis=-1)[..., 0]
         q_next_target = self.networks.apply(target_params["agents"], batch["next_obs"])
         if s.double_q:
             a_star = jnp.argmax(self.networks.apply(params["agents"], batch["next_obs"]), axis=-1)
             q_next = jnp.take_along_axis(q_next_target, a_star[..., None], axis=-1)[..., 0]
         else:
-            q_next = q_next_target.max(axis=-1)  # (b, n)
+            q_next = q_next_target.max(axis=-1)  # (..., n)
         keep = s.gamma * (1.0 - batch["terminated"].astype(jnp.float32))
         if self.mixer.per_agent:
-            reward = relations.relational_rewards(weights, batch["rewards"])  # (b, n)
-            target = reward + keep[:, None] * q_next
+            reward = relations.relational_rewards(weights, batch["rewards"])  # (..., n)
+            target = reward + keep[..., None] * q_next
             error = q_taken - jax.lax.stop_gradient(target)
-            return jnp.mean(jnp.sum(error**2, axis=-1))
-        reward = relations.team_reward(weights, batch["rewards"])  # (b,)
-        q_total = self.mixer.apply(params["mixer"], q_taken, batch["obs"])
-        q_total_next = self.mixer.apply(target_params["mixer"], q_next, batch["next_obs"])
-        target = reward + keep * q_total_next
-        return jnp.mean((q_total - jax.lax.stop_gradient(target)) ** 2)
+            per_row = jnp.sum(self._penalty(error), axis=-1)
+        else:
+            reward = relations.team_reward(weights, batch["rewards"])  # (...)
+            q_total = self.mixer.apply(params["mixer"], q_taken, batch["obs"])
+            q_total_next = self.mixer.apply(target_params["mixer"], q_next, batch["next_obs"])
+            target = reward + keep * q_total_next
+            per_row = self._penalty(q_total - jax.lax.stop_gradient(target))
+        if "valid" not in batch:
+            return jnp.mean(per_row)
+        mask = batch["valid"].astype(jnp.float32)
+        return jnp.sum(per_row * mask) / jnp.maximum(mask.sum(), 1.0)
+
+    def _penalty(self, error: jax.Array) -> jax.Array:
+        """The paper's squared TD error, or (``loss = "huber"``) twice the Huber loss, which
+        equals the squared error for ``|error| <= delta`` and grows linearly beyond it."""
+        if self.spec.loss == "huber":
+            return 2.0 * optax.huber_loss(error, delta=self.spec.huber_delta)
+        return error**2
 
     def update(self, state: TrainState, key: jax.Array) -> tuple[TrainState, jax.Array]:
         """``m`` gradient steps on batches of ``b`` (Algorithm 1, inner ``for``)."""
@@ -261,7 +327,10 @@ class Trainer:
 
         def one_update(carry: tuple, k: jax.Array) -> tuple:
             params, opt_state = carry
-            batch = replay_sample(state.replay, k, s.batch_size)
+            if isinstance(state.replay, EpisodeReplay):
+                batch = episode_replay_sample(state.replay, k, s.batch_size)
+            else:
+                batch = replay_sample(state.replay, k, s.batch_size)
             loss, grads = jax.value_and_grad(self.td_loss)(
                 params, state.target_params, batch, state.weights
             )
@@ -283,15 +352,25 @@ class Trainer:
         env_params = self.env_params.with_malfunctions(
             self.schedule.malfunctions_at(episode, s.n_agents)
         )
-        eps = self.epsilon(episode, state.eps_anchor)
+        decayed = self.decay_fraction(state, episode) >= 1.0
+        eps = self.epsilon(state, episode)
         transitions, valid, returns = self.rollout(state.params, env_params, k_roll, eps)
-        state = dataclasses.replace(state, replay=replay_add(state.replay, transitions, valid))
+        replay: Replay | EpisodeReplay
+        if isinstance(state.replay, EpisodeReplay):
+            replay = episode_replay_add(state.replay, transitions, valid)
+        else:
+            replay = replay_add(state.replay, transitions, valid)
+        state = dataclasses.replace(state, replay=replay)
         state, loss = self.update(state, k_update)
 
-        sync = (episode + 1) % s.target_every == 0
-        target = jax.tree_util.tree_map(
-            lambda p, t: jnp.where(sync, p, t), state.params, state.target_params
-        )
+        if s.target_tau > 0.0:
+            # Polyak averaging after every episode, in place of the paper's hard copy.
+            target = optax.incremental_update(state.params, state.target_params, s.target_tau)
+        else:
+            sync = (episode + 1) % s.target_every == 0
+            target = jax.tree_util.tree_map(
+                lambda p, t: jnp.where(sync, p, t), state.params, state.target_params
+            )
         state = dataclasses.replace(state, target_params=target)
 
         # The greedy test every ``test_every`` episodes; ``episode`` is not batched over seeds,
@@ -305,8 +384,10 @@ class Trainer:
 
         # The malfunction trigger watches only the agents' training rewards.
         # Armed once exploration has decayed and the team has had time to settle (the paper's
-        # assumption: malfunctions strike after convergence).
-        armed = (episode - state.eps_anchor) >= s.eps_decay + s.settle_episodes
+        # assumption: malfunctions strike after convergence): ``settle_episodes`` episodes
+        # after epsilon reached its floor, whichever unit the schedule counts in.
+        at_floor = state.episodes_at_floor + decayed.astype(jnp.int32)
+        armed = at_floor > s.settle_episodes
         oracle_fire, oracle_agents = self.schedule.fires_at(episode, s.n_agents)
         trigger, fired, named = self.trigger.update(
             state.trigger, returns, episode, armed, oracle_fire, oracle_agents
@@ -323,6 +404,10 @@ class Trainer:
             state,
             trigger=trigger,
             eps_anchor=jnp.where(fired, episode + 1, state.eps_anchor).astype(jnp.int32),
+            steps_since_anchor=jnp.where(
+                fired, 0, state.steps_since_anchor + valid.sum().astype(jnp.int32)
+            ).astype(jnp.int32),
+            episodes_at_floor=jnp.where(fired, 0, at_floor).astype(jnp.int32),
             supported=supported,
             weights=weights.astype(jnp.float32),
         )

@@ -1,0 +1,92 @@
+"""Stability screen: greedy-test optimality before any malfunction, per seed.
+
+    python studies/stability.py --episodes 3000 --seeds 4 --set learning.loss=huber ...
+
+Runs the paper preset (or --preset) with no malfunction and the trigger off, and prints, per
+seed, the share of greedy tests from --from on that score the exact optimum (team 24), plus
+Q_total at the start state under the greedy joint action at every chunk end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+)
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from coadapt.env import core  # noqa: E402
+from coadapt.experiment.config import load_config  # noqa: E402
+from coadapt.learn.trainer import Trainer  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--algorithm", default="vdn")
+    ap.add_argument("--episodes", type=int, default=3000)
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--from", dest="start", type=int, default=1500)
+    ap.add_argument("--chunk", type=int, default=500)
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    cfg = load_config(
+        preset=args.preset,
+        overrides=[
+            f"episodes={args.episodes}",
+            f"seeds={args.seeds}",
+            "malfunctions=[]",
+            "trigger.mode='off'",
+            *args.overrides,
+        ],
+    )
+    tr = Trainer(cfg, args.algorithm)
+    state = tr.init_batch(cfg.seed_list)
+    obs0, _ = core.reset(jax.random.PRNGKey(0), tr.env_params)
+    t0 = time.time()
+    tests, qstart, lengths = [], [], []
+    for start in range(0, args.episodes, args.chunk):
+        n = min(args.chunk, args.episodes - start)
+        state, m = tr.run_chunk(state, start, n)
+        tr_ = np.asarray(m["test_reward"])  # (n, seeds, agents)
+        tests.append(tr_)
+        lengths.append(np.asarray(m["episode_length"]))
+        q = jax.vmap(lambda p: tr.networks.apply(p["agents"], obs0))(state.params)
+        qstart.append(np.asarray(q.max(-1).sum(-1)))
+    test = np.concatenate(tests)  # (E, S, n)
+    length = np.concatenate(lengths)
+    eps = np.arange(args.episodes)
+    rows = ~np.isnan(test[:, 0, 0])
+    team = test[rows].sum(-1)  # (T, S)
+    test_eps = eps[rows]
+    late = test_eps >= args.start
+    frac = (np.abs(team[late] - 24.0) < 1e-3).mean(0)
+    out = {
+        "overrides": args.overrides,
+        "algorithm": args.algorithm,
+        "seconds": round(time.time() - t0, 1),
+        "optimal_fraction_per_seed": [round(float(f), 3) for f in frac],
+        "optimal_fraction": round(float(frac.mean()), 3),
+        "min_seed": round(float(frac.min()), 3),
+        "mean_team_late": round(float(team[late].mean()), 2),
+        "q_start_per_chunk": np.round(np.stack(qstart), 1).tolist(),
+        "mean_len_per_500": np.round(length.reshape(-1, 500, args.seeds).mean((1, 2)), 1).tolist()
+        if args.episodes % 500 == 0
+        else None,
+    }
+    print(json.dumps(out))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({**out, "team": team.tolist(), "test_episodes": test_eps.tolist()}, f)
+
+
+if __name__ == "__main__":
+    main()
