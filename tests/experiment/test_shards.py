@@ -30,7 +30,12 @@ def test_shards_are_contiguous_and_cover_every_seed():
 
 
 def test_two_processes_give_the_one_process_result(one_process, small_config):
-    two = train(small_config(), workers=2)
+    events: list[dict] = []
+    two = train(small_config(), workers=2, progress=events.append)
+    # The worker processes' chunk events reach the driver (through the pool's manager queue).
+    done = sorted((tuple(e["seeds"]), e["episodes_done"]) for e in events)
+    # Chunks of 20 episodes, also ending at the malfunction episode 25.
+    assert done == [((s,), d) for s in (0, 1) for d in (20, 25, 40)]
     a, b = one_process.algorithms["ca-vdn"], two.algorithms["ca-vdn"]
     assert a.seeds == b.seeds == [0, 1]
     assert a.metrics["train_reward"].shape == (40, 2, 4)
