@@ -13,7 +13,17 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from coadapt.cli.engine_options import (
+    CONNECT_TIMEOUT,
+    MAX_RETRIES,
+    Address,
+    ConnectTimeout,
+    EngineName,
+    GpusPerShard,
+    MaxRetries,
+)
 from coadapt.errors import CoadaptError
+from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -142,23 +152,11 @@ def reproduce(
     workers: Annotated[
         int | None, typer.Option(help="Processes (default: one per CPU core).")
     ] = None,
-    engine: Annotated[
-        str, typer.Option(help="local (processes) or ray (one Ray task per shard).")
-    ] = "local",
-    address: Annotated[
-        str | None,
-        typer.Option(
-            help="Ray cluster: auto, HOST:6379 or ray://HOST:10001. Without it, --engine ray "
-            "starts a local Ray instance."
-        ),
-    ] = None,
-    gpus_per_shard: Annotated[
-        float, typer.Option(help="GPUs each Ray task requests (fractions allowed).")
-    ] = 0.0,
-    max_retries: Annotated[int, typer.Option(help="Ray retries of a shard whose worker died.")] = 3,
-    connect_timeout: Annotated[
-        float, typer.Option(help="Seconds to wait for the Ray cluster's port.")
-    ] = 5.0,
+    engine: EngineName = "local",
+    address: Address = None,
+    gpus_per_shard: GpusPerShard = 0.0,
+    max_retries: MaxRetries = MAX_RETRIES,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
 ) -> None:
     """Reproduce the paper: VDN vs CA-VDN, the green robot immobile mid-training.
 
@@ -184,7 +182,7 @@ def reproduce(
 
 def evaluate(
     run_dir: Annotated[Path, typer.Argument(help="A run folder (the --out of reproduce/train).")],
-    episodes: Annotated[int, typer.Option(help="Greedy episodes per seed.")] = 100,
+    episodes: Annotated[int, typer.Option(help="Greedy episodes per seed.")] = EVALUATION_EPISODES,
     checkpoint: Annotated[
         Path | None,
         typer.Option(help="Evaluate this checkpoint file instead of the final ones."),
@@ -252,7 +250,7 @@ def render(
         typer.Option(help="GIF to write (default: RUN_DIR/<algorithm>-seed<k>-<when>.gif)."),
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing GIF.")] = False,
-    fps: Annotated[int, typer.Option(help="Frames per second.")] = 3,
+    fps: Annotated[int, typer.Option(help="Frames per second.")] = GIF_FPS,
 ) -> None:
     """Write an animated GIF of one greedy episode of a trained policy."""
     from coadapt.experiment.evaluate import render_episode

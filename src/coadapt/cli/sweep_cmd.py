@@ -7,6 +7,15 @@ from typing import Any
 
 import typer
 
+from coadapt.cli.engine_options import (
+    CONNECT_TIMEOUT,
+    MAX_RETRIES,
+    Address,
+    ConnectTimeout,
+    EngineName,
+    GpusPerShard,
+    MaxRetries,
+)
 from coadapt.errors import CoadaptError
 
 
@@ -34,13 +43,8 @@ def sweep_command(
     out: Path | None = typer.Option(
         None, "--out", "-o", help="Output folder (default: runs/sweeps/<name>)."
     ),
-    engine: str = typer.Option("local", "--engine", help="local (processes) or ray (Ray tasks)."),
-    address: str | None = typer.Option(
-        None,
-        "--address",
-        help="Ray cluster: auto, HOST:6379 or ray://HOST:10001. Without it, --engine ray starts "
-        "a local Ray instance.",
-    ),
+    engine: EngineName = "local",
+    address: Address = None,
     resume: bool = typer.Option(
         False, "--resume", help="Continue a sweep in --out: skip landed shards, rerun the rest."
     ),
@@ -50,15 +54,9 @@ def sweep_command(
         "-w",
         help="Processes (local) or CPUs of the local Ray instance; 0: one per core.",
     ),
-    gpus_per_shard: float = typer.Option(
-        0.0, "--gpus-per-shard", help="GPUs each Ray task requests (fractions allowed)."
-    ),
-    max_retries: int = typer.Option(
-        3, "--max-retries", help="Ray retries of a shard whose worker died."
-    ),
-    connect_timeout: float = typer.Option(
-        5.0, "--connect-timeout", help="Seconds to wait for the Ray cluster's port."
-    ),
+    gpus_per_shard: GpusPerShard = 0.0,
+    max_retries: MaxRetries = MAX_RETRIES,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
     seeds_per_shard: int | None = typer.Option(
         None,
         "--seeds-per-shard",

@@ -40,12 +40,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from coadapt.errors import CoadaptError
+from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 from coadapt.experiment.shards import SINGLE_THREAD_XLA, Progress, worker_count
 
 ENGINES = ("local", "ray")
-#: Seconds to wait for a Ray cluster's port before giving up.
-DEFAULT_CONNECT_TIMEOUT = 5.0
-DEFAULT_MAX_RETRIES = 3
 
 
 @dataclass(frozen=True)
@@ -317,8 +315,8 @@ def make_engine(
     workers: int | None = None,
     address: str | None = None,
     num_gpus: float = 0.0,
-    max_retries: int = DEFAULT_MAX_RETRIES,
-    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
+    max_retries: int = MAX_RETRIES,
+    connect_timeout: float = CONNECT_TIMEOUT,
 ) -> Engine:
     """The engine named on the command line."""
     if engine == "local":

@@ -18,6 +18,7 @@ from coadapt.agents import agent_index, agent_label
 from coadapt.errors import CoadaptError
 from coadapt.experiment.checkpoints import config_fingerprint
 from coadapt.experiment.config import ExperimentConfig
+from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
 from coadapt.experiment.policies import Policy, load_policies, read_policy_file
 from coadapt.experiment.provenance import read_run_config
 from coadapt.experiment.schedule import describe_malfunctions, is_stochastic, malfunctions_in_force
@@ -105,7 +106,7 @@ def evaluate_policies(
 
 def evaluate_run(
     out_dir: str | os.PathLike[str],
-    episodes: int = 100,
+    episodes: int = EVALUATION_EPISODES,
     checkpoint: str | os.PathLike[str] | None = None,
 ) -> pd.DataFrame:
     """Greedy re-evaluation of a run's final (or one given) checkpoint; writes evaluation.csv.
@@ -206,7 +207,7 @@ def render_episode(
     gif: str | os.PathLike[str] | None = None,
     *,
     force: bool = False,
-    fps: int = 3,
+    fps: int = GIF_FPS,
     log: Callable[[str], None] | None = None,
 ) -> Rendering:
     """An animated GIF of one greedy episode of ``algorithm``'s policy for ``seed``.

@@ -16,9 +16,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from coadapt.errors import CoadaptError
+from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 from coadapt.experiment.engines import (
-    DEFAULT_CONNECT_TIMEOUT,
-    DEFAULT_MAX_RETRIES,
     OnResult,
     ShardJob,
     ShardOutcome,
@@ -132,8 +131,8 @@ class RayEngine:
         *,
         workers: int | None = None,
         num_gpus: float = 0.0,
-        max_retries: int = DEFAULT_MAX_RETRIES,
-        connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
+        max_retries: int = MAX_RETRIES,
+        connect_timeout: float = CONNECT_TIMEOUT,
         task: Callable[[ShardJob], ShardOutcome] | None = None,
     ):
         if num_gpus < 0:

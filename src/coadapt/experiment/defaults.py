@@ -1,0 +1,13 @@
+"""Defaults shared by the Python API and the command line, in one place (no imports).
+
+The config's own defaults live in :mod:`coadapt.experiment.config`, the model itself.
+"""
+
+#: Seconds to wait for a Ray cluster's port before giving up.
+CONNECT_TIMEOUT = 5.0
+#: Ray retries of a shard whose worker died.
+MAX_RETRIES = 3
+#: Greedy episodes per seed of ``coadapt evaluate``.
+EVALUATION_EPISODES = 100
+#: Frames per second of ``coadapt render``'s GIF.
+GIF_FPS = 3
