@@ -105,7 +105,7 @@ def test_an_unreachable_cluster_fails_fast_and_starts_nothing(scheme, tiny_sweep
     assert not out.exists()
 
 
-@pytest.mark.parametrize("command", ["sweep", "reproduce"])
+@pytest.mark.parametrize("command", ["sweep", "reproduce", "train"])
 def test_the_cli_reports_an_unreachable_cluster_in_one_line(
     command, tiny_sweep_file, tmp_path, monkeypatch, capsys
 ):

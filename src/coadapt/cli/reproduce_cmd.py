@@ -124,12 +124,29 @@ def run_and_report(
     resume: bool,
     force: bool,
     workers: int | None,
-    engine: Any = None,
+    engine: str = "local",
+    address: str | None = None,
+    gpus_per_shard: float = 0.0,
+    max_retries: int = MAX_RETRIES,
+    connect_timeout: float = CONNECT_TIMEOUT,
 ) -> None:
+    """Run ``config`` into ``out`` on the engine named (default: local processes), then print
+    the summary."""
+    from coadapt.experiment.engines import make_engine
     from coadapt.experiment.run import run_experiment
 
     _positive(workers, "--workers")
-    run_experiment(config, out, resume=resume, force=force, workers=workers, engine=engine)
+    runner = None
+    if engine != "local" or address is not None:
+        runner = make_engine(
+            engine,
+            workers=workers,
+            address=address,
+            num_gpus=gpus_per_shard,
+            max_retries=max_retries,
+            connect_timeout=connect_timeout,
+        )
+    run_experiment(config, out, resume=resume, force=force, workers=workers, engine=runner)
     print_summary(out)
 
 
@@ -162,22 +179,13 @@ def reproduce(
 
     Writes config.toml, metrics.parquet, Table I, figures, report.html and checkpoints to --out.
     """
-    from coadapt.experiment.engines import make_engine
-
     config = preset_config(preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at)
     target = out if out is not None else Path("runs") / preset
-    runner = None
-    if engine != "local" or address is not None:
-        _positive(workers, "--workers")
-        runner = make_engine(
-            engine,
-            workers=workers,
-            address=address,
-            num_gpus=gpus_per_shard,
-            max_retries=max_retries,
-            connect_timeout=connect_timeout,
-        )
-    run_and_report(config, target, resume=resume, force=force, workers=workers, engine=runner)
+    run_and_report(
+        config, target, resume=resume, force=force, workers=workers, engine=engine,
+        address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
+        connect_timeout=connect_timeout,
+    )  # fmt: skip
 
 
 def evaluate(

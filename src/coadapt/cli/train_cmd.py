@@ -7,6 +7,15 @@ from typing import Annotated
 
 import typer
 
+from coadapt.cli.engine_options import (
+    CONNECT_TIMEOUT,
+    MAX_RETRIES,
+    Address,
+    ConnectTimeout,
+    EngineName,
+    GpusPerShard,
+    MaxRetries,
+)
 from coadapt.errors import CoadaptError
 
 config_app = typer.Typer(
@@ -39,6 +48,11 @@ def train(
     workers: Annotated[
         int | None, typer.Option(help="Processes (default: one per CPU core).")
     ] = None,
+    engine: EngineName = "local",
+    address: Address = None,
+    gpus_per_shard: GpusPerShard = 0.0,
+    max_retries: MaxRetries = MAX_RETRIES,
+    connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
 ) -> None:
     """Train any experiment config and write the same outputs as `coadapt reproduce`."""
     from coadapt.cli.reproduce_cmd import run_and_report
@@ -48,7 +62,11 @@ def train(
         raise CoadaptError("give exactly one of --config FILE or --preset NAME")
     experiment = load_config(config, set_, preset=preset)
     target = out if out is not None else Path("runs") / experiment.name
-    run_and_report(experiment, target, resume=resume, force=force, workers=workers)
+    run_and_report(
+        experiment, target, resume=resume, force=force, workers=workers, engine=engine,
+        address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
+        connect_timeout=connect_timeout,
+    )  # fmt: skip
 
 
 @config_app.command("show")
