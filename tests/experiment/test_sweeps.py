@@ -392,3 +392,19 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(local_run, tiny_sweep
     # The shards that had landed were neither rerun nor rewritten.
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert_same_results(local_run, out)
+
+
+def test_resume_refuses_a_shard_result_of_another_config(local_run, tmp_path, tiny_sweep_file):
+    from coadapt.experiment.checkpoints import save_shard_result
+
+    copy = tmp_path / "copy"
+    shutil.copytree(local_run, copy)
+    sweep = load_sweep(tiny_sweep_file)
+    path = copy / sweep.shards[0].result_path
+    meta, metrics = load_shard_result(path)
+    save_shard_result(path, {**meta, "fingerprint": "0" * 16}, metrics)
+    with pytest.raises(CoadaptError, match=r"shard result .* belongs to another config"):
+        run_sweep(sweep, copy, LocalEngine(1), resume=True)
+    save_shard_result(path, {**meta, "algorithm": "qmix"}, metrics)
+    with pytest.raises(CoadaptError, match="belongs to another config"):
+        run_sweep(sweep, copy, LocalEngine(1), resume=True)

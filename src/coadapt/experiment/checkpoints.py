@@ -46,13 +46,17 @@ def check_fingerprint(
     path: Path,
     *,
     seeds: Sequence[int] | None = None,
+    also: Mapping[str, Any] | None = None,
     what: str = "checkpoint",
     fix: str = START_OVER,
 ) -> None:
-    """Refuse ``path`` unless its ``meta`` was written for ``config`` (and ``seeds``)."""
+    """Refuse ``path`` unless its ``meta`` was written for ``config`` (and ``seeds``, and the
+    values of ``also``, e.g. a sweep shard's cell and algorithm)."""
     expected = config if isinstance(config, str) else config_fingerprint(config)
-    if meta.get("fingerprint") != expected or (
-        seeds is not None and [int(s) for s in meta.get("seeds", [])] != list(seeds)
+    if (
+        meta.get("fingerprint") != expected
+        or (seeds is not None and [int(s) for s in meta.get("seeds", [])] != list(seeds))
+        or any(meta.get(k) != v for k, v in (also or {}).items())
     ):
         raise CoadaptError(f"{what} {str(path)!r} belongs to another config or seed set; {fix}")
 

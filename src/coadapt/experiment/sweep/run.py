@@ -11,7 +11,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import load_shard_result, save_shard_result
+from coadapt.experiment.checkpoints import (
+    check_fingerprint,
+    load_shard_result,
+    save_shard_result,
+)
 from coadapt.experiment.rundir import FolderKind, guard_out_dir
 from coadapt.experiment.sweep.spec import Cell, Sweep
 from coadapt.experiment.sweep.store import (
@@ -142,11 +146,15 @@ def run_sweep(
                 continue
             meta, _ = load_shard_result(path)
             expected = shard_meta(sweep, shard)
-            if any(meta.get(k) != v for k, v in expected.items()):
-                raise CoadaptError(
-                    f"shard result {str(path)!r} belongs to another config or seed set; "
-                    "delete it or choose another --out"
-                )
+            check_fingerprint(
+                meta,
+                expected.pop("fingerprint"),
+                path,
+                seeds=expected.pop("seeds"),
+                also=expected,
+                what="shard result",
+                fix="delete it or choose another --out",
+            )
             entry = index.shards[shard.shard_id]
             entry.update(
                 status="done",
