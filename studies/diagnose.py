@@ -170,10 +170,11 @@ def figures(results: list[dict], out: Path, test_every: int) -> None:
         ("q_start", "Q_total(start, greedy)"),
         ("never_finish", "visited states where greedy never finishes"),
         ("overestimate_failing", "Q_total - true greedy return, those states"),
+        ("grad_rms", "gradient RMS per weight (median)"),
         ("step_rms", "Adam step per update (RMS per weight)"),
     ]
     fig, axes = plt.subplots(
-        len(results), 1 + len(panels), figsize=(20, 3.3 * len(results)), squeeze=False
+        len(results), 1 + len(panels), figsize=(23, 3.3 * len(results)), squeeze=False
     )
     for row, res in zip(axes, results, strict=True):
         eps = [s["episode"] for s in res["snapshots"]]
@@ -192,6 +193,9 @@ def figures(results: list[dict], out: Path, test_every: int) -> None:
         row[1].legend(fontsize=7)
         row[2].set_ylim(-0.02, 1.02)
         row[4].set_yscale("log")
+        row[4].set_ylim(1e-3, 1e-1)
+        row[5].set_yscale("log")
+        row[5].set_ylim(5e-6, 5e-4)
         for ax, (_, title) in zip(row[1:], panels, strict=True):
             ax.set_title(title, fontsize=9)
         for ax in row:
@@ -208,9 +212,13 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=250)
     ap.add_argument("--horizon", type=int, default=400)
     ap.add_argument("--variant", action="append", default=[])
+    ap.add_argument("--replot", action="store_true", help="redraw from OUT/diagnosis.json")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.replot:
+        figures(json.loads((out / "diagnosis.json").read_text()), out, 50)
+        return
     variants = args.variant or ["paper="]
     results = []
     for item in variants:
