@@ -54,3 +54,32 @@ def test_an_empty_range_is_a_clear_error():
         stability_per_run(_frame([[24] * 4, [24] * 4]), 24.0, start=35, end=39)
     with pytest.raises(CoadaptError, match="start < end"):
         stability_per_run(_frame([[24] * 4, [24] * 4]), 24.0, start=30, end=30)
+
+
+def _detections(rows):
+    import pandas as pd
+
+    from coadapt.report.detections import DETECTION_COLUMNS
+
+    return pd.DataFrame(rows, columns=list(DETECTION_COLUMNS))
+
+
+def test_fidelity_verdicts_judge_stability_false_alarms_and_delay():
+    from coadapt.report.stability import fidelity_verdicts
+
+    frame = _frame([[24, 24, 24, 24], [24, 24, 24, 10]])
+    nothing = _detections([])
+    hit = [("vdn", 0, 35, ["green"], "detection", 5.0, 30.0, True, False)]
+    slow = [("vdn", 1, 39, ["green"], "detection", 150.0, 30.0, True, False)]
+    verdicts = fidelity_verdicts(frame, _detections(hit + slow), 24.0, 0, 30)
+    stable, alarms, detected = verdicts
+    # Tests at 0, 10, 20 before the malfunction at 30: all optimal in both seeds.
+    assert stable.holds is True and stable.numbers["worst_seed"] == 1.0
+    assert alarms.holds is True
+    assert detected.holds is False and "in 1 of 2 runs" in detected.evidence
+    late = fidelity_verdicts(frame, nothing, 24.0, 0, 40)[0]  # the test at 30 scores 10
+    assert late.holds is False and late.numbers["worst_seed"] == pytest.approx(0.75)
+    alarm = [("vdn", 0, 12, ["red"], "false_alarm", float("nan"), float("nan"), False, False)]
+    assert fidelity_verdicts(frame, _detections(alarm + hit), 24.0, 0, 30)[1].holds is False
+    assert fidelity_verdicts(frame, nothing, 24.0, 0, None) == []
+    assert fidelity_verdicts(frame, nothing, None, 0, 30)[0].holds is None

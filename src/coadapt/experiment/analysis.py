@@ -88,6 +88,7 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
 
     from coadapt.report.analysis import Analysis
     from coadapt.report.claims import run_verdicts
+    from coadapt.report.stability import fidelity_verdicts
     from coadapt.report.stats import DEFAULT_REPS
     from coadapt.report.summaries import recovery_summary, recovery_table, robust_summary
     from coadapt.report.tables import per_run_scores, table_one
@@ -124,5 +125,22 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
         recovery=recovery,
         recovery_summary=summary,
         robust=robust,
-        verdicts=run_verdicts(table, optimum, config.algorithms),
+        verdicts=run_verdicts(table, optimum, config.algorithms)
+        + fidelity_verdicts(
+            metrics,
+            found,
+            sum(optimum["before"].values()) if optimum else None,
+            exploration_floor_episode(metrics, config),
+            split,
+        ),
     )
+
+
+def exploration_floor_episode(metrics: pd.DataFrame, config: ExperimentConfig) -> int:
+    """The first episode at which every run's epsilon is at its floor (the start of the
+    "before" phase of docs/stability.md): ``decay_episodes`` when epsilon counts episodes."""
+    if config.exploration.unit == "episodes":
+        return config.exploration.decay_episodes
+    floor = metrics["epsilon"] <= config.exploration.eps_end + 1e-6
+    first = metrics[floor].groupby(["algorithm", "seed"])["episode"].min()
+    return int(first.max()) if not first.empty else config.episodes

@@ -25,7 +25,7 @@ import numpy as np
 from coadapt.errors import CoadaptError
 from coadapt.experiment.analysis import analyse
 from coadapt.experiment.checkpoints import existing_shards, load_checkpoint
-from coadapt.experiment.config import ExperimentConfig
+from coadapt.experiment.config import ExperimentConfig, paper_departures
 from coadapt.experiment.provenance import config_text, git_revision, package_version
 from coadapt.experiment.schedule import describe_malfunctions, malfunctions_in_force
 from coadapt.experiment.shards import AlgorithmResult, Results, shard_name
@@ -139,6 +139,7 @@ def write_outputs(
         config_toml=toml_text,
         run_time_s=results.wall_seconds if math.isfinite(results.wall_seconds) else None,
         facts=facts,
+        departures=paper_departures(config),
     )
 
 

@@ -112,11 +112,12 @@ def reproduction_sections(
     machine: Mapping[str, Any] | None = None,
     discussion: Sequence[str] = (),
     paper: pd.DataFrame | None = None,
+    departures: Sequence[tuple[str, str, str, str]] = (),
 ) -> list[Section]:
     """The sections of the paper's reproduction report, in reading order.
 
     ``figures`` maps a caption to a figure; ``extra_tables`` maps a caption to a DataFrame (e.g.
-    :func:`~.tables.recovery_summary`, :func:`~.tables.robust_summary`). Empty parts are left
+    :func:`~.summaries.recovery_summary`, :func:`~.summaries.robust_summary`). Empty parts are left
     out.
     """
     paper = paper_table_one() if paper is None else paper
@@ -141,6 +142,7 @@ def reproduction_sections(
         )
     if discussion:
         sections.append(Section("Discussion", [Paragraph(text) for text in discussion]))
+    sections.append(departures_section(departures))
     facts: dict[str, Any] = {}
     if run_time_s is not None:
         facts["run time"] = format_duration(run_time_s)
@@ -150,6 +152,15 @@ def reproduction_sections(
         run_blocks.append(Code(config_toml, caption="Configuration (TOML)"))
     sections.append(Section("Run", run_blocks))
     return sections
+
+
+def departures_section(departures: Sequence[tuple[str, str, str, str]]) -> Section:
+    """Where the run's config departs from the paper's text, and why (docs/stability.md)."""
+    title = "Where this run departs from the paper's text"
+    if not departures:
+        return Section(title, [Paragraph("Nowhere: every setting is the paper's or customary.")])
+    frame = pd.DataFrame(list(departures), columns=["key", "this run", "the paper", "why"])
+    return Section(title, [Table(frame)])
 
 
 def _team(table: pd.DataFrame, algorithm: str, phase: str) -> tuple[float, int]:
@@ -242,6 +253,7 @@ def write_run_report(
     config_toml: str,
     run_time_s: float | None,
     facts: Mapping[str, str],
+    departures: Sequence[tuple[str, str, str, str]] = (),
 ) -> Path:
     """The run folder's ``report.html``, from its analysis and figures."""
     paper = paper_table_one()
@@ -270,6 +282,7 @@ def write_run_report(
             analysis.table, analysis.optimum, algorithms, seeds, episodes, paper, analysis.window
         ),
         paper=paper,
+        departures=departures,
     )
     subtitle = (
         f"{', '.join(algorithm_name(a) for a in algorithms)}; {seeds} seeds × "

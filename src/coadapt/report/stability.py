@@ -1,7 +1,8 @@
 """How well the learners keep the optimum before any malfunction (docs/stability.md).
 
 Per run: the share of greedy tests in an episode range that score the exact team optimum, and
-the trigger's firings before the first malfunction (each one a false alarm).
+the trigger's firings before the first malfunction (each one a false alarm); and the verdicts
+on the paper's premise that a run's report and ``coadapt reproduce`` print.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ import numpy as np
 import pandas as pd
 
 from coadapt.errors import CoadaptError
-from coadapt.report.names import TEAM
+from coadapt.report.format import format_number
+from coadapt.report.html import Verdict
+from coadapt.report.names import TEAM, algorithm_name, algorithm_sort_key
 from coadapt.report.tables import wide_test_rewards
 
 #: Test returns are sums of float32 rewards: a team return within this of the optimum is it.
@@ -63,3 +66,78 @@ def stability_summary(per_run: pd.DataFrame) -> pd.DataFrame:
             "false_alarms": grouped["false_alarms"].sum(),
         }
     ).reset_index()
+
+
+def fidelity_verdicts(
+    metrics: pd.DataFrame,
+    detections: pd.DataFrame,
+    optimum_team: float | None,
+    start: int,
+    malfunction_episode: int | None,
+    *,
+    min_share: float = 0.95,
+    min_seed_share: float = 0.8,
+    max_delay: float = 100.0,
+    min_detected: float = 0.9,
+) -> list[Verdict]:
+    """The paper's premise, checked per algorithm (docs/stability.md): the greedy tests hold
+    the exact optimum from ``start`` (epsilon's floor) to the malfunction, the trigger raises
+    no false alarm before it, and it detects it within ``max_delay`` episodes."""
+    verdicts: list[Verdict] = []
+    end = malfunction_episode
+    if end is None or end <= start:
+        return verdicts
+    algorithms = sorted(metrics["algorithm"].astype(str).unique(), key=algorithm_sort_key)
+    if optimum_team is None:
+        claim = "Before the malfunction, the learners hold the exact optimum"
+        verdicts.append(Verdict(claim, None, "the exact optimum is unknown for this config"))
+    else:
+        runs = stability_per_run(metrics, optimum_team, start, end)
+        for algorithm in algorithms:
+            mine = runs[runs["algorithm"] == algorithm]
+            share, worst = float(mine["optimal_share"].mean()), float(mine["optimal_share"].min())
+            holds = share >= min_share and worst >= min_seed_share
+            verdicts.append(
+                Verdict(
+                    f"Before the malfunction, {algorithm_name(algorithm)} holds the exact "
+                    f"optimum (team {format_number(optimum_team, 0)})",
+                    holds,
+                    f"{share:.1%} of greedy tests at episodes {start:,}-{end - 1:,} score it "
+                    f"(need {min_share:.0%}); worst seed {worst:.1%} (need "
+                    f"{min_seed_share:.0%}); {len(mine)} runs",
+                    {"share": share, "worst_seed": worst},
+                )
+            )
+    early = detections[(detections["kind"] == "false_alarm") & (detections["episode"] < end)].shape[
+        0
+    ]
+    total_runs = metrics[["algorithm", "seed"]].drop_duplicates().shape[0]
+    verdicts.append(
+        Verdict(
+            "The trigger raises no false alarm before the malfunction",
+            early == 0,
+            f"{early} false alarm(s) before episode {end:,} over {total_runs} runs",
+            {"false_alarms": float(early)},
+        )
+    )
+    for algorithm in algorithms:
+        seeds = metrics.loc[metrics["algorithm"] == algorithm, "seed"].unique()
+        hits = detections[
+            (detections["algorithm"] == algorithm)
+            & (detections["kind"] == "detection")
+            & ~detections["repeat"].astype(bool)
+        ]
+        first = hits.sort_values("episode").groupby("seed")["delay"].first()
+        fast = int((first <= max_delay).sum())
+        delays = ", ".join(f"{d:.0f}" for d in sorted(first.tolist())) or "none"
+        verdicts.append(
+            Verdict(
+                f"The trigger detects {algorithm_name(algorithm)}'s malfunction within "
+                f"{max_delay:.0f} episodes",
+                fast >= min_detected * len(seeds),
+                f"in {fast} of {len(seeds)} runs (need {min_detected:.0%}); first-detection "
+                f"delays: {delays}",
+                {"detected_fast": float(fast), "runs": float(len(seeds))},
+            )
+        )
+    return verdicts

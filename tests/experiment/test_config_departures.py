@@ -1,0 +1,25 @@
+"""Which defaults differ from the paper's text, as the run report lists them."""
+
+from coadapt.experiment.config import PAPER_OPEN, PAPER_STATED, load_config, paper_departures
+
+
+def test_the_paper_preset_departs_only_in_adams_eps():
+    rows = paper_departures(load_config(preset="paper"))
+    assert [r[0] for r in rows] == ["learning.adam_eps"]
+    assert rows[0][1] == "1.0" and "1e-08" in rows[0][2]
+
+
+def test_the_literal_preset_departs_nowhere_and_overrides_are_named():
+    assert paper_departures(load_config(preset="paper-literal")) == []
+    rows = paper_departures(
+        load_config(preset="paper-literal", overrides=["learning.lr=3e-4", "learning.loss=huber"])
+    )
+    assert [(r[0], r[1]) for r in rows] == [("learning.lr", "0.0003"), ("learning.loss", "'huber'")]
+
+
+def test_every_listed_key_exists_in_the_config_model():
+    config = load_config(preset="paper").model_dump(mode="json")
+    for key in [*PAPER_STATED, *PAPER_OPEN]:
+        node = config
+        for part in key.split("."):
+            node = node[part]
