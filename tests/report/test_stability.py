@@ -83,3 +83,24 @@ def test_fidelity_verdicts_judge_stability_false_alarms_and_delay():
     assert fidelity_verdicts(frame, _detections(alarm + hit), 24.0, 0, 30)[1].holds is False
     assert fidelity_verdicts(frame, nothing, 24.0, 0, None) == []
     assert fidelity_verdicts(frame, nothing, None, 0, 30)[0].holds is None
+
+
+def test_recovery_verdict_counts_runs_at_ninety_percent_of_the_new_optimum():
+    import pandas as pd
+
+    from coadapt.report.stability import fidelity_verdicts
+
+    frame = _frame([[24, 24, 24, 24], [24, 24, 24, 24]])
+    scores = pd.DataFrame(
+        {
+            "algorithm": ["vdn", "vdn"],
+            "seed": [0, 1],
+            "agent": ["team", "team"],
+            "phase": ["after", "after"],
+            "value": [18.0, 17.9],
+        }
+    )
+    verdict = fidelity_verdicts(
+        frame, _detections([]), 24.0, 0, 30, after_optimum_team=20.0, scores=scores
+    )[-1]
+    assert verdict.holds is False and "1 of 2 runs at or above 18.0" in verdict.evidence

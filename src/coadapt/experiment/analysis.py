@@ -132,6 +132,10 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
             sum(optimum["before"].values()) if optimum else None,
             exploration_floor_episode(metrics, config),
             split,
+            after_optimum_team=sum(optimum["after"].values())
+            if optimum and "after" in optimum
+            else None,
+            scores=scores,
         ),
     )
 

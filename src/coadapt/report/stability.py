@@ -79,10 +79,16 @@ def fidelity_verdicts(
     min_seed_share: float = 0.8,
     max_delay: float = 100.0,
     min_detected: float = 0.9,
+    after_optimum_team: float | None = None,
+    scores: pd.DataFrame | None = None,
+    recovered_fraction: float = 0.9,
+    min_recovered: float = 0.8,
 ) -> list[Verdict]:
     """The paper's premise, checked per algorithm (docs/stability.md): the greedy tests hold
     the exact optimum from ``start`` (epsilon's floor) to the malfunction, the trigger raises
-    no false alarm before it, and it detects it within ``max_delay`` episodes."""
+    no false alarm before it, it detects it within ``max_delay`` episodes, and (with
+    ``after_optimum_team`` and Table I's per-run ``scores``) the team ends within
+    ``recovered_fraction`` of the new optimum."""
     verdicts: list[Verdict] = []
     end = malfunction_episode
     if end is None or end <= start:
@@ -140,4 +146,22 @@ def fidelity_verdicts(
                 {"detected_fast": float(fast), "runs": float(len(seeds))},
             )
         )
+    if after_optimum_team is not None and scores is not None and after_optimum_team > 0:
+        after = scores[(scores["agent"] == TEAM) & (scores["phase"] == "after")]
+        bar = recovered_fraction * after_optimum_team
+        for algorithm in algorithms:
+            teams = after.loc[after["algorithm"] == algorithm, "value"].dropna()
+            good = int((teams >= bar - OPTIMUM_TOLERANCE).sum())
+            verdicts.append(
+                Verdict(
+                    f"At the end of training, {algorithm_name(algorithm)}'s team reaches "
+                    f"{recovered_fraction:.0%} of the new optimum "
+                    f"({format_number(after_optimum_team, 0)})",
+                    good >= min_recovered * len(teams) if len(teams) else None,
+                    f"{good} of {len(teams)} runs at or above {format_number(bar, 1)} (need "
+                    f"{min_recovered:.0%}); per run: "
+                    + ", ".join(format_number(v, 1) for v in sorted(teams.tolist())),
+                    {"recovered": float(good), "runs": float(len(teams))},
+                )
+            )
     return verdicts
