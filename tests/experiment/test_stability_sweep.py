@@ -1,0 +1,27 @@
+"""The shipped stability ablation (docs/stability.md): one change per scenario."""
+
+from coadapt.experiment.config import paper_departures
+from coadapt.experiment.sweep.spec import load_sweep
+
+
+def test_each_scenario_changes_one_thing_from_the_literal_protocol():
+    sweep = load_sweep("stability")
+    cells = {cell.scenario: cell.config for cell in sweep.cells}
+    literal = cells.pop("paper-literal")
+    # The paper's text to the letter, but for the length: the before-phase only.
+    assert [row[0] for row in paper_departures(literal)] == ["episodes"]
+    assert literal.malfunctions == () and literal.episodes == 5000 and literal.seeds == 10
+    assert cells.pop("default").learning.adam_eps == 1.0
+    base = literal.model_dump()
+    for name, config in cells.items():
+        changed = {
+            (section, key)
+            for section, values in config.model_dump().items()
+            if isinstance(values, dict)
+            for key, value in values.items()
+            if base[section][key] != value
+        }
+        assert changed, name
+        # episode batches also set m = 1, epsilon in steps also its length: one idea each
+        assert len(changed) <= 2, (name, changed)
+        assert config.learning.adam_eps == 1e-8 and config.algorithms == ("vdn",)
