@@ -11,7 +11,6 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-import pytest
 from pydantic import BaseModel
 
 from coadapt.experiment.config import ExperimentConfig
@@ -81,12 +80,6 @@ def _same(doc: Any, default: Any) -> bool:
     return float(doc) == float(default)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="docs/configuration.md is behind the config (trigger 50/200/10 vs 100/300/15, no "
-    "settle_episodes, the new learning/exploration keys); its owner updates it in issue 10 "
-    "part 1 and removes this marker, which then fails as XPASS until removed",
-)
 def test_every_config_key_is_documented_with_its_default() -> None:
     defaults = model_defaults()
     doc = documented()
