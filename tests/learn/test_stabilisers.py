@@ -161,3 +161,15 @@ def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit):
     first_floor = int(np.flatnonzero(np.isclose(eps, eps.min()))[0])
     assert 0 < first_floor < 50
     assert int(state.episodes_at_floor[0]) == 60 - first_floor
+
+
+@pytest.mark.parametrize("base", ["iql", "vdn", "qmix"])
+def test_a_ca_variant_equals_its_base_until_the_first_firing(base):
+    """The before-phase figures of docs/stability.md hold for both members of a pair."""
+    cfg = tiny_config()  # oracle trigger: the first firing is the malfunction at episode 30
+    _, plain = Trainer(cfg, base).run_chunk(Trainer(cfg, base).init_batch([0]), 0, 34)
+    _, ca = Trainer(cfg, f"ca-{base}").run_chunk(Trainer(cfg, f"ca-{base}").init_batch([0]), 0, 34)
+    for key in ("train_reward", "test_reward", "episode_length", "loss"):
+        np.testing.assert_array_equal(np.asarray(plain[key])[:31], np.asarray(ca[key])[:31])
+    # After the firing the relational networks differ, and so does learning.
+    assert not np.array_equal(np.asarray(plain["loss"])[32:], np.asarray(ca["loss"])[32:])
