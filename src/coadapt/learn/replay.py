@@ -28,6 +28,18 @@ class Replay:
         return self.obs.shape[0]
 
 
+#: The fields of a stored step (and of a sampled batch).
+FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
+
+
+def _draw(
+    replay: Replay | EpisodeReplay, key: jax.Array, batch_size: int, fields: tuple[str, ...]
+) -> dict[str, jax.Array]:
+    """``batch_size`` uniform draws, with replacement, from the filled slots."""
+    index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay.size, 1))
+    return {f: getattr(replay, f)[index] for f in fields}
+
+
 def replay_init(capacity: int, obs_dim: int, n_agents: int) -> Replay:
     return Replay(
         obs=jnp.zeros((capacity, obs_dim), jnp.float32),
@@ -53,11 +65,7 @@ def replay_add(replay: Replay, batch: dict[str, jax.Array], valid: jax.Array) ->
 
     return dataclasses.replace(
         replay,
-        obs=put(replay.obs, batch["obs"]),
-        actions=put(replay.actions, batch["actions"]),
-        rewards=put(replay.rewards, batch["rewards"]),
-        next_obs=put(replay.next_obs, batch["next_obs"]),
-        terminated=put(replay.terminated, batch["terminated"]),
+        **{f: put(getattr(replay, f), batch[f]) for f in FIELDS},
         ptr=(replay.ptr + added) % cap,
         size=jnp.minimum(replay.size + added, cap),
     )
@@ -65,14 +73,7 @@ def replay_add(replay: Replay, batch: dict[str, jax.Array], valid: jax.Array) ->
 
 def replay_sample(replay: Replay, key: jax.Array, batch_size: int) -> dict[str, jax.Array]:
     """``batch_size`` uniform draws, with replacement, from the filled part."""
-    index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay.size, 1))
-    return {
-        "obs": replay.obs[index],
-        "actions": replay.actions[index],
-        "rewards": replay.rewards[index],
-        "next_obs": replay.next_obs[index],
-        "terminated": replay.terminated[index],
-    }
+    return _draw(replay, key, batch_size, FIELDS)
 
 
 @struct.dataclass
@@ -121,11 +122,7 @@ def episode_replay_add(
 
     return dataclasses.replace(
         replay,
-        obs=put(replay.obs, batch["obs"]),
-        actions=put(replay.actions, batch["actions"]),
-        rewards=put(replay.rewards, batch["rewards"]),
-        next_obs=put(replay.next_obs, batch["next_obs"]),
-        terminated=put(replay.terminated, batch["terminated"]),
+        **{f: put(getattr(replay, f), batch[f]) for f in FIELDS},
         valid=put(replay.valid, valid),
         ptr=(slot + 1) % replay.capacity,
         size=jnp.minimum(replay.size + 1, replay.capacity),
@@ -136,12 +133,4 @@ def episode_replay_sample(
     replay: EpisodeReplay, key: jax.Array, batch_size: int
 ) -> dict[str, jax.Array]:
     """``batch_size`` whole episodes, uniform with replacement: fields ``(b, T, ...)``."""
-    index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(replay.size, 1))
-    return {
-        "obs": replay.obs[index],
-        "actions": replay.actions[index],
-        "rewards": replay.rewards[index],
-        "next_obs": replay.next_obs[index],
-        "terminated": replay.terminated[index],
-        "valid": replay.valid[index],
-    }
+    return _draw(replay, key, batch_size, (*FIELDS, "valid"))
