@@ -81,7 +81,7 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
 
 
 def _retrain_params(config: ExperimentConfig, algorithm: str, seeds: list[int], until: int) -> Any:
-    """Train one shard from scratch to episode ``until`` (chunked like the runner)."""
+    """Train one shard from scratch to episode ``until`` (chunked like shards.run_shard)."""
     from coadapt.learn.trainer import Trainer
 
     trainer = Trainer(config, algorithm)
@@ -105,7 +105,7 @@ def load_policies(
 ) -> list[Policy]:
     """Every shard's policies of ``algorithm`` (only the shard of ``seed`` if given): ``after``
     = the final checkpoints (training must have finished), ``before`` = the parameters at the
-    first malfunction episode (the runner's snapshot; retrained from scratch, deterministically,
+    first malfunction episode (the shard's snapshot; retrained from scratch, deterministically,
     if the snapshot is missing).
     """
     out = Path(out_dir)

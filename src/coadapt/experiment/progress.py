@@ -21,12 +21,12 @@ def stderr_console() -> Console:
 
 
 class ProgressDisplay:
-    """A rich progress bar per algorithm, fed by the runner's per-shard chunk events.
+    """A rich progress bar per algorithm, fed by the shards' chunk events (shards.run_shard).
 
     An algorithm's progress is the seed-weighted mean of its shards' ``episodes_done``; its
     reward is the seed-weighted mean of the shards' latest mean team test reward. On a console
     that is not a terminal it prints a line at every tenth of an algorithm instead. It never
-    raises into the runner (a display error must not stop training).
+    raises into training (a display error must not stop training).
     """
 
     def __init__(

@@ -227,7 +227,7 @@ def run_sweep(
             save_shard_result(root / shard.result_path, meta, outcome.metrics)
             if not keep_checkpoints:
                 # The full training state (replay buffers) is large; the landed result and the
-                # runner's parameter snapshots at the malfunction episodes stay.
+                # shard's parameter snapshots at the malfunction episodes stay.
                 (root / shard.checkpoint_path).unlink(missing_ok=True)
             entry.update(
                 status="done",

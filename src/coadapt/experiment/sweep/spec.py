@@ -64,7 +64,7 @@ class Shard:
         """The chunk checkpoint of a shard in progress (engines that share the disk).
 
         The layout of ``coadapt reproduce`` (``checkpoints/<algorithm>/seeds-<a>-<b>.npz``),
-        so that the runner's parameter snapshots at the malfunction episodes land beside it.
+        so that the shard's parameter snapshots at the malfunction episodes land beside it.
         """
         return f"{self.cell_id}/checkpoints/{self.algorithm}/seeds-{self.seeds[0]}-{self.seeds[-1]}.npz"
 
