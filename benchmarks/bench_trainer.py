@@ -24,7 +24,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from coadapt.experiment.config import load_config  # noqa: E402
+from coadapt.experiment.config import (
+    load_config,  # noqa: E402
+    make_trainer,
+)
 from coadapt.learn.trainer import Trainer  # noqa: E402
 
 
@@ -84,7 +87,7 @@ def main() -> None:
     )
     args = ap.parse_args()
     config = load_config(preset="paper")
-    trainer = Trainer(config, args.algorithm)
+    trainer = make_trainer(config, args.algorithm)
     print(f"backend: {jax.default_backend()}, devices: {jax.devices()}")
     print(f"algorithm: {args.algorithm}, {args.episodes} episodes per timing, single-threaded XLA")
     ratio_seeds = 10 if 10 in args.seeds else args.seeds[0]

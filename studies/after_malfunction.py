@@ -22,8 +22,10 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from coadapt.experiment.checkpoints import existing_shards, load_checkpoint  # noqa: E402
-from coadapt.experiment.config import load_config  # noqa: E402
-from coadapt.learn.trainer import Trainer  # noqa: E402
+from coadapt.experiment.config import (
+    load_config,  # noqa: E402
+    make_trainer,  # noqa: E402
+)
 
 
 def end_state(config, algorithm: str) -> dict[int, dict]:
@@ -32,7 +34,7 @@ def end_state(config, algorithm: str) -> dict[int, dict]:
     for (first, last), path in existing_shards(Path(RUN) / "checkpoints", algorithm).items():
         seeds = list(range(first, last + 1))
         _, leaves, _ = load_checkpoint(path)
-        template = Trainer(config, algorithm).init_batch(seeds)
+        template = make_trainer(config, algorithm).init_batch(seeds)
         state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
         adam = next(
             x

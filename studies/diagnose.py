@@ -36,7 +36,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from coadapt.env import core  # noqa: E402
-from coadapt.experiment.config import load_config  # noqa: E402
+from coadapt.experiment.config import (
+    load_config,  # noqa: E402
+    make_trainer,
+)
 from coadapt.learn.trainer import Trainer  # noqa: E402
 
 OPTIMAL_START = -16.0 + 0.99 * 40.0  # two steps: every agent pays 4, then all four consume
@@ -144,7 +147,7 @@ def run_variant(name: str, overrides: list[str], args) -> dict:
             *overrides,
         ],
     )
-    tr = Trainer(cfg, "vdn")
+    tr = make_trainer(cfg, "vdn")
     state = tr.init_batch(cfg.seed_list)
     snaps, tests = [], []
     key = jax.random.PRNGKey(12345)

@@ -23,8 +23,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from coadapt.env import core  # noqa: E402
-from coadapt.experiment.config import load_config  # noqa: E402
-from coadapt.learn.trainer import Trainer  # noqa: E402
+from coadapt.experiment.config import (
+    load_config,  # noqa: E402
+    make_trainer,  # noqa: E402
+)
 
 
 def main() -> None:
@@ -48,7 +50,7 @@ def main() -> None:
             *args.overrides,
         ],
     )
-    tr = Trainer(cfg, args.algorithm)
+    tr = make_trainer(cfg, args.algorithm)
     state = tr.init_batch(cfg.seed_list)
     obs0, _ = core.reset(jax.random.PRNGKey(0), tr.env_params)
     t0 = time.time()

@@ -12,11 +12,10 @@ from coadapt.experiment.checkpoints import (
     save_checkpoint,
     shard_checkpoint_path,
 )
-from coadapt.experiment.config import load_config
+from coadapt.experiment.config import load_config, make_trainer
 from coadapt.experiment.evaluate import evaluate_policies, render_episode
 from coadapt.experiment.policies import load_policies
 from coadapt.experiment.provenance import config_text
-from coadapt.learn.trainer import Trainer
 
 ERRATIC = load_config(
     preset="tiny",
@@ -34,7 +33,7 @@ def _finished_run(out: Path) -> None:
     out.mkdir()
     (out / "config.toml").write_text(config_text(ERRATIC))
     seeds = ERRATIC.seed_list
-    state = Trainer(ERRATIC, "vdn").init_batch(seeds)
+    state = make_trainer(ERRATIC, "vdn").init_batch(seeds)
     leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
     meta = {
         "fingerprint": config_fingerprint(ERRATIC),

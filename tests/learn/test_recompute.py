@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from coadapt.env import core
+from coadapt.experiment.config import make_trainer
 from coadapt.learn.replay import replay_add
-from coadapt.learn.trainer import Trainer
 
 from .conftest import tiny_config
 
@@ -37,7 +37,7 @@ def numpy_q(agent_params, obs):
 
 
 def test_agent_networks_are_the_mlps_the_config_names():
-    tr = Trainer(tiny_config("network.hidden=[32, 16, 8]"), "vdn")
+    tr = make_trainer(tiny_config("network.hidden=[32, 16, 8]"), "vdn")
     params = tr.init(3).params["agents"]
     layers = params["params"]
     assert sorted(layers) == ["head", "hidden_0", "hidden_1", "hidden_2"]
@@ -56,7 +56,7 @@ def test_agent_networks_are_the_mlps_the_config_names():
 
 
 def test_greedy_test_equals_a_host_replay_of_the_greedy_policy():
-    tr = Trainer(tiny_config(), "vdn")
+    tr = make_trainer(tiny_config(), "vdn")
     state, _ = tr.run_chunk(tr.init_batch([0]), 0, 15)  # some learning, so Q is not flat
     params = jax.tree_util.tree_map(lambda x: x[0], state.params)
     _, _, returns = tr.rollout(params, tr.env_params, jax.random.PRNGKey(5), jnp.float32(0.0))
@@ -74,7 +74,7 @@ def test_greedy_test_equals_a_host_replay_of_the_greedy_policy():
 
 
 def test_rollout_records_what_the_environment_did_and_the_replay_keeps_it_in_order():
-    tr = Trainer(tiny_config("env.max_steps=25"), "vdn")
+    tr = make_trainer(tiny_config("env.max_steps=25"), "vdn")
     params = tr.init(0).params
     trans, valid, returns = tr.rollout(params, tr.env_params, jax.random.PRNGKey(2), 0.5)
     trans = {k: np.asarray(v) for k, v in trans.items()}

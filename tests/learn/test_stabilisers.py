@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from coadapt.experiment.config import make_trainer
 from coadapt.learn.replay import episode_replay_add, episode_replay_init, episode_replay_sample
-from coadapt.learn.trainer import Trainer
 
 from .conftest import tiny_config
 
@@ -38,7 +38,7 @@ def _vdn_errors(tr, params, target, batch):
 
 @pytest.mark.parametrize("delta", [0.5, 3.0])
 def test_huber_loss_is_squared_inside_delta_and_linear_outside(delta):
-    tr = Trainer(tiny_config("learning.loss='huber'", f"learning.huber_delta={delta}"), "vdn")
+    tr = make_trainer(tiny_config("learning.loss='huber'", f"learning.huber_delta={delta}"), "vdn")
     params, target = tr.init(0).params, tr.init(1).params
     batch = _batch(jax.random.PRNGKey(0))
     err = _vdn_errors(tr, params, target, batch)
@@ -50,7 +50,7 @@ def test_huber_loss_is_squared_inside_delta_and_linear_outside(delta):
 
 
 def test_episode_batches_average_over_valid_steps_only():
-    tr = Trainer(tiny_config(), "vdn")
+    tr = make_trainer(tiny_config(), "vdn")
     params, target = tr.init(0).params, tr.init(1).params
     batch = _batch(jax.random.PRNGKey(1), shape=(3, 5))
     valid = np.array([[1, 1, 0, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]], bool)
@@ -80,7 +80,7 @@ def test_episode_replay_keeps_whole_episodes_and_wraps():
 
 
 def test_episode_sampling_unit_trains_on_padded_episodes():
-    tr = Trainer(tiny_config("learning.sample_unit='episode'"), "qmix")
+    tr = make_trainer(tiny_config("learning.sample_unit='episode'"), "qmix")
     state, m = tr.run_chunk(tr.init_batch([0]), 0, 12)
     assert state.replay.valid.shape == (1, 300 // 25, 25)
     assert int(state.replay.size[0]) == 12
@@ -91,7 +91,7 @@ def test_episode_sampling_unit_trains_on_padded_episodes():
 
 @pytest.mark.parametrize("truncation", ["bootstrap", "terminal"])
 def test_truncation_stops_bootstrapping_only_when_asked(truncation):
-    tr = Trainer(tiny_config("env.max_steps=3", f"learning.truncation='{truncation}'"), "vdn")
+    tr = make_trainer(tiny_config("env.max_steps=3", f"learning.truncation='{truncation}'"), "vdn")
     trans, valid, _ = tr.rollout(tr.init(0).params, tr.env_params, jax.random.PRNGKey(0), 1.0)
     assert np.asarray(valid).all()  # three random steps never finish the paper world
     np.testing.assert_array_equal(
@@ -100,7 +100,7 @@ def test_truncation_stops_bootstrapping_only_when_asked(truncation):
 
 
 def test_polyak_target_moves_a_fraction_tau_after_every_episode():
-    tr = Trainer(tiny_config("learning.target_tau=0.25"), "vdn")
+    tr = make_trainer(tiny_config("learning.target_tau=0.25"), "vdn")
     before = tr.init_batch([0])
     old_target = _leaves(before.target_params)
     state, _ = tr.run_chunk(before, 0, 1)
@@ -111,7 +111,7 @@ def test_polyak_target_moves_a_fraction_tau_after_every_episode():
 
 
 def _moved(*overrides):
-    tr = Trainer(tiny_config("learning.updates_per_episode=1", *overrides), "vdn")
+    tr = make_trainer(tiny_config("learning.updates_per_episode=1", *overrides), "vdn")
     before = tr.init_batch([0])
     start = _leaves(before.params)
     state, _ = tr.run_chunk(before, 0, 1)
@@ -139,7 +139,7 @@ def test_epsilon_can_count_environment_steps():
         "exploration.eps_end=0.1",
         "trigger.mode='off'",
     )
-    tr = Trainer(cfg, "vdn")
+    tr = make_trainer(cfg, "vdn")
     _, m = tr.run_chunk(tr.init_batch([0]), 0, 40)
     steps = np.concatenate([[0], np.cumsum(np.asarray(m["episode_length"])[:, 0])[:-1]])
     expected = 1.0 - 0.9 * np.clip(steps / 400, 0, 1)
@@ -155,7 +155,7 @@ def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit):
         "trigger.mode='off'",
         "trigger.settle_episodes=7",
     )
-    tr = Trainer(cfg, "vdn")
+    tr = make_trainer(cfg, "vdn")
     state, m = tr.run_chunk(tr.init_batch([0]), 0, 60)
     eps = np.asarray(m["epsilon"])[:, 0]
     first_floor = int(np.flatnonzero(np.isclose(eps, eps.min()))[0])
@@ -167,8 +167,10 @@ def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit):
 def test_a_ca_variant_equals_its_base_until_the_first_firing(base):
     """The before-phase figures of docs/stability.md hold for both members of a pair."""
     cfg = tiny_config()  # oracle trigger: the first firing is the malfunction at episode 30
-    _, plain = Trainer(cfg, base).run_chunk(Trainer(cfg, base).init_batch([0]), 0, 34)
-    _, ca = Trainer(cfg, f"ca-{base}").run_chunk(Trainer(cfg, f"ca-{base}").init_batch([0]), 0, 34)
+    _, plain = make_trainer(cfg, base).run_chunk(make_trainer(cfg, base).init_batch([0]), 0, 34)
+    _, ca = make_trainer(cfg, f"ca-{base}").run_chunk(
+        make_trainer(cfg, f"ca-{base}").init_batch([0]), 0, 34
+    )
     for key in ("train_reward", "test_reward", "episode_length", "loss"):
         np.testing.assert_array_equal(np.asarray(plain[key])[:31], np.asarray(ca[key])[:31])
     # After the firing the relational networks differ, and so does learning.

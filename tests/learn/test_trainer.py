@@ -5,8 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coadapt.experiment.config import load_config
-from coadapt.learn.trainer import Trainer
+from coadapt.experiment.config import load_config, make_trainer
 from coadapt.relations import RelationalNetwork
 
 from .conftest import tiny_config
@@ -30,7 +29,7 @@ def _q(trainer, params, obs):
 @pytest.mark.parametrize("double_q", [False, True])
 def test_vdn_td_loss_matches_hand_computation(double_q):
     cfg = tiny_config(f"learning.double_q={str(double_q).lower()}")
-    tr = Trainer(cfg, "ca-vdn")
+    tr = make_trainer(cfg, "ca-vdn")
     params = tr.init(0).params
     target = tr.init(1).params
     batch = _batch(jax.random.PRNGKey(0))
@@ -52,7 +51,7 @@ def test_vdn_td_loss_matches_hand_computation(double_q):
 
 
 def test_iql_trains_each_agent_on_its_relational_reward():
-    tr = Trainer(tiny_config(), "ca-iql")
+    tr = make_trainer(tiny_config(), "ca-iql")
     params, target = tr.init(0).params, tr.init(1).params
     batch = _batch(jax.random.PRNGKey(1))
     w = np.array(RelationalNetwork.support(4, ["agent_1"]).weights)
@@ -88,7 +87,7 @@ def _qmix_by_hand(params, qs, state):
 
 
 def test_qmix_loss_uses_the_target_mixer_on_next_states():
-    tr = Trainer(tiny_config(), "qmix")
+    tr = make_trainer(tiny_config(), "qmix")
     params, target = tr.init(0).params, tr.init(1).params
     batch = _batch(jax.random.PRNGKey(2))
     w = jnp.eye(4)
@@ -107,7 +106,7 @@ def test_qmix_loss_uses_the_target_mixer_on_next_states():
 
 def test_epsilon_decays_linearly_and_resets_at_detection():
     cfg = tiny_config("exploration.eps_start=1.0", "exploration.eps_end=0.1")
-    tr = Trainer(cfg, "ca-vdn")
+    tr = make_trainer(cfg, "ca-vdn")
     state, m = tr.run_chunk(tr.init_batch([0]), 0, 60)
     eps = np.asarray(m["epsilon"])[:, 0]
     np.testing.assert_allclose(eps[:21], 1.0 - 0.9 * np.arange(21) / 20, rtol=1e-6)
@@ -125,7 +124,7 @@ def test_epsilon_decays_linearly_and_resets_at_detection():
 
 
 def test_plain_variant_resets_exploration_but_keeps_self_interest():
-    tr = Trainer(tiny_config(), "vdn")
+    tr = make_trainer(tiny_config(), "vdn")
     _, m = tr.run_chunk(tr.init_batch([0]), 0, 40)
     w = np.asarray(m["relation_weights"])[:, 0]
     assert all(np.array_equal(x, np.eye(4)) for x in w)
@@ -133,7 +132,7 @@ def test_plain_variant_resets_exploration_but_keeps_self_interest():
 
 
 def test_target_network_syncs_every_k_episodes():
-    tr = Trainer(tiny_config("learning.target_update_every=5"), "vdn")
+    tr = make_trainer(tiny_config("learning.target_update_every=5"), "vdn")
     init = tr.init_batch([0])
     leaf = lambda tree: np.asarray(jax.tree_util.tree_leaves(tree)[0])  # noqa: E731
     start = leaf(init.target_params)
@@ -147,7 +146,7 @@ def test_target_network_syncs_every_k_episodes():
 
 
 def test_tests_every_n_episodes_and_nan_elsewhere():
-    tr = Trainer(tiny_config(), "vdn")
+    tr = make_trainer(tiny_config(), "vdn")
     _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 25)
     tested = ~np.isnan(np.asarray(m["test_reward"])[:, 0, 0])
     assert np.flatnonzero(tested).tolist() == [0, 10, 20]
@@ -162,7 +161,7 @@ def _same(a, b, skip=("loss",)):
 
 
 def test_same_seed_is_identical_with_or_without_chunking_or_batching():
-    tr = Trainer(tiny_config(), "ca-vdn")
+    tr = make_trainer(tiny_config(), "ca-vdn")
     _, whole = tr.run_chunk(tr.init_batch([0, 1]), 0, 45)
     state, a = tr.run_chunk(tr.init_batch([0, 1]), 0, 17)
     state, b = tr.run_chunk(state, 17, 28)
@@ -193,7 +192,7 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
             "evaluation.test_every=10",
         ],
     )
-    tr = Trainer(cfg, "vdn")
+    tr = make_trainer(cfg, "vdn")
     _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 250)
     team = np.asarray(m["test_reward"]).sum(-1)[::10]  # (tests, seeds)
     assert np.all(team[0] < -100)

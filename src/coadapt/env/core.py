@@ -18,31 +18,19 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from coadapt.env import rules
 from coadapt.env.layouts import Layout, default_max_steps, get_layout
+
+# The malfunction grammar and its device form live in env/malfunctions.py; re-exported here,
+# where the environment's API has always offered them.
+from coadapt.env.malfunctions import DIRECTION_NAMES as DIRECTION_NAMES
+from coadapt.env.malfunctions import Malfunctions as Malfunctions
+from coadapt.env.malfunctions import agent_index as agent_index
+from coadapt.env.malfunctions import malfunctions_from as malfunctions_from
+from coadapt.env.malfunctions import parse_malfunction as parse_malfunction
 from coadapt.errors import CoadaptError
-
-DIRECTION_NAMES = {"up": rules.UP, "down": rules.DOWN, "left": rules.LEFT, "right": rules.RIGHT}
-
-
-@struct.dataclass
-class Malfunctions:
-    """Per-agent malfunction assignment, as data (changing it never recompiles)."""
-
-    kind: jax.Array  # (n,) int32: rules.HEALTHY / IMMOBILE / ONE_WAY / ERRATIC
-    direction: jax.Array  # (n,) int32: the one allowed move for ONE_WAY
-    prob: jax.Array  # (n,) float32: the replacement probability for ERRATIC
-
-    @staticmethod
-    def healthy(n_agents: int) -> Malfunctions:
-        return Malfunctions(
-            kind=jnp.zeros(n_agents, jnp.int32),
-            direction=jnp.zeros(n_agents, jnp.int32),
-            prob=jnp.zeros(n_agents, jnp.float32),
-        )
 
 
 @struct.dataclass
@@ -73,60 +61,6 @@ class EnvState:
     positions: jax.Array  # (n, 2) int32
     consumed: jax.Array  # (R,) bool
     time: jax.Array  # () int32, steps taken
-
-
-def parse_malfunction(spec: str) -> tuple[int, int, float]:
-    """``none``, ``immobile``, ``one-way:<up|down|left|right>`` or ``erratic:<p>``."""
-    text = spec.strip().lower()
-    if text in ("none", "healthy", ""):
-        return rules.HEALTHY, 0, 0.0
-    if text == "immobile":
-        return rules.IMMOBILE, 0, 0.0
-    if text.startswith("one-way:"):
-        direction = text.split(":", 1)[1]
-        if direction not in DIRECTION_NAMES:
-            raise CoadaptError(
-                f"malfunction {spec!r}: unknown direction {direction!r}; use up, down, left or right"
-            )
-        return rules.ONE_WAY, DIRECTION_NAMES[direction], 0.0
-    if text.startswith("erratic:"):
-        raw = text.split(":", 1)[1]
-        try:
-            p = float(raw)
-        except ValueError:
-            p = -1.0
-        if not 0.0 <= p <= 1.0:
-            raise CoadaptError(
-                f"malfunction {spec!r}: p must be a number in [0, 1], e.g. erratic:0.3"
-            )
-        return rules.ERRATIC, 0, p
-    raise CoadaptError(
-        f"unknown malfunction {spec!r}; use immobile, one-way:<up|down|left|right> or erratic:<p>"
-    )
-
-
-def agent_index(agent: str | int, n_agents: int) -> int:
-    """``agent_k`` (or ``k``) to ``k``, with a clear error for a wrong id."""
-    if isinstance(agent, int) or (isinstance(agent, str) and agent.isdigit()):
-        k = int(agent)
-    elif isinstance(agent, str) and agent.startswith("agent_") and agent[6:].isdigit():
-        k = int(agent[6:])
-    else:
-        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
-    if not 0 <= k < n_agents:
-        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
-    return k
-
-
-def malfunctions_from(spec: Mapping[str, str] | None, n_agents: int) -> Malfunctions:
-    """``{"agent_3": "immobile", ...}`` to a :class:`Malfunctions` assignment."""
-    kind = np.zeros(n_agents, np.int32)
-    direction = np.zeros(n_agents, np.int32)
-    prob = np.zeros(n_agents, np.float32)
-    for agent, text in (spec or {}).items():
-        k = agent_index(agent, n_agents)
-        kind[k], direction[k], prob[k] = parse_malfunction(text)
-    return Malfunctions(jnp.asarray(kind), jnp.asarray(direction), jnp.asarray(prob))
 
 
 def make_params(

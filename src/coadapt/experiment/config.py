@@ -17,18 +17,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from coadapt.errors import CoadaptError
 
-ALGORITHMS = ("iql", "vdn", "qmix", "ca-iql", "ca-vdn", "ca-qmix")
-#: Mixer of each algorithm; the CA- variants share their base's mixer (one trainer for all).
-MIXERS = {"iql": "none", "vdn": "sum", "qmix": "qmix"}
-
-
-def algorithm_parts(name: str) -> tuple[str, bool]:
-    """``"ca-vdn"`` -> ``("sum", True)``: the mixer and whether collaborative adaptation is on."""
-    key = name.lower()
-    if key not in ALGORITHMS:
-        raise CoadaptError(f"unknown algorithm {name!r}; use one of {', '.join(ALGORITHMS)}")
-    ca = key.startswith("ca-")
-    return MIXERS[key.removeprefix("ca-")], ca
+# The registry lives in learn/; re-exported for the config's validators and older imports.
+from coadapt.learn.algorithms import ALGORITHMS as ALGORITHMS
+from coadapt.learn.algorithms import MIXERS as MIXERS
+from coadapt.learn.algorithms import algorithm_parts as algorithm_parts
 
 
 class _Section(BaseModel):
@@ -336,3 +328,72 @@ def paper_departures(config: ExperimentConfig) -> list[tuple[str, str, str, str]
         if value != usual:
             rows.append((key, repr(value), f"not stated (customary: {usual!r})", why))
     return rows
+
+
+def make_trainer(config: ExperimentConfig, algorithm: str) -> Any:
+    """The one bridge from a config to the config-free ``coadapt.learn.trainer.Trainer``."""
+    import jax.numpy as jnp
+
+    from coadapt import relations
+    from coadapt.adapt.trigger import MalfunctionTrigger
+    from coadapt.env import core
+    from coadapt.env.malfunctions import schedule_from
+    from coadapt.learn.trainer import Trainer, TrainerSpec
+
+    mixer, ca = algorithm_parts(algorithm)
+    env = config.env
+    params = core.make_params(
+        env.layout, env.max_steps, None, env.resource_reward, env.step_penalty
+    )
+    learning, exploration, t = config.learning, config.exploration, config.trigger
+    spec = TrainerSpec(
+        algorithm=algorithm,
+        mixer=mixer,
+        ca=ca,
+        n_agents=params.n_agents,
+        obs_dim=params.obs_dim,
+        max_steps=params.max_steps,
+        hidden=tuple(config.network.hidden),
+        share_parameters=config.network.share_parameters,
+        embed_dim=config.mixer.embed_dim,
+        hypernet_hidden=config.mixer.hypernet_hidden,
+        lr=learning.lr,
+        adam_eps=learning.adam_eps,
+        gamma=learning.gamma,
+        batch_size=learning.batch_size,
+        updates=learning.updates_per_episode,
+        buffer_size=learning.buffer_size,
+        target_every=learning.target_update_every,
+        double_q=learning.double_q,
+        loss=learning.loss,
+        huber_delta=learning.huber_delta,
+        grad_clip_norm=learning.grad_clip_norm,
+        target_tau=learning.target_tau,
+        truncation=learning.truncation,
+        sample_unit=learning.sample_unit,
+        eps_start=exploration.eps_start,
+        eps_end=exploration.eps_end,
+        eps_decay=exploration.decay_episodes,
+        eps_unit=exploration.unit,
+        eps_decay_steps=exploration.decay_steps,
+        test_every=config.evaluation.test_every,
+        support_weight=config.relations.support_weight,
+        settle_episodes=t.settle_episodes,
+        trigger=MalfunctionTrigger(
+            mode=t.mode,
+            window=t.window,
+            reference_window=t.reference_window,
+            threshold=t.threshold,
+            z=t.z,
+            name_fraction=t.name_fraction,
+        ),
+    )
+    before = config.relations.before
+    if isinstance(before, str):
+        network = relations.parse_relations(before, params.n_agents)
+    else:
+        network = relations.RelationalNetwork.from_edges(params.n_agents, before)
+    schedule = schedule_from(
+        [(m.agent, m.type, m.episode) for m in config.malfunctions], params.n_agents
+    )
+    return Trainer(spec, params, jnp.asarray(network.weights), schedule)

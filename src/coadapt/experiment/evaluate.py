@@ -36,9 +36,9 @@ def _evaluation_env(config: ExperimentConfig, algorithm: str, episodes_done: int
     """The trainer and the environment as it is at the last episode the policy trained."""
     import jax.numpy as jnp
 
-    from coadapt.learn.trainer import Trainer
+    from coadapt.experiment.config import make_trainer
 
-    trainer = Trainer(config, algorithm)
+    trainer = make_trainer(config, algorithm)
     n = trainer.spec.n_agents
     episode = jnp.int32(max(0, episodes_done - 1))
     env_params = trainer.env_params.with_malfunctions(trainer.schedule.malfunctions_at(episode, n))
@@ -55,11 +55,11 @@ def _greedy_returns(config: ExperimentConfig, algorithm: str) -> Any:
     differ in mixer and relational network only), so one compilation serves them all."""
     import jax
 
-    from coadapt.learn.trainer import Trainer
+    from coadapt.experiment.config import make_trainer
 
     key = config_fingerprint(config)
     if key not in _EVALUATORS:
-        trainer = Trainer(config, algorithm)
+        trainer = make_trainer(config, algorithm)
 
         def returns(params: Any, env_params: Any, episode_key: jax.Array) -> jax.Array:
             return trainer.rollout(params, env_params, episode_key, jax.numpy.float32(0.0))[2]

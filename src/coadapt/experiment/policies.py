@@ -47,9 +47,9 @@ class Policy:
 def _state_structure(config: ExperimentConfig, algorithm: str, seeds: list[int]) -> Any:
     import jax
 
-    from coadapt.learn.trainer import Trainer
+    from coadapt.experiment.config import make_trainer
 
-    trainer = Trainer(config, algorithm)
+    trainer = make_trainer(config, algorithm)
     return trainer, jax.eval_shape(lambda: trainer.init_batch(seeds))
 
 
@@ -82,9 +82,9 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
 
 def _retrain_params(config: ExperimentConfig, algorithm: str, seeds: list[int], until: int) -> Any:
     """Train one shard from scratch to episode ``until`` (chunked like shards.run_shard)."""
-    from coadapt.learn.trainer import Trainer
+    from coadapt.experiment.config import make_trainer
 
-    trainer = Trainer(config, algorithm)
+    trainer = make_trainer(config, algorithm)
     state = trainer.init_batch(seeds)
     done = 0
     while done < until:

@@ -106,11 +106,11 @@ def run_shard(
     """Train ``algorithm`` for ``seeds`` (vmapped) chunk by chunk; returns stacked metrics."""
     import jax
 
-    from coadapt.learn.trainer import Trainer
+    from coadapt.experiment.config import make_trainer
 
     config = validate(json.loads(config_json))
     fingerprint = config_fingerprint(config)
-    trainer = Trainer(config, algorithm)
+    trainer = make_trainer(config, algorithm)
     state = trainer.init_batch(seeds)
     leaves, treedef = jax.tree_util.tree_flatten(state)
     done = 0

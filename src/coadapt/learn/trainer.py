@@ -24,7 +24,7 @@ from flax import struct
 from coadapt import relations
 from coadapt.adapt.trigger import MalfunctionTrigger, TriggerState
 from coadapt.env import core, rules
-from coadapt.experiment.config import ExperimentConfig, algorithm_parts
+from coadapt.env.malfunctions import Schedule
 from coadapt.learn.mixers import Mixer
 from coadapt.learn.networks import AgentNetworks
 from coadapt.learn.replay import (
@@ -37,34 +37,6 @@ from coadapt.learn.replay import (
     replay_init,
     replay_sample,
 )
-
-
-@struct.dataclass
-class Schedule:
-    """Scheduled malfunctions (never shown to the learners): entry k hits ``agent[k]`` from
-    ``episode[k]`` on with the given kind/direction/probability."""
-
-    agent: jax.Array  # (K,) int32
-    episode: jax.Array  # (K,) int32
-    kind: jax.Array  # (K,) int32
-    direction: jax.Array  # (K,) int32
-    prob: jax.Array  # (K,) float32
-
-    def malfunctions_at(self, episode: jax.Array, n_agents: int) -> core.Malfunctions:
-        m = core.Malfunctions.healthy(n_agents)
-        kind, direction, prob = m.kind, m.direction, m.prob
-        for k in range(self.agent.shape[0]):  # static: the number of scheduled entries
-            hit = (jnp.arange(n_agents) == self.agent[k]) & (episode >= self.episode[k])
-            kind = jnp.where(hit, self.kind[k], kind)
-            direction = jnp.where(hit, self.direction[k], direction)
-            prob = jnp.where(hit, self.prob[k], prob)
-        return core.Malfunctions(kind, direction, prob)
-
-    def fires_at(self, episode: jax.Array, n_agents: int) -> tuple[jax.Array, jax.Array]:
-        """For the oracle trigger: (any entry starts now, which agents)."""
-        now = self.episode == episode
-        agents = (jnp.arange(n_agents)[None, :] == self.agent[:, None]) & now[:, None]
-        return now.any(), agents.any(axis=0)
 
 
 @struct.dataclass
@@ -120,53 +92,26 @@ class TrainerSpec:
     test_every: int
     support_weight: float
     settle_episodes: int
+    trigger: MalfunctionTrigger
 
 
 class Trainer:
-    """Builds the pure functions of Algorithm 1 for one algorithm and one scenario."""
+    """Builds the pure functions of Algorithm 1 for one algorithm and one scenario.
 
-    def __init__(self, config: ExperimentConfig, algorithm: str):
-        mixer, ca = algorithm_parts(algorithm)
-        env = config.env
-        self.env_params = core.make_params(
-            env.layout, env.max_steps, None, env.resource_reward, env.step_penalty
-        )
-        p = self.env_params
-        self.spec = TrainerSpec(
-            algorithm=algorithm,
-            mixer=mixer,
-            ca=ca,
-            n_agents=p.n_agents,
-            obs_dim=p.obs_dim,
-            max_steps=p.max_steps,
-            hidden=tuple(config.network.hidden),
-            share_parameters=config.network.share_parameters,
-            embed_dim=config.mixer.embed_dim,
-            hypernet_hidden=config.mixer.hypernet_hidden,
-            lr=config.learning.lr,
-            adam_eps=config.learning.adam_eps,
-            gamma=config.learning.gamma,
-            batch_size=config.learning.batch_size,
-            updates=config.learning.updates_per_episode,
-            buffer_size=config.learning.buffer_size,
-            target_every=config.learning.target_update_every,
-            double_q=config.learning.double_q,
-            loss=config.learning.loss,
-            huber_delta=config.learning.huber_delta,
-            grad_clip_norm=config.learning.grad_clip_norm,
-            target_tau=config.learning.target_tau,
-            truncation=config.learning.truncation,
-            sample_unit=config.learning.sample_unit,
-            eps_start=config.exploration.eps_start,
-            eps_end=config.exploration.eps_end,
-            eps_decay=config.exploration.decay_episodes,
-            eps_unit=config.exploration.unit,
-            eps_decay_steps=config.exploration.decay_steps,
-            test_every=config.evaluation.test_every,
-            support_weight=config.relations.support_weight,
-            settle_episodes=config.trigger.settle_episodes,
-        )
-        s = self.spec
+    Config-free: ``spec`` holds the hyperparameters (named as the config keys are), and the
+    environment, the base relational network and the malfunction schedule come as data.
+    ``coadapt.experiment.config.make_trainer`` builds one from an experiment config.
+    """
+
+    def __init__(
+        self,
+        spec: TrainerSpec,
+        env_params: core.EnvParams,
+        base_weights: jax.Array | np.ndarray,
+        schedule: Schedule,
+    ):
+        self.spec = s = spec
+        self.env_params = env_params
         self.networks = AgentNetworks(
             s.n_agents, s.obs_dim, rules.N_ACTIONS, s.hidden, s.share_parameters
         )
@@ -176,17 +121,9 @@ class Trainer:
             self.optimizer = optax.chain(
                 optax.clip_by_global_norm(s.grad_clip_norm), self.optimizer
             )
-        t = config.trigger
-        self.trigger = MalfunctionTrigger(
-            mode=t.mode,
-            window=t.window,
-            reference_window=t.reference_window,
-            threshold=t.threshold,
-            z=t.z,
-            name_fraction=t.name_fraction,
-        )
-        self.base_weights = jnp.asarray(_base_relations(config, s.n_agents).weights)
-        self.schedule = _schedule(config, s.n_agents)
+        self.trigger = s.trigger
+        self.base_weights = jnp.asarray(base_weights, jnp.float32)
+        self.schedule = schedule
         self._run_chunk = jax.jit(self._chunk, static_argnums=(2,), donate_argnums=(0,))
 
     # ----- state -------------------------------------------------------------------------
@@ -440,25 +377,3 @@ class Trainer:
         ``state`` is donated: do not reuse the argument after the call.
         """
         return self._run_chunk(state, jnp.int32(start), int(length))
-
-
-def _base_relations(config: ExperimentConfig, n_agents: int) -> relations.RelationalNetwork:
-    before = config.relations.before
-    if isinstance(before, str):
-        return relations.parse_relations(before, n_agents)
-    return relations.RelationalNetwork.from_edges(n_agents, before)
-
-
-def _schedule(config: ExperimentConfig, n_agents: int) -> Schedule:
-    rows = []
-    for spec in config.malfunctions:
-        kind, direction, prob = core.parse_malfunction(spec.type)
-        rows.append((core.agent_index(spec.agent, n_agents), spec.episode, kind, direction, prob))
-    arr = np.array(rows, dtype=np.float64).reshape(-1, 5)
-    return Schedule(
-        agent=jnp.asarray(arr[:, 0], jnp.int32),
-        episode=jnp.asarray(arr[:, 1], jnp.int32),
-        kind=jnp.asarray(arr[:, 2], jnp.int32),
-        direction=jnp.asarray(arr[:, 3], jnp.int32),
-        prob=jnp.asarray(arr[:, 4], jnp.float32),
-    )
