@@ -36,3 +36,20 @@ def test_no_source_file_is_over_500_lines() -> None:
         and str(p.relative_to(SRC)) not in KNOWN_LONG
     }
     assert not long, f"split these by concept: {long}"
+
+
+def test_the_core_layers_import_nothing_above_them() -> None:
+    """The dependency rule of docs/architecture.md: env, relations, adapt and learn never
+    import the experiment or report layers."""
+    import re
+
+    offenders = []
+    for folder in ("env", "adapt", "learn"):
+        for path in (SRC / folder).rglob("*.py"):
+            text = path.read_text()
+            if re.search(r"^\s*(from|import) coadapt\.(experiment|report|cli)", text, re.M):
+                offenders.append(str(path.relative_to(SRC)))
+    relations = (SRC / "relations.py").read_text()
+    if re.search(r"^\s*(from|import) coadapt\.(experiment|report|cli)", relations, re.M):
+        offenders.append("relations.py")
+    assert not offenders, offenders

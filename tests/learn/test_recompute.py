@@ -14,7 +14,7 @@ from coadapt.env import core
 from coadapt.experiment.config import make_trainer
 from coadapt.learn.replay import replay_add
 
-from .conftest import tiny_config
+from .configs import tiny_config
 
 
 def numpy_q(agent_params, obs):

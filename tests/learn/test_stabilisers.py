@@ -8,7 +8,7 @@ import pytest
 from coadapt.experiment.config import make_trainer
 from coadapt.learn.replay import episode_replay_add, episode_replay_init, episode_replay_sample
 
-from .conftest import tiny_config
+from .configs import tiny_config
 
 
 def _leaves(tree):

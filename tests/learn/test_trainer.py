@@ -8,7 +8,7 @@ import pytest
 from coadapt.experiment.config import load_config, make_trainer
 from coadapt.relations import RelationalNetwork
 
-from .conftest import tiny_config
+from .configs import tiny_config
 
 
 def _batch(key, b=6, n=4, obs_dim=12):
