@@ -7,11 +7,7 @@ the rules. Agents are drawn in the paper's colours (:func:`coadapt.env.core.agen
 
 from __future__ import annotations
 
-import os
-import tempfile
-from collections.abc import Sequence
 from functools import lru_cache
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -21,6 +17,9 @@ from PIL import Image, ImageDraw, ImageFont
 
 from coadapt.env import core, rules
 from coadapt.errors import CoadaptError
+
+# GIFs are written by the one io layer (atomic, with the mode a plain open gives).
+from coadapt.io import write_gif as write_gif
 
 #: Text marks: an unconsumed resource, a consumed one (still a safe spot) and an empty cell.
 RESOURCE_MARK, CONSUMED_MARK, EMPTY_MARK = "*", "o", "."
@@ -158,32 +157,6 @@ def render_rgb(params: core.EnvParams, state: core.EnvState, cell_px: int = 48) 
             draw.line([(x1, y1), (x1 + s, y1 + s)], fill=_MALFUNCTION_MARK, width=width)
             draw.line([(x1, y1 + s), (x1 + s, y1)], fill=_MALFUNCTION_MARK, width=width)
     return np.asarray(image, dtype=np.uint8)
-
-
-def write_gif(frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: int = 3) -> None:
-    """Write ``frames`` as a looping animated GIF at ``path``, atomically (temp + replace)."""
-    if len(frames) == 0:
-        raise CoadaptError("write_gif needs at least one frame; render some states first")
-    if fps <= 0:
-        raise CoadaptError(f"fps must be a positive number of frames per second, got {fps}")
-    images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            images[0].save(
-                handle,
-                format="GIF",
-                save_all=True,
-                append_images=images[1:],
-                duration=max(1, round(1000 / fps)),
-                loop=0,
-            )
-        os.replace(tmp_name, target)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
 
 
 def _joint_actions(actions_seq: Any, n_agents: int) -> np.ndarray:
