@@ -20,6 +20,13 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+# Agent ids, labels and colours live in coadapt/agents.py (no JAX); re-exported here.
+from coadapt.agents import AGENT_COLORS as AGENT_COLORS
+from coadapt.agents import AGENT_LABELS as AGENT_LABELS
+from coadapt.agents import agent_color as agent_color
+from coadapt.agents import agent_ids as agent_ids
+from coadapt.agents import agent_index as agent_index
+from coadapt.agents import agent_label as agent_label
 from coadapt.env import rules
 from coadapt.env.layouts import Layout, default_max_steps, get_layout
 
@@ -27,7 +34,6 @@ from coadapt.env.layouts import Layout, default_max_steps, get_layout
 # where the environment's API has always offered them.
 from coadapt.env.malfunctions import DIRECTION_NAMES as DIRECTION_NAMES
 from coadapt.env.malfunctions import Malfunctions as Malfunctions
-from coadapt.env.malfunctions import agent_index as agent_index
 from coadapt.env.malfunctions import malfunctions_from as malfunctions_from
 from coadapt.env.malfunctions import parse_malfunction as parse_malfunction
 from coadapt.errors import CoadaptError
@@ -141,29 +147,3 @@ def reward_bounds(params: EnvParams) -> tuple[float, float]:
     """Per-agent, per-step reward bounds: ``[-penalty * R, reward * R]``."""
     r = float(params.n_resources)
     return -float(params.step_penalty) * r, float(params.resource_reward) * r
-
-
-def agent_ids(n_agents: int) -> list[str]:
-    return [f"agent_{k}" for k in range(n_agents)]
-
-
-#: Figure labels and colours of the paper's agents (Fig. 1a, Figs. 2-3).
-AGENT_LABELS = ("blue", "red", "orange", "green", "purple", "brown", "pink", "gray")
-AGENT_COLORS = (
-    "#0a2cf5",
-    "#f0485a",
-    "#ff7f0e",
-    "#98e6a4",
-    "#9467bd",
-    "#8c564b",
-    "#e377c2",
-    "#7f7f7f",
-)
-
-
-def agent_label(k: int) -> str:
-    return AGENT_LABELS[k] if k < len(AGENT_LABELS) else f"agent_{k}"
-
-
-def agent_color(k: int) -> str:
-    return AGENT_COLORS[k % len(AGENT_COLORS)]

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from coadapt.agents import agent_index
 from coadapt.env import rules
 from coadapt.errors import CoadaptError
 
@@ -68,19 +69,6 @@ def parse_malfunction(spec: str) -> tuple[int, int, float]:
     raise CoadaptError(
         f"unknown malfunction {spec!r}; use immobile, one-way:<up|down|left|right> or erratic:<p>"
     )
-
-
-def agent_index(agent: str | int, n_agents: int) -> int:
-    """``agent_k`` (or ``k``) to ``k``, with a clear error for a wrong id."""
-    if isinstance(agent, int) or (isinstance(agent, str) and agent.isdigit()):
-        k = int(agent)
-    elif isinstance(agent, str) and agent.startswith("agent_") and agent[6:].isdigit():
-        k = int(agent[6:])
-    else:
-        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
-    if not 0 <= k < n_agents:
-        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
-    return k
 
 
 def malfunctions_from(spec: Mapping[str, str] | None, n_agents: int) -> Malfunctions:
