@@ -257,7 +257,9 @@ class GridWorldParallelEnv(_GridWorldCore, ParallelEnv):
         self.observation_spaces = {
             a: spaces.Box(0.0, 1.0, box.shape, np.float32) for a in self.possible_agents
         }
-        self.action_spaces = {a: spaces.Discrete(rules.N_ACTIONS) for a in self.possible_agents}
+        self.action_spaces: dict[str, spaces.Discrete] = {
+            a: spaces.Discrete(rules.N_ACTIONS) for a in self.possible_agents
+        }
         self.state_space = box
 
     def observation_space(self, agent: str) -> spaces.Box:
