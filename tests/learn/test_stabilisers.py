@@ -1,5 +1,7 @@
 """The stabilisers of docs/stability.md, each a config key, each checked against its definition."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,14 +112,21 @@ def test_polyak_target_moves_a_fraction_tau_after_every_episode():
         np.testing.assert_allclose(t_new, 0.75 * t_old + 0.25 * p, rtol=1e-5, atol=1e-7)
 
 
+@functools.cache
+def _gradient():
+    tr = make_trainer(tiny_config(), "vdn")
+    params, target = tr.init(0).params, tr.init(1).params
+    batch = _batch(jax.random.PRNGKey(3))
+    return params, jax.jit(jax.grad(tr.td_loss))(params, target, batch, jnp.eye(4))
+
+
 def _moved(*overrides):
-    tr = make_trainer(tiny_config("learning.updates_per_episode=1", *overrides), "vdn")
-    before = tr.init_batch([0])
-    start = _leaves(before.params)
-    state, _ = tr.run_chunk(before, 0, 1)
-    return max(
-        float(np.abs(a - b).max()) for a, b in zip(_leaves(state.params), start, strict=True)
-    )
+    """The largest weight change of one optimiser step on one TD-loss gradient: the trainer's
+    own optimiser and loss, without compiling a training chunk."""
+    params, grads = _gradient()
+    optimizer = make_trainer(tiny_config(*overrides), "vdn").optimizer
+    updates, _ = optimizer.update(grads, optimizer.init(params), params)
+    return max(float(np.abs(u).max()) for u in _leaves(updates))
 
 
 def test_adam_eps_and_gradient_clipping_reach_the_optimizer():
