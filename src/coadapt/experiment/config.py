@@ -309,8 +309,8 @@ PAPER_OPEN: dict[str, tuple[Any, str]] = {
 }
 
 
-def _dotted(config: ExperimentConfig, key: str) -> Any:
-    value: Any = config.model_dump(mode="json")
+def _dotted(data: dict[str, Any], key: str) -> Any:
+    value: Any = data
     for part in key.split("."):
         value = value[part]
     return value
@@ -318,13 +318,14 @@ def _dotted(config: ExperimentConfig, key: str) -> Any:
 
 def paper_departures(config: ExperimentConfig) -> list[tuple[str, str, str, str]]:
     """Where ``config`` departs from the paper's text: ``(key, value, the paper's, why)``."""
+    data = config.model_dump(mode="json")
     rows = []
     for key, stated in PAPER_STATED.items():
-        value = _dotted(config, key)
+        value = _dotted(data, key)
         if value != stated:
             rows.append((key, repr(value), repr(stated), "differs from a value the paper states"))
     for key, (usual, why) in PAPER_OPEN.items():
-        value = _dotted(config, key)
+        value = _dotted(data, key)
         if value != usual:
             rows.append((key, repr(value), f"not stated (customary: {usual!r})", why))
     return rows
