@@ -39,6 +39,9 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=500)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--train-returns", default=None, help="save per-episode training returns (E, S, n) here"
+    )
     args = ap.parse_args()
     cfg = load_config(
         preset=args.preset,
@@ -54,13 +57,14 @@ def main() -> None:
     state = tr.init_batch(cfg.seed_list)
     obs0, _ = core.reset(jax.random.PRNGKey(0), tr.env_params)
     t0 = time.time()
-    tests, qstart, lengths = [], [], []
+    tests, qstart, lengths, train_returns = [], [], [], []
     for start in range(0, args.episodes, args.chunk):
         n = min(args.chunk, args.episodes - start)
         state, m = tr.run_chunk(state, start, n)
         tr_ = np.asarray(m["test_reward"])  # (n, seeds, agents)
         tests.append(tr_)
         lengths.append(np.asarray(m["episode_length"]))
+        train_returns.append(np.asarray(m["train_reward"]))
         q = jax.vmap(lambda p: tr.networks.apply(p["agents"], obs0))(state.params)
         qstart.append(np.asarray(q.max(-1).sum(-1)))
     test = np.concatenate(tests)  # (E, S, n)
@@ -85,6 +89,8 @@ def main() -> None:
         else None,
     }
     print(json.dumps(out))
+    if args.train_returns:
+        np.save(args.train_returns, np.concatenate(train_returns))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({**out, "team": team.tolist(), "test_episodes": test_eps.tolist()}, f)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -13,7 +14,9 @@ from coadapt.adapt import MalfunctionTrigger, TriggerState, detection_events
 from coadapt.errors import CoadaptError
 
 N = 4
-DEFAULT = MalfunctionTrigger()
+# A narrower, more sensitive detector than the shipped defaults, so the synthetic series stay
+# short; every test here is about the mechanism, not the default numbers.
+DEFAULT = MalfunctionTrigger(window=50, reference_window=200, threshold=10.0)
 
 
 def healthy_returns(seed: int, episodes: int, std: float = 3.0) -> np.ndarray:
@@ -88,7 +91,7 @@ def test_names_every_agent_whose_return_drops() -> None:
     assert len(times) == 1 and 800 <= times[0] < 850
     np.testing.assert_array_equal(agents[times[0]], [False, True, True, False])
     # Naming at the full threshold names only the agent that crossed it at that episode.
-    strict = MalfunctionTrigger(name_fraction=1.0)
+    strict = dataclasses.replace(DEFAULT, name_fraction=1.0)
     _, fired, agents, _ = run(strict, jnp.asarray(returns))
     assert firings(fired) == times
     np.testing.assert_array_equal(agents[times[0]], [False, True, False, False])
@@ -132,7 +135,7 @@ def test_the_standard_error_test_suppresses_drops_within_the_noise() -> None:
     noisy = jnp.asarray(square_wave(amplitude=30.0, drop=12.0))
     _, fired, _, _ = run(DEFAULT, noisy)
     assert not bool(fired.any())
-    _, fired, _, _ = run(MalfunctionTrigger(z=0.0), noisy)
+    _, fired, _, _ = run(dataclasses.replace(DEFAULT, z=0.0), noisy)
     assert firings(fired) and 500 <= firings(fired)[0] < 550
     _, fired, _, _ = run(DEFAULT, jnp.asarray(square_wave(amplitude=3.0, drop=12.0)))
     assert firings(fired) and 500 <= firings(fired)[0] < 550
@@ -191,7 +194,7 @@ def test_oracle_fires_exactly_at_the_schedule_and_off_never_fires() -> None:
         oracle_agents[episode, hit] = True
     # The schedule's agent rows outside firing episodes must not leak into the output.
     oracle_agents[10, 0] = True
-    oracle = MalfunctionTrigger(mode="oracle")
+    oracle = dataclasses.replace(DEFAULT, mode="oracle")
     state, fired, agents, _ = run(
         oracle,
         returns,
@@ -206,7 +209,7 @@ def test_oracle_fires_exactly_at_the_schedule_and_off_never_fires() -> None:
     assert int(state.detections) == 2 and int(state.last_episode) == 3000
     np.testing.assert_array_equal(state.last_agents, [False, True, True, False])
 
-    off = MalfunctionTrigger(mode="off")
+    off = dataclasses.replace(DEFAULT, mode="off")
     state, fired, agents, _ = run(
         off, returns, oracle_fire=jnp.asarray(oracle_fire), oracle_agents=jnp.asarray(oracle_agents)
     )
@@ -256,12 +259,12 @@ def test_vmap_over_seeds() -> None:
 )
 def test_invalid_settings_raise(kwargs: dict, message: str) -> None:  # type: ignore[type-arg]
     with pytest.raises(CoadaptError) as info:
-        MalfunctionTrigger(**kwargs)
+        dataclasses.replace(DEFAULT, **kwargs)
     assert message in str(info.value)
 
 
 def test_init_state_shapes_and_validation() -> None:
-    trigger = MalfunctionTrigger(window=5, reference_window=7)
+    trigger = MalfunctionTrigger(window=5, reference_window=7, threshold=10.0)
     state = trigger.init(3)
     assert state.buffer.shape == (12, 3) and state.buffer.dtype == jnp.float32
     assert state.count.dtype == jnp.int32 and int(state.last_episode) == -1
@@ -271,7 +274,7 @@ def test_init_state_shapes_and_validation() -> None:
 
 
 def test_drop_statistics_follow_the_ring_order() -> None:
-    trigger = MalfunctionTrigger(window=2, reference_window=3)
+    trigger = MalfunctionTrigger(window=2, reference_window=3, threshold=10.0)
     state = trigger.init(1)
     update = jax.jit(trigger.update)
     # Seven samples into a ring of five: the last five are 3, 4, 5, 6, 7 (slots wrap around).

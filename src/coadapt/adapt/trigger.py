@@ -74,20 +74,22 @@ class TriggerState:
     last_agents: jax.Array  # (n,) bool, agents named at the last firing
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MalfunctionTrigger:
     """Decides *that* a malfunction happened and *which* agents it hit (module docstring).
 
     ``mode`` is static (a Python string): changing it recompiles. The other fields are
-    Python numbers baked into the traced computation.
+    Python numbers baked into the traced computation. The shipped defaults are
+    ``coadapt.experiment.config.TriggerConfig``'s (``make_trainer`` builds this from it).
     """
 
-    mode: str = "detect"
-    window: int = 50
-    reference_window: int = 200
-    threshold: float = 10.0
+    # No numeric defaults here: the config model (``TriggerConfig``) is their one home.
+    window: int
+    reference_window: int
+    threshold: float
     z: float = 4.0
     name_fraction: float = 0.5
+    mode: str = "detect"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -71,7 +71,7 @@ class LearningConfig(_Section):
     lr: float = Field(default=1e-3, gt=0.0)
     # Not in the paper, which names Adam and its lr only. 1.0, not Adam's customary 1e-8, keeps
     # the learners from forgetting the optimum (docs/stability.md); `paper-literal` uses 1e-8.
-    adam_eps: float = Field(default=1.0, gt=0.0)
+    adam_eps: float = Field(default=3.0, gt=0.0)
     gamma: float = Field(default=0.99, ge=0.0, le=1.0)
     batch_size: int = Field(default=32, ge=1)
     updates_per_episode: int = Field(default=10, ge=0)
@@ -102,13 +102,14 @@ class ExplorationConfig(_Section):
 
 
 class TriggerConfig(_Section):
+    """The malfunction trigger (``coadapt.adapt.MalfunctionTrigger``); the one home of its
+    defaults. Wider than a 50/200 detector, which raised a false alarm on
+    learning noise in a pilot (2 seeds, VDN, malfunction at 2,000; docs/adaptation.md)."""
+
     mode: Literal["detect", "oracle", "off"] = "detect"
-    # Wider and stricter than MalfunctionTrigger's own defaults: in a pilot (2 seeds, VDN,
-    # malfunction at episode 2,000) the 50/200/10 detector raised a false alarm on ordinary
-    # learning noise before the malfunction. See docs/adaptation.md.
     window: int = Field(default=100, ge=1)
     reference_window: int = Field(default=300, ge=2)
-    threshold: float = Field(default=15.0, ge=0.0)
+    threshold: float = Field(default=12.0, ge=0.0)
     z: float = Field(default=4.0, ge=0.0)
     name_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
     # Episodes after epsilon reaches its floor before the trigger arms ("after converging").
@@ -296,7 +297,7 @@ PAPER_OPEN: dict[str, tuple[Any, str]] = {
     "learning.adam_eps": (
         1e-8,
         "the paper names Adam and its lr only; with Adam's customary 1e-8 every seed forgets "
-        "the optimum before the malfunction, with 1.0 the steps shrink as the TD errors do "
+        "the optimum before the malfunction, with 3.0 the steps shrink as the TD errors do "
         "(docs/stability.md)",
     ),
     "learning.double_q": (False, "Algorithm 1 takes the plain max of the target network"),
