@@ -11,7 +11,13 @@ def test_each_scenario_changes_one_thing_from_the_literal_protocol():
     # The paper's text to the letter, but for the length: the before-phase only.
     assert [row[0] for row in paper_departures(literal)] == ["episodes"]
     assert literal.malfunctions == () and literal.episodes == 5000 and literal.seeds == 10
-    assert cells.pop("default").learning.adam_eps == 1.0
+    assert cells.pop("default").learning.adam_eps == 3.0
+    # The dose-response around the default changes Adam's eps alone.
+    for name, eps in (("adam-eps-1", 1.0), ("adam-eps-10", 10.0)):
+        neighbour = cells.pop(name)
+        assert neighbour.learning.adam_eps == eps
+        same = neighbour.model_copy(update={"learning": literal.learning, "name": literal.name})
+        assert same == literal, name
     base = literal.model_dump()
     for name, config in cells.items():
         changed = {

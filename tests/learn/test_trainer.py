@@ -123,6 +123,20 @@ def test_epsilon_decays_linearly_and_resets_at_detection():
     assert np.asarray(m["malfunctioning"])[30, 0].tolist() == [False, False, False, True]
 
 
+def test_keep_total_weight_rescales_the_support_network_after_the_detection():
+    cfg = tiny_config("relations.keep_total_weight=true")
+    tr = make_trainer(cfg, "ca-vdn")
+    _, m = tr.run_chunk(tr.init_batch([0]), 0, 35)
+    w = np.asarray(m["relation_weights"])[:, 0]
+    np.testing.assert_array_equal(w[30], np.eye(4))  # untouched before the detection
+    fig_1c = np.asarray(RelationalNetwork.support(4, ["agent_3"]).weights)
+    # Fig. 1(c)'s proportions, at the base network's total weight (4 = trace of the identity).
+    np.testing.assert_allclose(w[31], fig_1c * 4.0 / fig_1c.sum(), rtol=1e-6)
+    team = np.asarray(m["relational_team_reward"])[31, 0]
+    returns = np.asarray(m["train_reward"])[31, 0]
+    np.testing.assert_allclose(team, (w[31] @ returns).sum(), rtol=1e-5)
+
+
 def test_plain_variant_resets_exploration_but_keeps_self_interest():
     tr = make_trainer(tiny_config(), "vdn")
     _, m = tr.run_chunk(tr.init_batch([0]), 0, 40)

@@ -121,6 +121,9 @@ class RelationsConfig(_Section):
 
     before: str | list[Any] = "self"
     support_weight: float = Field(default=1.0, ge=0.0, le=1.0)
+    # Rescale the network after a detection so its total weight stays the base network's
+    # (not in the paper, whose Fig. 1c adds weight; docs/stability.md).
+    keep_total_weight: bool = False
 
 
 class EvaluationConfig(_Section):
@@ -307,6 +310,11 @@ PAPER_OPEN: dict[str, tuple[Any, str]] = {
     "learning.truncation": ("bootstrap", "a timeout is not a terminal state of the world"),
     "learning.sample_unit": ("transition", "the paper samples b transitions"),
     "exploration.unit": ("episodes", "the paper: epsilon linearly decreasing"),
+    "relations.keep_total_weight": (
+        False,
+        "Fig. 1(c) adds support weight, which scales the team reward up after a detection; "
+        "rescaling keeps every policy's ranking and the TD errors' scale (docs/stability.md)",
+    ),
 }
 
 
@@ -380,6 +388,7 @@ def make_trainer(config: ExperimentConfig, algorithm: str) -> Any:
         eps_decay_steps=exploration.decay_steps,
         test_every=config.evaluation.test_every,
         support_weight=config.relations.support_weight,
+        keep_total_weight=config.relations.keep_total_weight,
         settle_episodes=t.settle_episodes,
         trigger=MalfunctionTrigger(
             mode=t.mode,

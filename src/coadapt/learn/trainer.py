@@ -91,6 +91,7 @@ class TrainerSpec:
     eps_decay_steps: int
     test_every: int
     support_weight: float
+    keep_total_weight: bool
     settle_episodes: int
     trigger: MalfunctionTrigger
 
@@ -335,6 +336,11 @@ class Trainer:
             # Fig. 1(c): edges toward the detected agents, kept on top of the base network.
             support = relations.support_matrix(supported, s.support_weight)
             weights = jnp.maximum(support, self.base_weights)
+            if s.keep_total_weight:
+                # A positive rescaling ranks every joint policy as before, and keeps the TD
+                # errors (so Adam's steps) at the base network's scale (docs/stability.md).
+                scale = self.base_weights.sum() / weights.sum()
+                weights = weights * jnp.where(supported.any(), scale, 1.0)
         else:
             weights = state.weights
         state = dataclasses.replace(

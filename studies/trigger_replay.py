@@ -1,0 +1,85 @@
+"""Replay the malfunction trigger's drop statistic offline from a run's metrics.
+
+    python studies/trigger_replay.py runs/paper [--thresholds 10,12,15]
+
+For every (algorithm, seed) of the run folder it recomputes, from ``metrics.parquet``'s
+training returns, the windowed drop ``ref - rec`` per agent (docs/adaptation.md) with the
+run's own window, reference window and arming episode, and prints:
+
+* the largest drop of each agent between arming and the first scheduled malfunction (the
+  healthy noise a threshold must stay above);
+* per threshold, how many episodes after the malfunction the malfunctioning agent's drop
+  first exceeds it (the detection delay that threshold would give);
+* the largest drop of each agent after the trigger re-arms following the run's first firing
+  (the re-learning shifts a threshold must also stay above).
+
+The replay is exact up to the run's first firing; after it, exploration resets change the
+returns themselves, so the third figure is what that run's threshold saw, not what another
+would.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from coadapt.env.core import agent_index
+
+
+def windowed_drops(returns: np.ndarray, start: int, window: int, reference: int) -> np.ndarray:
+    """``(T - start', n)`` drops for the episodes whose full buffer begins at ``start``."""
+    c = np.cumsum(np.vstack([np.zeros((1, returns.shape[1])), returns]), axis=0)
+    ends = np.arange(start + window + reference - 1, len(returns))
+    recent = (c[ends + 1] - c[ends + 1 - window]) / window
+    ref = (c[ends + 1 - window] - c[ends + 1 - window - reference]) / reference
+    return np.column_stack([ends, ref - recent])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--thresholds", default="10,12,15")
+    args = ap.parse_args()
+    config = tomllib.loads((args.run / "config.toml").read_text())
+    trig, expl = config["trigger"], config["exploration"]
+    if expl.get("unit", "episodes") != "episodes":
+        raise SystemExit("trigger_replay: only exploration.unit = 'episodes' runs are supported")
+    window, reference = trig["window"], trig["reference_window"]
+    rearm = expl["decay_episodes"] + trig["settle_episodes"]
+    malfunction = min(m["episode"] for m in config["malfunctions"])
+    n_agents = None
+    thresholds = [float(t) for t in args.thresholds.split(",")]
+    columns = ["algorithm", "seed", "episode", "agent", "train_reward", "trigger_fired"]
+    df = pd.read_parquet(args.run / "metrics.parquet", columns=columns)
+    for (algorithm, seed), g in df.groupby(["algorithm", "seed"]):
+        returns = g.pivot(index="episode", columns="agent", values="train_reward").sort_index()
+        n_agents = returns.shape[1]
+        hit = [agent_index(m["agent"], n_agents) for m in config["malfunctions"]]
+        values = returns.to_numpy()
+        fires = sorted(int(e) for e in g[g.trigger_fired].episode.unique())
+        exact_until = fires[0] if fires else len(values)
+        drops = windowed_drops(values[:exact_until], rearm, window, reference)
+        eps, d = drops[:, 0].astype(int), drops[:, 1:]
+        before = d[eps < malfunction]
+        healthy = np.round(before.max(axis=0), 1).tolist() if len(before) else None
+        delays = {}
+        for t in thresholds:
+            over = np.nonzero((eps >= malfunction) & (d[:, hit].max(axis=1) > t))[0]
+            delays[t] = int(eps[over[0]] - malfunction) if len(over) else None
+        after = None
+        if fires:
+            later = windowed_drops(values, fires[0] + 1 + rearm, window, reference)[:, 1:]
+            after = np.round(later.max(axis=0), 1).tolist() if len(later) else None
+        print(
+            f"{algorithm:8s} seed {seed}: firings {fires[:4]}; largest drop before the "
+            f"malfunction {healthy}; delay by threshold {delays}; largest drop after "
+            f"re-arming {after}"
+        )
+
+
+if __name__ == "__main__":
+    main()
