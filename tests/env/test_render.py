@@ -153,7 +153,7 @@ def test_rollout_frames_follow_core_step_and_stop_at_the_end() -> None:
     _, state = core.reset(KEY, params)
     expected = [render.render_rgb(params, state)]
     for joint in actions[:3]:
-        _, state, *_ = render._jit_step(KEY, state, np.asarray(joint, np.int32), params)
+        _, state, *_ = core.step(KEY, state, np.asarray(joint, np.int32), params)
         expected.append(render.render_rgb(params, state))
     for got, want in zip(frames, expected, strict=True):
         np.testing.assert_array_equal(got, want)

@@ -84,22 +84,10 @@ def make_instance(layout: str, max_steps: int | None, malfunctions: list[str]) -
 
 def _describe_malfunctions(params: Any) -> str:
     """``agent_3 immobile, agent_1 one-way:up`` or ``none``."""
-    import numpy as np
+    from coadapt.env.malfunctions import describe_device
 
-    from coadapt.env import rules
-
-    m = params.malfunctions
-    parts = []
-    for k, (kind, direction, prob) in enumerate(
-        zip(np.asarray(m.kind), np.asarray(m.direction), np.asarray(m.prob), strict=True)
-    ):
-        if kind == rules.ONE_WAY:
-            parts.append(f"agent_{k} one-way:{rules.ACTION_NAMES[int(direction)]}")
-        elif kind == rules.ERRATIC:
-            parts.append(f"agent_{k} erratic:{float(prob):g}")
-        elif kind != rules.HEALTHY:
-            parts.append(f"agent_{k} {rules.MALFUNCTION_NAMES[int(kind)]}")
-    return ", ".join(parts) if parts else "none"
+    active = describe_device(params.malfunctions)
+    return ", ".join(f"{agent} {kind}" for agent, kind in active.items()) or "none"
 
 
 def _agent_name(k: int) -> str:
@@ -246,10 +234,10 @@ def demo(
 ) -> None:
     """A tour of the grid world: the layout, a random rollout and the exact optimum."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from coadapt.env import core, render, rules, solver
+    from coadapt.env.rollout import episode_states, rollout, uniform_policy
 
     params = make_instance(layout, None, [])
     n = params.n_agents
@@ -267,20 +255,13 @@ def demo(
     )
     typer.echo("")
 
-    # A uniformly random rollout, seeded.
-    step = jax.jit(core.step)
-    key = jax.random.PRNGKey(seed)
-    states, plan = [state], []
-    returns = np.zeros(n)
-    for _ in range(params.max_steps):
-        key, action_key, step_key = jax.random.split(key, 3)
-        actions = jax.random.randint(action_key, (n,), 0, rules.N_ACTIONS, dtype=jnp.int32)
-        _, state, rewards, terminated, truncated, _ = step(step_key, state, actions, params)
-        plan.append(tuple(int(a) for a in np.asarray(actions)))
-        states.append(state)
-        returns += np.asarray(rewards, dtype=np.float64)
-        if bool(terminated) or bool(truncated):
-            break
+    # A uniformly random rollout, seeded, through the one rollout.
+    trajectory = jax.jit(lambda key, p: rollout(key, p, uniform_policy(n)))(
+        jax.random.PRNGKey(seed), params
+    )
+    states = episode_states(trajectory)
+    plan = [tuple(int(a) for a in row) for row in np.asarray(trajectory.actions)[: len(states) - 1]]
+    returns = np.asarray(trajectory.returns(), dtype=np.float64)
     shown = {0, 1, 2, len(states) - 1}
     typer.echo(
         f"A uniformly random rollout (seed {seed}): {len(plan)} steps; frames "

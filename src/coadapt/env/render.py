@@ -1,8 +1,8 @@
 """Pictures of the grid world: text frames, RGB frames and animated GIFs (paper, Fig. 1a).
 
-Every renderer reads an :class:`~coadapt.env.core.EnvState`; states come from
-:func:`coadapt.env.core.reset` and :func:`coadapt.env.core.step`, so this module never repeats
-the rules. Agents are drawn in the paper's colours (:func:`coadapt.env.core.agent_color`).
+Every renderer reads an :class:`~coadapt.env.core.EnvState`; states come from the one
+rollout (:mod:`coadapt.env.rollout`), so this module never repeats the rules. Agents are drawn
+in the paper's colours (:func:`coadapt.env.core.agent_color`).
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from coadapt.env import core, rules
+from coadapt.env.malfunctions import describe_device
+from coadapt.env.rollout import Trajectory, episode_states, plan_policy, rollout
 from coadapt.errors import CoadaptError
 
 # GIFs are written by the one io layer (atomic, with the mode a plain open gives).
@@ -34,27 +36,17 @@ _CONSUMED_EDGE = (140, 140, 140)
 _MALFUNCTION_MARK = (200, 0, 0)
 _OUTLINE = (25, 25, 25)
 
-# One jitted step for every caller in this process; params are an argument, so layouts of one
-# shape and any malfunction assignment share a compilation.
-_jit_step = jax.jit(core.step)
+
+@jax.jit
+def _replay(key: jax.Array, params: core.EnvParams, plan: jax.Array) -> Trajectory:
+    """A plan's episode; params are an argument, so layouts of one shape and any malfunction
+    assignment share a compilation."""
+    return rollout(key, params, plan_policy(plan))
 
 
 def _hex_to_rgb(color: str) -> tuple[int, int, int]:
     text = color.lstrip("#")
     return int(text[0:2], 16), int(text[2:4], 16), int(text[4:6], 16)
-
-
-def _malfunction_text(params: core.EnvParams, k: int) -> str:
-    """``immobile``, ``one-way:right``, ``erratic:0.3`` or ``""`` for a healthy agent."""
-    m = params.malfunctions
-    kind = int(m.kind[k])
-    if kind == rules.HEALTHY:
-        return ""
-    if kind == rules.ONE_WAY:
-        return f"one-way:{rules.ACTION_NAMES[int(m.direction[k])]}"
-    if kind == rules.ERRATIC:
-        return f"erratic:{float(m.prob[k]):g}"
-    return rules.MALFUNCTION_NAMES[kind]
 
 
 def _cells(params: core.EnvParams, state: core.EnvState) -> list[list[str]]:
@@ -75,10 +67,7 @@ def status_line(params: core.EnvParams, state: core.EnvState) -> str:
         f"step {int(state.time)}/{params.max_steps}",
         f"resources left {left}/{params.n_resources}",
     ]
-    for k in range(params.n_agents):
-        text = _malfunction_text(params, k)
-        if text:
-            parts.append(f"agent_{k} {text}")
+    parts += [f"{agent} {text}" for agent, text in describe_device(params.malfunctions).items()]
     return " | ".join(parts)
 
 
@@ -91,10 +80,11 @@ def render_text(params: core.EnvParams, state: core.EnvState, color: bool = Fals
     layout's text form (:meth:`coadapt.env.layouts.Layout.to_text`).
     """
     grid = _cells(params, state)
+    broken = describe_device(params.malfunctions)
     if color:
         for k, (r, c) in enumerate(np.asarray(state.positions).tolist()):
             red, green, blue = _hex_to_rgb(core.agent_color(k))
-            underline = ";4" if _malfunction_text(params, k) else ""
+            underline = ";4" if f"agent_{k}" in broken else ""
             grid[r][c] = f"\x1b[1{underline};38;2;{red};{green};{blue}m{k}{_ANSI_RESET}"
     lines = ["".join(row) for row in grid]
     lines.append(status_line(params, state))
@@ -140,12 +130,13 @@ def render_rgb(params: core.EnvParams, state: core.EnvState, cell_px: int = 48) 
         draw.polygon(diamond, fill=fill, outline=edge, width=max(1, cell_px // 24))
 
     font = _font(max(8, int(cell_px * 0.45)))
+    malfunctioning = describe_device(params.malfunctions)
     for k, (r, c) in enumerate(np.asarray(state.positions).tolist()):
         x0, y0 = c * cell_px, r * cell_px
         fill = _hex_to_rgb(core.agent_color(k))
         radius = cell_px * 0.32
         box = [x0 + half - radius, y0 + half - radius, x0 + half + radius, y0 + half + radius]
-        broken = bool(_malfunction_text(params, k))
+        broken = f"agent_{k}" in malfunctioning
         outline_width = max(2, cell_px // 12) if broken else max(1, cell_px // 32)
         draw.ellipse(box, fill=fill, outline=_OUTLINE, width=outline_width)
         draw.text((x0 + half, y0 + half), str(k), fill=_text_color(fill), font=font, anchor="mm")
@@ -180,20 +171,16 @@ def _joint_actions(actions_seq: Any, n_agents: int) -> np.ndarray:
 
 
 def rollout_states(params: core.EnvParams, actions_seq: Any, key: jax.Array) -> list[core.EnvState]:
-    """The reset state, then the state after each joint action (stops when the episode ends)."""
-    joint = _joint_actions(actions_seq, params.n_agents)
-    key, reset_key = jax.random.split(key)
-    _, state = core.reset(reset_key, params)
-    states = [state]
-    for actions in joint:
-        key, step_key = jax.random.split(key)
-        _, state, _, terminated, truncated, _ = _jit_step(
-            step_key, state, jnp.asarray(actions), params
-        )
-        states.append(state)
-        if bool(terminated) or bool(truncated):
-            break
-    return states
+    """The reset state, then the state after each joint action (stops when the episode ends).
+
+    A replay of the plan through the one rollout (:func:`coadapt.env.rollout.rollout`).
+    """
+    joint = _joint_actions(actions_seq, params.n_agents)[: params.max_steps]
+    # Padded to the episode's length, so one compilation serves plans of every length.
+    padded = np.full((params.max_steps, params.n_agents), rules.IDLE, np.int32)
+    padded[: len(joint)] = joint
+    trajectory = _replay(key, params, jnp.asarray(padded))
+    return episode_states(trajectory)[: len(joint) + 1]
 
 
 def rollout_frames(params: core.EnvParams, actions_seq: Any, key: jax.Array) -> list[np.ndarray]:

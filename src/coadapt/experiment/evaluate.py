@@ -21,7 +21,7 @@ from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
 from coadapt.experiment.policies import Policy, load_policies, read_policy_file
 from coadapt.experiment.provenance import read_run_config
-from coadapt.experiment.schedule import describe_malfunctions, is_stochastic, malfunctions_in_force
+from coadapt.experiment.schedule import host_schedule
 from coadapt.io import write_gif
 
 if TYPE_CHECKING:
@@ -45,26 +45,30 @@ def _evaluation_env(config: ExperimentConfig, algorithm: str, episodes_done: int
     return trainer, env_params
 
 
-#: One jitted greedy evaluator per config (fingerprint): see :func:`_greedy_returns`.
+#: One jitted greedy evaluator per config (fingerprint): see :func:`_greedy_episodes`.
 _EVALUATORS: dict[str, Any] = {}
 
 
-def _greedy_returns(config: ExperimentConfig, algorithm: str) -> Any:
-    """A jitted ``(params (S, ...), env_params, keys (S, E)) -> returns (S, E, n)`` of greedy
-    episodes. The acting networks are the same for every algorithm of a config (algorithms
-    differ in mixer and relational network only), so one compilation serves them all."""
+def _greedy_episodes(config: ExperimentConfig, algorithm: str) -> Any:
+    """A jitted ``(params (S, ...), env_params, keys (S, E)) -> Trajectory (S, E, ...)`` of
+    greedy episodes: the one rollout (:func:`coadapt.env.rollout.rollout`) of the trainer's
+    own policy at ``eps = 0``, as in its greedy test. The acting networks are the same for
+    every algorithm of a config (algorithms differ in mixer and relational network only), so
+    one compilation serves them all, and ``evaluate`` and ``render`` share it."""
     import jax
 
+    from coadapt.env.rollout import rollout
     from coadapt.experiment.config import make_trainer
 
     key = config_fingerprint(config)
     if key not in _EVALUATORS:
         trainer = make_trainer(config, algorithm)
 
-        def returns(params: Any, env_params: Any, episode_key: jax.Array) -> jax.Array:
-            return trainer.rollout(params, env_params, episode_key, jax.numpy.float32(0.0))[2]
+        def episode(params: Any, env_params: Any, episode_key: jax.Array) -> Any:
+            policy = trainer.networks.epsilon_greedy(params["agents"], 0.0)
+            return rollout(episode_key, env_params, policy, trainer.spec.max_steps)
 
-        over_episodes = jax.vmap(returns, in_axes=(None, None, 0))
+        over_episodes = jax.vmap(episode, in_axes=(None, None, 0))
         _EVALUATORS[key] = jax.jit(jax.vmap(over_episodes, in_axes=(0, None, 0)))
     return _EVALUATORS[key]
 
@@ -96,9 +100,10 @@ def evaluate_policies(
     out: dict[tuple[str, int], np.ndarray] = {}
     for policy in policies:
         _, env_params = _evaluation_env(config, policy.algorithm, policy.episodes_done)
-        batched = _greedy_returns(config, policy.algorithm)
+        batched = _greedy_episodes(config, policy.algorithm)
         keys = _episode_keys(policy.seeds, episodes)
-        values = np.asarray(batched(policy.params, env_params, keys), dtype=np.float64)
+        trajectories = batched(policy.params, env_params, keys)
+        values = np.asarray(trajectories.returns(), dtype=np.float64)
         for k, seed in enumerate(policy.seeds):
             out[(policy.algorithm, seed)] = values[k]
     return out
@@ -119,6 +124,7 @@ def evaluate_run(
     """
     import pandas as pd
 
+    from coadapt.env.malfunctions import describe, is_stochastic
     from coadapt.io import atomic_write_text
     from coadapt.report.stats import mean_ci
 
@@ -134,7 +140,7 @@ def evaluate_run(
         returns = evaluate_policies(config, policies, episodes)
         stacked = np.stack([returns[(algorithm, s)] for p in policies for s in p.seeds])
         done = policies[0].episodes_done
-        active = malfunctions_in_force(config, max(0, done - 1))
+        active = host_schedule(config).in_force(max(0, done - 1))
         deterministic = not is_stochastic(active)
         per_seed = stacked.mean(axis=1)  # (seeds, n)
         labels = [agent_label(k) for k in range(stacked.shape[-1])]
@@ -152,36 +158,13 @@ def evaluate_run(
                     "n": interval.n,
                     "episodes": episodes,
                     "checkpoint_episode": done,
-                    "malfunctions": describe_malfunctions(active),
+                    "malfunctions": describe(active),
                     "deterministic": deterministic,
                 }
             )
     frame = pd.DataFrame(rows)
     atomic_write_text(out / "evaluation.csv", frame.to_csv(index=False))
     return frame
-
-
-#: Jitted (greedy action, environment step) per config fingerprint, for :func:`render_episode`.
-_ACTORS: dict[str, tuple[Any, Any]] = {}
-
-
-def _greedy_actor(config: ExperimentConfig, trainer: Any) -> tuple[Any, Any]:
-    """``act(params, obs) -> actions`` (argmax of every agent's Q) and ``core.step``, jitted
-    once per config (the acting networks are the same for all its algorithms)."""
-    import jax
-    import jax.numpy as jnp
-
-    from coadapt.env import core
-
-    key = config_fingerprint(config)
-    if key not in _ACTORS:
-        networks = trainer.networks
-
-        def act(params: Any, obs: jax.Array) -> jax.Array:
-            return jnp.argmax(networks.apply(params["agents"], obs), axis=-1).astype(jnp.int32)
-
-        _ACTORS[key] = (jax.jit(act), jax.jit(core.step))
-    return _ACTORS[key]
 
 
 @dataclass
@@ -218,7 +201,9 @@ def render_episode(
     """
     import jax
 
-    from coadapt.env import core, render
+    from coadapt.env import render
+    from coadapt.env.malfunctions import describe
+    from coadapt.env.rollout import episode_states
 
     out = Path(out_dir)
     config = read_run_config(out)
@@ -234,40 +219,30 @@ def render_episode(
     policy = next((p for p in policies if seed in p.seeds), None)
     if policy is None:
         raise CoadaptError(f"{str(out)!r} has no checkpoint of {algorithm} for seed {seed}")
-    trainer, env_params = _evaluation_env(config, algorithm, policy.episodes_done)
+    _, env_params = _evaluation_env(config, algorithm, policy.episodes_done)
     params = policy.for_seed(seed)
-    act, step = _greedy_actor(config, trainer)
-    # Evaluation episode 0 of this seed: its key, split as the trainer's rollout splits it
-    # (reset on the episode key; step t on the third part of split(key, max_steps)[t]).
-    key = _episode_keys([seed], 1)[0, 0]
-    obs, state = core.reset(key, env_params)
-    step_keys = jax.random.split(key, env_params.max_steps)
-    states = [state]
-    total = np.zeros(env_params.n_agents)
-    on_resource = np.zeros(env_params.n_agents, bool)
-    moves = np.zeros(env_params.n_agents, np.int64)
-    for t in range(env_params.max_steps):
-        step_key = jax.random.split(step_keys[t], 3)[2]
-        actions = act(params, obs)
-        obs, state, rewards, terminated, truncated, info = step(
-            step_key, state, actions, env_params
-        )
-        moves += np.any(np.asarray(state.positions) != np.asarray(states[-1].positions), axis=-1)
-        states.append(state)
-        total += np.asarray(rewards, dtype=np.float64)
-        on_resource = np.asarray(info["on_resource"], bool)
-        if bool(terminated) or bool(truncated):
-            break
+    # Evaluation episode 0 of this seed, through the evaluator evaluate_policies uses.
+    batch = jax.tree_util.tree_map(lambda leaf: leaf[None], params)
+    trajectory = jax.tree_util.tree_map(
+        lambda leaf: leaf[0, 0],
+        _greedy_episodes(config, algorithm)(batch, env_params, _episode_keys([seed], 1)),
+    )
+    states = episode_states(trajectory)
+    total = np.asarray(trajectory.returns(), dtype=np.float64)
+    taken = len(states) - 1
+    on_resource = np.asarray(trajectory.on_resource[taken - 1], bool)
+    positions = np.stack([np.asarray(s.positions) for s in states])
+    moves = np.any(positions[1:] != positions[:-1], axis=-1).sum(axis=0)
     frames = [render.render_rgb(env_params, s) for s in states]
     write_gif(frames, target, fps=fps)
-    active = malfunctions_in_force(config, max(0, policy.episodes_done - 1))
+    active = host_schedule(config).in_force(max(0, policy.episodes_done - 1))
 
     n = env_params.n_agents
     return Rendering(
         path=target,
         frames=len(frames),
         returns={agent_label(k): float(total[k]) for k in range(n)},
-        malfunctions=describe_malfunctions(active),
+        malfunctions=describe(active),
         broken={
             a: {
                 "moves": int(moves[agent_index(a, n)]),

@@ -38,6 +38,7 @@ class AgentNetworks:
     ):
         self.n_agents = n_agents
         self.obs_dim = obs_dim
+        self.n_actions = n_actions
         self.share = share
         self.net = QNetwork(hidden=tuple(hidden), n_actions=n_actions)
         self.in_dim = obs_dim + (n_agents if share else 0)
@@ -58,3 +59,16 @@ class AgentNetworks:
             return self.net.apply(params, jnp.concatenate([tiled, ids], axis=-1))
         q: Any = jax.vmap(self.net.apply, in_axes=(0, None))(params, obs)  # (n, ..., A)
         return jnp.moveaxis(q, 0, -2)
+
+    def epsilon_greedy(self, params: Any, eps: jax.Array | float) -> Any:
+        """A :data:`coadapt.env.rollout.Policy`: each agent acts greedily on its Q, or with
+        probability ``eps`` uniformly at random (``eps = 0``: the greedy test, evaluation)."""
+
+        def act(keys: jax.Array, obs: jax.Array, state: Any) -> jax.Array:
+            k_explore, k_random = keys[0], keys[1]
+            greedy = jnp.argmax(self.apply(params, obs), axis=-1)
+            random_action = jax.random.randint(k_random, (self.n_agents,), 0, self.n_actions)
+            explore = jax.random.uniform(k_explore, (self.n_agents,)) < eps
+            return jnp.where(explore, random_action, greedy).astype(jnp.int32)
+
+        return act

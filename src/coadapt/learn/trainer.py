@@ -24,6 +24,7 @@ from flax import struct
 from coadapt import relations
 from coadapt.adapt.trigger import MalfunctionTrigger, TriggerState
 from coadapt.env import core, rules
+from coadapt.env import rollout as env_rollout
 from coadapt.env.malfunctions import Schedule
 from coadapt.learn.mixers import Mixer
 from coadapt.learn.networks import AgentNetworks
@@ -178,41 +179,23 @@ class Trainer:
     ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array]:
         """One episode, epsilon-greedy per agent. Returns (transitions, valid mask, returns).
 
-        The scan always runs ``max_steps`` steps; steps after the episode ended are masked.
+        The one rollout (:func:`coadapt.env.rollout.rollout`): it always runs ``max_steps``
+        steps; steps after the episode ended are masked.
         """
         s = self.spec
-        obs, state = core.reset(key, env_params)
-
-        def act_and_step(carry: tuple, step_key: jax.Array) -> tuple:
-            obs, state, done = carry
-            k_explore, k_random, k_env = jax.random.split(step_key, 3)
-            greedy = jnp.argmax(self.networks.apply(params["agents"], obs), axis=-1)
-            random_action = jax.random.randint(k_random, (s.n_agents,), 0, rules.N_ACTIONS)
-            explore = jax.random.uniform(k_explore, (s.n_agents,)) < eps
-            action = jnp.where(explore, random_action, greedy).astype(jnp.int32)
-            next_obs, next_state, reward, terminated, truncated, _ = core.step(
-                k_env, state, action, env_params
-            )
-            valid = ~done
-            # With ``truncation = "terminal"`` a timeout stops bootstrapping too (EPyMARL's
-            # convention when the env gives no ``episode_limit``).
-            stops = terminated | (truncated & (s.truncation == "terminal"))
-            out = {
-                "obs": obs,
-                "actions": action,
-                "rewards": reward,
-                "next_obs": next_obs,
-                "terminated": stops,
-            }
-            return (next_obs, next_state, done | terminated | truncated), (out, valid)
-
-        keys = jax.random.split(key, s.max_steps)
-        outputs: tuple[dict[str, jax.Array], jax.Array] = jax.lax.scan(
-            act_and_step, (obs, state, jnp.bool_(False)), keys
-        )[1]
-        transitions, valid = outputs
-        returns = jnp.sum(transitions["rewards"] * valid[:, None], axis=0)
-        return transitions, valid, returns
+        policy = self.networks.epsilon_greedy(params["agents"], eps)
+        trajectory = env_rollout.rollout(key, env_params, policy, s.max_steps)
+        # With ``truncation = "terminal"`` a timeout stops bootstrapping too (EPyMARL's
+        # convention when the env gives no ``episode_limit``).
+        stops = trajectory.terminated | (trajectory.truncated & (s.truncation == "terminal"))
+        transitions = {
+            "obs": trajectory.obs,
+            "actions": trajectory.actions,
+            "rewards": trajectory.rewards,
+            "next_obs": trajectory.next_obs,
+            "terminated": stops,
+        }
+        return transitions, trajectory.valid, trajectory.returns()
 
     # ----- learning ----------------------------------------------------------------------
     def td_loss(

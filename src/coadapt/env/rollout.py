@@ -1,0 +1,124 @@
+"""The one rollout: an episode of a policy in the grid world, returned as a :class:`Trajectory`.
+
+Training (epsilon-greedy), its greedy test, ``coadapt evaluate``, ``render`` (the GIF is
+evaluation episode 0 by construction), plan replays and ``coadapt env demo`` all call
+:func:`rollout`; this module only composes :func:`coadapt.env.core.reset` and ``step``.
+
+Keys: step ``t`` uses ``split(key, steps)[t]``, split in three: the first two parts are the
+policy's (epsilon-greedy's coin and random action), the third the environment's (an
+``erratic`` malfunction's draws). The scan always runs ``steps`` steps, so it compiles once;
+steps after the episode ended are masked by ``valid``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from coadapt.env import core, rules
+
+#: ``policy(keys, obs, state) -> actions``: ``keys`` are the step's two policy keys (shape
+#: ``(2, ...)``), ``obs`` the shared observation, ``state`` the environment state (a plan
+#: replay reads ``state.time``); ``actions`` is ``(n_agents,)`` int32.
+Policy = Callable[[jax.Array, jax.Array, core.EnvState], jax.Array]
+
+
+@struct.dataclass
+class Trajectory:
+    """One episode (leading axis: step ``t`` of ``T``; any batch axes come before it)."""
+
+    states: core.EnvState  # leaves (T + 1, ...): the reset state, then the state after each step
+    obs: jax.Array  # (T, obs_dim): what the agents saw when choosing step t's actions
+    actions: jax.Array  # (T, n) int32: the actions chosen
+    effective_actions: jax.Array  # (T, n) int32: the actions a malfunction let through
+    rewards: jax.Array  # (T, n) float32
+    next_obs: jax.Array  # (T, obs_dim)
+    terminated: jax.Array  # (T,) bool: every resource consumed at this step
+    truncated: jax.Array  # (T,) bool: max_steps reached at this step without termination
+    on_resource: jax.Array  # (T, n) bool: agent on a resource cell after the step
+    valid: jax.Array  # (T,) bool: the step happened (the episode had not ended before it)
+
+    def returns(self) -> jax.Array:
+        """Per-agent undiscounted return over the valid steps: ``(..., n)``."""
+        return jnp.sum(self.rewards * self.valid[..., None], axis=-2)
+
+    def length(self) -> jax.Array:
+        """Steps taken: ``(...)`` int32."""
+        return self.valid.sum(axis=-1).astype(jnp.int32)
+
+
+def rollout(
+    key: jax.Array, env_params: core.EnvParams, policy: Policy, steps: int | None = None
+) -> Trajectory:
+    """One episode of ``policy`` from the reset state, ``steps`` (default ``max_steps``) long.
+
+    Pure and jit-able (``policy`` and ``steps`` are static); ``vmap`` it over keys or params.
+    """
+    steps = env_params.max_steps if steps is None else int(steps)
+    obs, state = core.reset(key, env_params)
+
+    def act_and_step(carry: tuple, step_key: jax.Array) -> tuple:
+        obs, state, done = carry
+        parts = jax.random.split(step_key, 3)
+        actions = policy(parts[:2], obs, state).astype(jnp.int32)
+        next_obs, next_state, reward, terminated, truncated, info = core.step(
+            parts[2], state, actions, env_params
+        )
+        out = {
+            "state": next_state,
+            "obs": obs,
+            "actions": actions,
+            "effective_actions": info["effective_actions"],
+            "rewards": reward,
+            "next_obs": next_obs,
+            "terminated": terminated,
+            "truncated": truncated,
+            "on_resource": info["on_resource"],
+            "valid": ~done,
+        }
+        return (next_obs, next_state, done | terminated | truncated), out
+
+    keys = jax.random.split(key, steps)
+    out: dict[str, Any] = jax.lax.scan(act_and_step, (obs, state, jnp.bool_(False)), keys)[1]
+    states = jax.tree_util.tree_map(
+        lambda first, rest: jnp.concatenate([first[None], rest]), state, out.pop("state")
+    )
+    return Trajectory(states=states, **out)
+
+
+def uniform_policy(n_agents: int) -> Policy:
+    """Each agent picks one of the five actions uniformly at random."""
+
+    def act(keys: jax.Array, obs: jax.Array, state: core.EnvState) -> jax.Array:
+        return jax.random.randint(keys[0], (n_agents,), 0, rules.N_ACTIONS, dtype=jnp.int32)
+
+    return act
+
+
+def plan_policy(plan: jax.Array) -> Policy:
+    """Replays ``plan`` (``(P, n)`` joint actions); past its end every agent idles."""
+    plan = jnp.asarray(plan, jnp.int32)
+
+    def act(keys: jax.Array, obs: jax.Array, state: core.EnvState) -> jax.Array:
+        idle = jnp.full(plan.shape[1:], rules.IDLE, jnp.int32)
+        if plan.shape[0] == 0:
+            return idle
+        row = plan[jnp.minimum(state.time, plan.shape[0] - 1)]
+        return jnp.where(state.time < plan.shape[0], row, idle)
+
+    return act
+
+
+def episode_states(trajectory: Trajectory) -> list[core.EnvState]:
+    """On the host: the reset state, then the state after each step taken (one unbatched
+    trajectory), as the renderers take them."""
+    taken = int(np.asarray(trajectory.valid).sum())
+    return [
+        jax.tree_util.tree_map(lambda leaf, t=t: leaf[t], trajectory.states)
+        for t in range(taken + 1)
+    ]

@@ -1,0 +1,87 @@
+"""The one rollout: a trajectory that records what core.reset / core.step did, step by step."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from coadapt.env import core, rules
+from coadapt.env.rollout import episode_states, plan_policy, rollout, uniform_policy
+
+#: agent_0 left, agent_1 right, then both up: two corners eaten in two steps (paper layout).
+CONSUME_TWO = [[2, 3, 4, 4], [0, 0, 4, 4]]
+
+
+@jax.jit
+def _uniform(key: jax.Array, params: core.EnvParams):  # type: ignore[no-untyped-def]
+    return rollout(key, params, uniform_policy(params.n_agents))
+
+
+def _host_replay(key: jax.Array, params: core.EnvParams, actions: np.ndarray) -> dict:
+    """The episode replayed on the host with the documented keys: step t's environment key is
+    the third part of ``split(split(key, T)[t], 3)``."""
+    obs, state = core.reset(key, params)
+    step_keys = jax.random.split(key, params.max_steps)
+    out: dict = {"rewards": [], "positions": [np.asarray(state.positions)], "obs": []}
+    for t in range(params.max_steps):
+        env_key = jax.random.split(step_keys[t], 3)[2]
+        out["obs"].append(np.asarray(obs))
+        obs, state, reward, terminated, truncated, _ = core.step(
+            env_key, state, jnp.asarray(actions[t]), params
+        )
+        out["rewards"].append(np.asarray(reward))
+        out["positions"].append(np.asarray(state.positions))
+        if bool(terminated) or bool(truncated):
+            break
+    return out
+
+
+@pytest.mark.parametrize("malfunction", [None, "erratic:0.6"])
+def test_the_trajectory_is_what_core_step_does(malfunction: str | None) -> None:
+    params = core.make_params(
+        "paper", malfunctions={"agent_0": malfunction} if malfunction else None
+    )
+    key = jax.random.PRNGKey(7)
+    traj = _uniform(key, params)
+    actions = np.asarray(traj.actions)
+    host = _host_replay(key, params, actions)
+    taken = len(host["rewards"])
+    valid = np.asarray(traj.valid)
+    assert valid[:taken].all() and not valid[taken:].any()
+    assert int(traj.length()) == taken
+    np.testing.assert_array_equal(np.asarray(traj.rewards)[:taken], host["rewards"])
+    np.testing.assert_array_equal(np.asarray(traj.obs)[:taken], host["obs"])
+    states = episode_states(traj)
+    assert len(states) == taken + 1
+    np.testing.assert_array_equal([np.asarray(s.positions) for s in states], host["positions"])
+    np.testing.assert_allclose(np.asarray(traj.returns()), np.sum(host["rewards"], axis=0))
+    assert actions.min() >= 0 and actions.max() < rules.N_ACTIONS
+    if malfunction:  # the erratic agent's actions were overridden at some steps
+        effective = np.asarray(traj.effective_actions)[:taken, 0]
+        assert (effective != actions[:taken, 0]).any()
+
+
+def test_a_plan_replay_ends_with_the_episode_and_idles_past_the_plan() -> None:
+    params = core.make_params("paper", max_steps=5)
+    traj = jax.jit(lambda k, p: rollout(k, p, plan_policy(jnp.asarray(CONSUME_TWO))))(
+        jax.random.PRNGKey(0), params
+    )
+    np.testing.assert_array_equal(np.asarray(traj.actions)[:2], CONSUME_TWO)
+    assert (np.asarray(traj.actions)[2:] == rules.IDLE).all()
+    assert np.asarray(traj.truncated).tolist() == [False] * 4 + [True]
+    assert np.asarray(traj.on_resource)[1].tolist() == [True, True, False, False]
+    # Two corners eaten at step 2, +10 each; every other step costs the agents off a resource.
+    assert np.asarray(traj.states.consumed)[2].sum() == 2
+
+
+def test_batched_trajectories_give_per_episode_returns() -> None:
+    params = core.make_params("paper")
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    batch = jax.vmap(_uniform, in_axes=(0, None))(keys, params)
+    assert batch.returns().shape == (3, params.n_agents)
+    for i in range(3):
+        one = _uniform(keys[i], params)
+        np.testing.assert_array_equal(np.asarray(batch.returns()[i]), np.asarray(one.returns()))
+    assert not np.array_equal(np.asarray(batch.actions[0]), np.asarray(batch.actions[1]))
