@@ -81,25 +81,24 @@ def test_algorithm_pairs_put_each_base_next_to_its_ca_variant() -> None:
     ]
 
 
-def test_malfunction_schedule_helpers() -> None:
+def test_the_host_schedule_of_a_config_counts_its_training_episodes() -> None:
+    """The bridge to env.malfunctions.HostSchedule (tested there): the config's entries,
+    agents and training length."""
     config = load_config(
         preset="tiny",
         overrides=[
             "malfunctions=[{agent='agent_3', type='immobile', episode=150},"
             " {agent='agent_1', type='one-way:up', episode=100},"
             " {agent='agent_3', type='none', episode=200},"
-            " {agent='agent_0', type='immobile', episode=500}]"
+            f" {{agent='agent_0', type='immobile', episode={TINY.episodes}}}]"
         ],
     )
-    assert schedule.malfunction_episode(config) == 100  # agent_0's at 500 never happens
-    assert schedule.malfunctions_in_force(config, 99) == {}
-    assert schedule.malfunctions_in_force(config, 160) == {
-        "agent_3": "immobile",
-        "agent_1": "one-way:up",
-    }
-    assert schedule.malfunctions_in_force(config, 299) == {"agent_1": "one-way:up"}
+    host = schedule.host_schedule(config)
+    assert host.first_malfunction() == 100  # agent_0's, at the end of training, never happens
+    assert host.in_force(160) == {"agent_3": "immobile", "agent_1": "one-way:up"}
+    assert host.at_end() == {"agent_1": "one-way:up"}
     healthy = load_config(preset="tiny", overrides=["malfunctions=[]"])
-    assert schedule.malfunction_episode(healthy) is None
+    assert schedule.host_schedule(healthy).first_malfunction() is None
 
 
 class _FakeSolver:

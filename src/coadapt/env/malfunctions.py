@@ -1,27 +1,32 @@
-"""Malfunctions, in one place: the grammar, the per-agent device form, and the schedule.
+"""Malfunctions, in one place: the grammar, the per-agent device form, the schedule, and the
+schedule's host-side twin.
 
 A malfunction overrides an agent's chosen action (paper, "Experiments": the green robot
 "cannot move" from episode 5,000): ``immobile``, ``one-way:<dir>`` or ``erratic:<p>``. As
 data (:class:`Malfunctions`, one entry per agent) it never recompiles the environment; a
 :class:`Schedule` says which agent breaks at which episode, for the trainer, and is never shown
-to the learners. The host-side reading of a run's schedule (what is in force at an episode,
-its description) is ``coadapt.experiment.schedule``.
+to the learners. :class:`HostSchedule` reads the same entries on the host: what is in force at
+an episode, the first malfunction during training, its description, whether it is random.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from coadapt.agents import agent_index
+from coadapt.agents import agent_index, agent_label
 from coadapt.env import rules
 from coadapt.errors import CoadaptError
 
 DIRECTION_NAMES = {"up": rules.UP, "down": rules.DOWN, "left": rules.LEFT, "right": rules.RIGHT}
+#: Malfunction types that mean "healthy" (a schedule entry that breaks nothing).
+HEALTHY_TYPES = ("none", "healthy", "")
 
 
 @struct.dataclass
@@ -44,7 +49,7 @@ class Malfunctions:
 def parse_malfunction(spec: str) -> tuple[int, int, float]:
     """``none``, ``immobile``, ``one-way:<up|down|left|right>`` or ``erratic:<p>``."""
     text = spec.strip().lower()
-    if text in ("none", "healthy", ""):
+    if text in HEALTHY_TYPES:
         return rules.HEALTHY, 0, 0.0
     if text == "immobile":
         return rules.IMMOBILE, 0, 0.0
@@ -110,10 +115,21 @@ class Schedule:
         return now.any(), agents.any(axis=0)
 
 
-def schedule_from(entries: Sequence[tuple[str | int, str, int]], n_agents: int) -> Schedule:
+#: A schedule entry: ``(agent, type, episode)``, or an object with those attributes (the
+#: config's ``[[malfunctions]]`` tables).
+Entry = tuple[str | int, str, int] | Any
+
+
+def _entry(entry: Entry) -> tuple[str | int, str, int]:
+    if isinstance(entry, tuple):
+        return entry
+    return entry.agent, entry.type, entry.episode
+
+
+def schedule_from(entries: Sequence[Entry], n_agents: int) -> Schedule:
     """``[(agent, type, episode), ...]`` (the config's ``[[malfunctions]]``) to a Schedule."""
     rows = []
-    for agent, kind_text, episode in entries:
+    for agent, kind_text, episode in map(_entry, entries):
         kind, direction, prob = parse_malfunction(kind_text)
         rows.append((agent_index(agent, n_agents), episode, kind, direction, prob))
     arr = np.array(rows, dtype=np.float64).reshape(-1, 5)
@@ -124,3 +140,93 @@ def schedule_from(entries: Sequence[tuple[str | int, str, int]], n_agents: int) 
         direction=jnp.asarray(arr[:, 3], jnp.int32),
         prob=jnp.asarray(arr[:, 4], jnp.float32),
     )
+
+
+def describe_device(malfunctions: Malfunctions) -> dict[str, str]:
+    """A device assignment read back: ``{"agent_3": "immobile", "agent_1": "one-way:up",
+    "agent_2": "erratic:0.3"}`` for the malfunctioning agents, in agent order."""
+    kinds = np.asarray(malfunctions.kind)
+    directions = np.asarray(malfunctions.direction)
+    probs = np.asarray(malfunctions.prob)
+    active = {}
+    for k, kind in enumerate(kinds.tolist()):
+        if kind == rules.ONE_WAY:
+            active[f"agent_{k}"] = f"one-way:{rules.ACTION_NAMES[int(directions[k])]}"
+        elif kind == rules.ERRATIC:
+            active[f"agent_{k}"] = f"erratic:{float(probs[k]):g}"
+        elif kind != rules.HEALTHY:
+            active[f"agent_{k}"] = rules.MALFUNCTION_NAMES[kind]
+    return active
+
+
+def describe(active: Mapping[str, str]) -> str:
+    """``{"agent_3": "immobile"}`` -> ``"agent_3 (green) immobile"``; ``"none"`` if empty."""
+    if not active:
+        return "none"
+    return ", ".join(
+        f"{agent} ({agent_label(int(agent.removeprefix('agent_')))}) {kind}"
+        for agent, kind in active.items()
+    )
+
+
+def is_stochastic(active: Mapping[str, str]) -> bool:
+    """Whether any of ``active`` draws at random (``erratic:p`` with ``p > 0``)."""
+    for kind in active.values():
+        code, _, prob = parse_malfunction(kind)
+        if code == rules.ERRATIC and prob > 0:
+            return True
+    return False
+
+
+@dataclass(frozen=True)
+class HostSchedule:
+    """The host-side twin of :class:`Schedule`: the same entries, read for the outputs.
+
+    ``entries`` are ``(agent index, type, episode)`` in config order; ``episodes`` is the
+    training length (an entry at or past it never happens during training).
+    """
+
+    entries: tuple[tuple[int, str, int], ...]
+    n_agents: int
+    episodes: int
+
+    @classmethod
+    def of(cls, entries: Sequence[Entry], n_agents: int, episodes: int) -> HostSchedule:
+        rows = []
+        for agent, kind, episode in map(_entry, entries):
+            parse_malfunction(kind)  # the grammar's errors, as the device form gives them
+            rows.append((agent_index(agent, n_agents), kind.strip().lower(), int(episode)))
+        return cls(tuple(rows), n_agents, int(episodes))
+
+    def _breaking(self) -> list[tuple[int, str, int]]:
+        return [(k, kind, e) for k, kind, e in self.entries if kind not in HEALTHY_TYPES]
+
+    def in_force(self, episode: int) -> dict[str, str]:
+        """``{agent: type}`` at ``episode``, as :meth:`Schedule.malfunctions_at` applies them
+        (a later entry for the same agent overrides an earlier one)."""
+        active: dict[str, str] = {}
+        for k, kind, start in self.entries:
+            if start <= episode:
+                if kind in HEALTHY_TYPES:
+                    active.pop(f"agent_{k}", None)
+                else:
+                    active[f"agent_{k}"] = kind
+        return active
+
+    def at_end(self) -> dict[str, str]:
+        """The malfunctions in force at the last training episode."""
+        return self.in_force(self.episodes - 1)
+
+    def first_malfunction(self) -> int | None:
+        """The first malfunction that happens during training (it splits Table I), or None."""
+        starts = [e for _, _, e in self._breaking() if e < self.episodes]
+        return min(starts) if starts else None
+
+    def breakdowns(self) -> list[tuple[int, list[int]]]:
+        """``[(episode, [agent indices])]`` of every entry that breaks an agent during
+        training: what ``adapt.trigger.detection_events`` attributes firings to."""
+        by_episode: dict[int, list[int]] = {}
+        for k, _, e in self._breaking():
+            if e < self.episodes:
+                by_episode.setdefault(e, []).append(k)
+        return sorted(by_episode.items())

@@ -15,7 +15,7 @@ import numpy as np
 from coadapt.errors import CoadaptError
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.optimum import optimal_returns
-from coadapt.experiment.schedule import malfunction_episode, scheduled_malfunctions
+from coadapt.experiment.schedule import host_schedule
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -49,7 +49,7 @@ def detections(metrics: pd.DataFrame, config: ExperimentConfig) -> pd.DataFrame:
         str(agent): int(str(agent).removeprefix("agent_"))
         for agent in metrics["agent"].drop_duplicates()
     }
-    schedule = scheduled_malfunctions(config)
+    schedule = host_schedule(config).breakdowns()
     fired = metrics[metrics["trigger_fired"].astype(bool)]
     rows: list[tuple[Any, ...]] = []
     for (algorithm, seed), run in fired.groupby(["algorithm", "seed"], observed=True, sort=True):
@@ -93,7 +93,7 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
     from coadapt.report.summaries import recovery_summary, recovery_table, robust_summary
     from coadapt.report.tables import per_run_scores, table_one
 
-    split = malfunction_episode(config)
+    split = host_schedule(config).first_malfunction()
     episode = split if split is not None else config.episodes
     optimum = optimal_returns(config)
     table = table_one(metrics, episode, window=TABLE_WINDOW, optimal=optimum)

@@ -8,7 +8,7 @@ from functools import lru_cache
 from coadapt.agents import agent_label
 from coadapt.errors import CoadaptError
 from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.schedule import is_stochastic, malfunction_episode, malfunctions_in_force
+from coadapt.experiment.schedule import host_schedule
 
 
 @lru_cache(maxsize=64)
@@ -34,8 +34,11 @@ def optimal_returns(config: ExperimentConfig) -> dict[str, dict[str, float]] | N
     (layout, malfunctions).
     """
 
+    from coadapt.env.malfunctions import is_stochastic
+
     env = config.env
-    final = malfunctions_in_force(config, config.episodes - 1)
+    schedule = host_schedule(config)
+    final = schedule.at_end()
     if is_stochastic(final):
         return None
 
@@ -48,7 +51,7 @@ def optimal_returns(config: ExperimentConfig) -> dict[str, dict[str, float]] | N
 
     try:
         result = {"before": solve({})}
-        if malfunction_episode(config) is not None:
+        if schedule.first_malfunction() is not None:
             result["after"] = solve(final)
     except CoadaptError:  # too large for the exact solver
         return None

@@ -27,7 +27,7 @@ from coadapt.experiment.analysis import analyse
 from coadapt.experiment.checkpoints import existing_shards, load_checkpoint
 from coadapt.experiment.config import ExperimentConfig, paper_departures
 from coadapt.experiment.provenance import config_text, git_revision, package_version
-from coadapt.experiment.schedule import describe_malfunctions, malfunctions_in_force
+from coadapt.experiment.schedule import host_schedule
 from coadapt.experiment.shards import AlgorithmResult, Results, shard_name
 from coadapt.io import atomic_write_text, write_parquet
 
@@ -67,6 +67,7 @@ def write_outputs(
 
     ``run_info`` adds facts to the report's "Run" section (workers, resumed shards, ...).
     """
+    from coadapt.env.malfunctions import describe
     from coadapt.report.analysis import write_analysis
     from coadapt.report.figures import (
         detection_figure,
@@ -133,7 +134,7 @@ def write_outputs(
         algorithms=config.algorithms,
         seeds=config.seeds,
         episodes=config.episodes,
-        malfunction=describe_malfunctions(malfunctions_in_force(config, config.episodes - 1)),
+        malfunction=describe(host_schedule(config).at_end()),
         figures=figures,
         detection_plot=detection_paths["png"].read_bytes(),
         config_toml=toml_text,

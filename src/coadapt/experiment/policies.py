@@ -21,7 +21,7 @@ from coadapt.experiment.checkpoints import (
 )
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.provenance import read_run_config
-from coadapt.experiment.schedule import malfunction_episode
+from coadapt.experiment.schedule import host_schedule
 from coadapt.experiment.shards import shard_name
 
 
@@ -121,7 +121,7 @@ def load_policies(
         raise CoadaptError(
             f"{str(out)!r} has no checkpoints of {algorithm}; train it first (or --resume)"
         )
-    split = malfunction_episode(config)
+    split = host_schedule(config).first_malfunction()
     policies = []
     for (first, last), path in shards.items():
         if seed is not None and not first <= seed <= last:
