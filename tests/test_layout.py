@@ -53,3 +53,46 @@ def test_the_core_layers_import_nothing_above_them() -> None:
     if re.search(r"^\s*(from|import) coadapt\.(experiment|report|cli)", relations, re.M):
         offenders.append("relations.py")
     assert not offenders, offenders
+
+
+def _readme_map() -> dict[str, str]:
+    """The README's "Layout of the code" block under ``src/coadapt/``: text per top entry."""
+    import re
+
+    readme = (SRC.parents[1] / "README.md").read_text()
+    block = readme.split("## Layout of the code", 1)[1].split("```", 2)[1]
+    sections: dict[str, str] = {}
+    current = None
+    for line in block.splitlines():
+        top = re.match(r"^  (\S+)", line)
+        if top:
+            current = top.group(1)
+            sections[current] = ""
+        elif not line.startswith("   "):
+            current = None  # tests/, benchmarks/, ...: outside src/coadapt
+        if current is not None:
+            sections[current] += " " + line
+    return sections
+
+
+def test_the_readme_map_of_the_code_matches_the_tree() -> None:
+    import re
+
+    sections = _readme_map()
+    missing, stale = [], []
+    for path in sorted(SRC.rglob("*.py")):
+        rel = path.relative_to(SRC)
+        if rel.name in ("__init__.py", "__main__.py") and len(rel.parts) == 1:
+            continue
+        top = rel.parts[0] + ("/" if len(rel.parts) > 1 else "")
+        text = sections.get(top, "")
+        if rel.name not in text and not (rel.name == "__init__.py" and top != "cli/"):
+            missing.append(str(rel))
+    for top, text in sections.items():
+        if not top.endswith("/") or top == "configs/":
+            continue
+        for name in re.findall(r"[\w]+\.py", text):
+            if not any((SRC / top).rglob(name)):
+                stale.append(f"{top}{name}")
+    assert not missing, f"the README's map of the code does not name: {missing}"
+    assert not stale, f"the README's map of the code names files that do not exist: {stale}"
