@@ -55,9 +55,9 @@ def test_agent_networks_are_the_mlps_the_config_names():
     assert not np.allclose(q[0], q[1])
 
 
-def test_greedy_test_equals_a_host_replay_of_the_greedy_policy():
-    tr = make_trainer(tiny_config(), "vdn")
-    state, _ = tr.run_chunk(tr.init_batch([0]), 0, 15)  # some learning, so Q is not flat
+def test_greedy_test_equals_a_host_replay_of_the_greedy_policy(trainer, learn_run):
+    tr = trainer("vdn")
+    state, _ = learn_run("vdn", (0,), 45)  # some learning, so Q is not flat
     params = jax.tree_util.tree_map(lambda x: x[0], state.params)
     _, _, returns = tr.rollout(params, tr.env_params, jax.random.PRNGKey(5), jnp.float32(0.0))
     obs, env_state = core.reset(jax.random.PRNGKey(5), tr.env_params)

@@ -141,46 +141,41 @@ def test_adam_eps_and_gradient_clipping_reach_the_optimizer():
     assert clipped < loose / 10
 
 
-def test_epsilon_can_count_environment_steps():
-    cfg = tiny_config(
-        "exploration.unit='steps'",
-        "exploration.decay_steps=400",
-        "exploration.eps_end=0.1",
-        "trigger.mode='off'",
-    )
-    tr = make_trainer(cfg, "vdn")
-    _, m = tr.run_chunk(tr.init_batch([0]), 0, 40)
-    steps = np.concatenate([[0], np.cumsum(np.asarray(m["episode_length"])[:, 0])[:-1]])
-    expected = 1.0 - 0.9 * np.clip(steps / 400, 0, 1)
-    np.testing.assert_allclose(np.asarray(m["epsilon"])[:, 0], expected, rtol=1e-6)
+#: Epsilon counted in environment steps, no trigger, a settle period: one run, two tests.
+STEPS = (
+    "exploration.unit='steps'",
+    "exploration.decay_steps=200",
+    "exploration.eps_end=0.1",
+    "trigger.mode='off'",
+    "trigger.settle_episodes=7",
+)
+EPISODES = ("exploration.decay_episodes=20", "trigger.mode='off'", "trigger.settle_episodes=7")
+
+
+def test_epsilon_can_count_environment_steps(learn_run):
+    _, m = learn_run("vdn", (0,), 60, *STEPS)
+    steps = np.concatenate([[0], np.cumsum(m["episode_length"][:, 0])[:-1]])
+    expected = 1.0 - 0.9 * np.clip(steps / 200, 0, 1)
+    np.testing.assert_allclose(m["epsilon"][:, 0], expected, rtol=1e-6)
+    assert steps[-1] > 200  # the floor is reached within the run
 
 
 @pytest.mark.parametrize("unit", ["episodes", "steps"])
-def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit):
-    cfg = tiny_config(
-        f"exploration.unit='{unit}'",
-        "exploration.decay_episodes=20",
-        "exploration.decay_steps=200",
-        "trigger.mode='off'",
-        "trigger.settle_episodes=7",
-    )
-    tr = make_trainer(cfg, "vdn")
-    state, m = tr.run_chunk(tr.init_batch([0]), 0, 60)
-    eps = np.asarray(m["epsilon"])[:, 0]
+def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit, learn_run):
+    state, m = learn_run("vdn", (0,), 60, *(STEPS if unit == "steps" else EPISODES))
+    eps = m["epsilon"][:, 0]
     first_floor = int(np.flatnonzero(np.isclose(eps, eps.min()))[0])
     assert 0 < first_floor < 50
     assert int(state.episodes_at_floor[0]) == 60 - first_floor
 
 
 @pytest.mark.parametrize("base", ["iql", "vdn", "qmix"])
-def test_a_ca_variant_equals_its_base_until_the_first_firing(base):
+def test_a_ca_variant_equals_its_base_until_the_first_firing(base, learn_run):
     """The before-phase figures of docs/stability.md hold for both members of a pair."""
-    cfg = tiny_config()  # oracle trigger: the first firing is the malfunction at episode 30
-    _, plain = make_trainer(cfg, base).run_chunk(make_trainer(cfg, base).init_batch([0]), 0, 34)
-    _, ca = make_trainer(cfg, f"ca-{base}").run_chunk(
-        make_trainer(cfg, f"ca-{base}").init_batch([0]), 0, 34
-    )
+    # tiny_config's oracle trigger: the first firing is the malfunction at episode 30.
+    _, plain = learn_run(base, (0,), 45)
+    _, ca = learn_run(f"ca-{base}", (0,), 45)
     for key in ("train_reward", "test_reward", "episode_length", "loss"):
-        np.testing.assert_array_equal(np.asarray(plain[key])[:31], np.asarray(ca[key])[:31])
+        np.testing.assert_array_equal(plain[key][:31], ca[key][:31])
     # After the firing the relational networks differ, and so does learning.
-    assert not np.array_equal(np.asarray(plain["loss"])[32:], np.asarray(ca["loss"])[32:])
+    assert not np.array_equal(plain["loss"][32:], ca["loss"][32:])

@@ -104,39 +104,37 @@ def test_qmix_loss_uses_the_target_mixer_on_next_states():
     np.testing.assert_allclose(loss, np.mean((q_tot - y) ** 2), rtol=1e-5)
 
 
-def test_epsilon_decays_linearly_and_resets_at_detection():
-    cfg = tiny_config("exploration.eps_start=1.0", "exploration.eps_end=0.1")
-    tr = make_trainer(cfg, "ca-vdn")
-    state, m = tr.run_chunk(tr.init_batch([0]), 0, 60)
-    eps = np.asarray(m["epsilon"])[:, 0]
-    np.testing.assert_allclose(eps[:21], 1.0 - 0.9 * np.arange(21) / 20, rtol=1e-6)
-    np.testing.assert_allclose(eps[21:31], 0.1, rtol=1e-6)
-    fired = np.flatnonzero(np.asarray(m["trigger_fired"])[:, 0])
+def test_epsilon_decays_linearly_and_resets_at_detection(learn_run):
+    _, m = learn_run("ca-vdn", (0,), 45)  # eps 1.0 -> 0.05 over 20 episodes
+    eps = m["epsilon"][:, 0]
+    np.testing.assert_allclose(eps[:21], 1.0 - 0.95 * np.arange(21) / 20, rtol=1e-6)
+    np.testing.assert_allclose(eps[21:31], 0.05, rtol=1e-6)
+    fired = np.flatnonzero(m["trigger_fired"][:, 0])
     assert fired.tolist() == [30]  # oracle: the scheduled malfunction episode
     np.testing.assert_allclose(eps[31], 1.0)  # the schedule restarts after the detection
-    np.testing.assert_allclose(eps[41], 1.0 - 0.9 * 10 / 20, rtol=1e-6)
+    np.testing.assert_allclose(eps[41], 1.0 - 0.95 * 10 / 20, rtol=1e-6)
     # CA: the relational network switches to Fig. 1(c) after the detection, VDN's does not.
-    w = np.asarray(m["relation_weights"])[:, 0]
+    w = m["relation_weights"][:, 0]
     np.testing.assert_array_equal(w[30], np.eye(4))
     np.testing.assert_array_equal(w[31], RelationalNetwork.support(4, ["agent_3"]).weights)
-    assert np.asarray(m["malfunctioning"])[29, 0].tolist() == [False] * 4
-    assert np.asarray(m["malfunctioning"])[30, 0].tolist() == [False, False, False, True]
+    assert m["malfunctioning"][29, 0].tolist() == [False] * 4
+    assert m["malfunctioning"][30, 0].tolist() == [False, False, False, True]
 
 
-def test_plain_variant_resets_exploration_but_keeps_self_interest():
-    tr = make_trainer(tiny_config(), "vdn")
-    _, m = tr.run_chunk(tr.init_batch([0]), 0, 40)
-    w = np.asarray(m["relation_weights"])[:, 0]
+def test_plain_variant_resets_exploration_but_keeps_self_interest(learn_run):
+    _, m = learn_run("vdn", (0,), 45)
+    w = m["relation_weights"][:, 0]
     assert all(np.array_equal(x, np.eye(4)) for x in w)
-    np.testing.assert_allclose(np.asarray(m["epsilon"])[31, 0], 1.0)
+    np.testing.assert_allclose(m["epsilon"][31, 0], 1.0)
 
 
-def test_target_network_syncs_every_k_episodes():
-    tr = make_trainer(tiny_config("learning.target_update_every=5"), "vdn")
-    init = tr.init_batch([0])
+def test_target_network_syncs_every_k_episodes(trainer):
+    tr = trainer("vdn")  # learning.target_update_every = 5
     leaf = lambda tree: np.asarray(jax.tree_util.tree_leaves(tree)[0])  # noqa: E731
-    start = leaf(init.target_params)
-    state, _ = tr.run_chunk(tr.init_batch([0]), 0, 4)
+    start = leaf(tr.init_batch([0]).target_params)
+    state = tr.init_batch([0])
+    for episode in range(4):  # chunks of one episode: one compile
+        state, _ = tr.run_chunk(state, episode, 1)
     np.testing.assert_array_equal(leaf(state.target_params), start)  # not yet
     assert not np.array_equal(leaf(state.params), start)  # but learning happened
     state, _ = tr.run_chunk(state, 4, 1)  # episode 4 ends: (4 + 1) % 5 == 0
@@ -145,11 +143,10 @@ def test_target_network_syncs_every_k_episodes():
     assert not np.array_equal(leaf(state.target_params), leaf(state.params))
 
 
-def test_tests_every_n_episodes_and_nan_elsewhere():
-    tr = make_trainer(tiny_config(), "vdn")
-    _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 25)
-    tested = ~np.isnan(np.asarray(m["test_reward"])[:, 0, 0])
-    assert np.flatnonzero(tested).tolist() == [0, 10, 20]
+def test_tests_every_n_episodes_and_nan_elsewhere(learn_run):
+    _, m = learn_run("vdn", (0,), 45)
+    tested = ~np.isnan(m["test_reward"][:, 0, 0])
+    assert np.flatnonzero(tested).tolist() == [0, 10, 20, 30, 40]
 
 
 def _same(a, b, skip=("loss",)):
@@ -160,22 +157,19 @@ def _same(a, b, skip=("loss",)):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def test_same_seed_is_identical_with_or_without_chunking_or_batching():
-    tr = make_trainer(tiny_config(), "ca-vdn")
-    _, whole = tr.run_chunk(tr.init_batch([0, 1]), 0, 45)
-    state, a = tr.run_chunk(tr.init_batch([0, 1]), 0, 17)
-    state, b = tr.run_chunk(state, 17, 28)
-    chunked = {k: np.concatenate([np.asarray(a[k]), np.asarray(b[k])]) for k in a}
-    _same({k: np.asarray(v) for k, v in whole.items()}, chunked)
-    _, alone = tr.run_chunk(tr.init_batch([1]), 0, 45)
-    _same(
-        {k: np.asarray(v)[:, 1] for k, v in whole.items()},
-        {k: np.asarray(v)[:, 0] for k, v in alone.items()},
-    )
+def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, learn_run, ca_vdn_45):
+    tr = trainer("ca-vdn")
+    whole = ca_vdn_45
+    state, parts = tr.init_batch([0, 1]), []
+    for start in (0, 15, 30):  # three chunks of one length: one compile
+        state, part = tr.run_chunk(state, start, 15)
+        parts.append(part)
+    chunked = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in whole}
+    _same(whole, chunked)
+    _, alone = learn_run("ca-vdn", (1,), 45)  # the one-seed batch of the tests above
+    _same({k: v[:, 1] for k, v in whole.items()}, {k: v[:, 0] for k, v in alone.items()})
     # Different seeds really differ.
-    assert not np.array_equal(
-        np.asarray(whole["train_reward"])[:, 0], np.asarray(whole["train_reward"])[:, 1]
-    )
+    assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
 def test_vdn_learns_the_paper_world_to_near_the_optimum():
