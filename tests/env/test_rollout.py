@@ -8,15 +8,10 @@ import numpy as np
 import pytest
 
 from coadapt.env import core, rules
-from coadapt.env.rollout import episode_states, plan_policy, rollout, uniform_policy
+from coadapt.env.rollout import episode_states, plan_policy, random_episode, rollout
 
 #: agent_0 left, agent_1 right, then both up: two corners eaten in two steps (paper layout).
 CONSUME_TWO = [[2, 3, 4, 4], [0, 0, 4, 4]]
-
-
-@jax.jit
-def _uniform(key: jax.Array, params: core.EnvParams):  # type: ignore[no-untyped-def]
-    return rollout(key, params, uniform_policy(params.n_agents))
 
 
 def _host_replay(key: jax.Array, params: core.EnvParams, actions: np.ndarray) -> dict:
@@ -44,7 +39,7 @@ def test_the_trajectory_is_what_core_step_does(malfunction: str | None) -> None:
         "paper", malfunctions={"agent_0": malfunction} if malfunction else None
     )
     key = jax.random.PRNGKey(7)
-    traj = _uniform(key, params)
+    traj = random_episode(key, params)
     actions = np.asarray(traj.actions)
     host = _host_replay(key, params, actions)
     taken = len(host["rewards"])
@@ -79,9 +74,9 @@ def test_a_plan_replay_ends_with_the_episode_and_idles_past_the_plan() -> None:
 def test_batched_trajectories_give_per_episode_returns() -> None:
     params = core.make_params("paper")
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
-    batch = jax.vmap(_uniform, in_axes=(0, None))(keys, params)
+    batch = jax.vmap(random_episode, in_axes=(0, None))(keys, params)
     assert batch.returns().shape == (3, params.n_agents)
     for i in range(3):
-        one = _uniform(keys[i], params)
+        one = random_episode(keys[i], params)
         np.testing.assert_array_equal(np.asarray(batch.returns()[i]), np.asarray(one.returns()))
     assert not np.array_equal(np.asarray(batch.actions[0]), np.asarray(batch.actions[1]))

@@ -237,7 +237,7 @@ def demo(
     import numpy as np
 
     from coadapt.env import core, render, rules, solver
-    from coadapt.env.rollout import episode_states, rollout, uniform_policy
+    from coadapt.env.rollout import episode_states, random_episode
 
     params = make_instance(layout, None, [])
     n = params.n_agents
@@ -256,9 +256,7 @@ def demo(
     typer.echo("")
 
     # A uniformly random rollout, seeded, through the one rollout.
-    trajectory = jax.jit(lambda key, p: rollout(key, p, uniform_policy(n)))(
-        jax.random.PRNGKey(seed), params
-    )
+    trajectory = random_episode(jax.random.PRNGKey(seed), params)
     states = episode_states(trajectory)
     plan = [tuple(int(a) for a in row) for row in np.asarray(trajectory.actions)[: len(states) - 1]]
     returns = np.asarray(trajectory.returns(), dtype=np.float64)

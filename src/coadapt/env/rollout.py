@@ -100,6 +100,13 @@ def uniform_policy(n_agents: int) -> Policy:
     return act
 
 
+@jax.jit
+def random_episode(key: jax.Array, env_params: core.EnvParams) -> Trajectory:
+    """One episode of :func:`uniform_policy` (``coadapt env demo``), compiled once per layout
+    shape."""
+    return rollout(key, env_params, uniform_policy(env_params.n_agents))
+
+
 def plan_policy(plan: jax.Array) -> Policy:
     """Replays ``plan`` (``(P, n)`` joint actions); past its end every agent idles."""
     plan = jnp.asarray(plan, jnp.int32)
