@@ -104,23 +104,21 @@ def test_qmix_loss_uses_the_target_mixer_on_next_states():
     np.testing.assert_allclose(loss, np.mean((q_tot - y) ** 2), rtol=1e-5)
 
 
-def test_epsilon_decays_linearly_and_resets_at_detection():
-    cfg = tiny_config("exploration.eps_start=1.0", "exploration.eps_end=0.1")
-    tr = make_trainer(cfg, "ca-vdn")
-    state, m = tr.run_chunk(tr.init_batch([0]), 0, 60)
-    eps = np.asarray(m["epsilon"])[:, 0]
-    np.testing.assert_allclose(eps[:21], 1.0 - 0.9 * np.arange(21) / 20, rtol=1e-6)
-    np.testing.assert_allclose(eps[21:31], 0.1, rtol=1e-6)
-    fired = np.flatnonzero(np.asarray(m["trigger_fired"])[:, 0])
+def test_epsilon_decays_linearly_and_resets_at_detection(learn_run):
+    _, m = learn_run("ca-vdn", (0,), 45)  # eps 1.0 -> 0.05 over 20 episodes
+    eps = m["epsilon"][:, 0]
+    np.testing.assert_allclose(eps[:21], 1.0 - 0.95 * np.arange(21) / 20, rtol=1e-6)
+    np.testing.assert_allclose(eps[21:31], 0.05, rtol=1e-6)
+    fired = np.flatnonzero(m["trigger_fired"][:, 0])
     assert fired.tolist() == [30]  # oracle: the scheduled malfunction episode
     np.testing.assert_allclose(eps[31], 1.0)  # the schedule restarts after the detection
-    np.testing.assert_allclose(eps[41], 1.0 - 0.9 * 10 / 20, rtol=1e-6)
+    np.testing.assert_allclose(eps[41], 1.0 - 0.95 * 10 / 20, rtol=1e-6)
     # CA: the relational network switches to Fig. 1(c) after the detection, VDN's does not.
-    w = np.asarray(m["relation_weights"])[:, 0]
+    w = m["relation_weights"][:, 0]
     np.testing.assert_array_equal(w[30], np.eye(4))
     np.testing.assert_array_equal(w[31], RelationalNetwork.support(4, ["agent_3"]).weights)
-    assert np.asarray(m["malfunctioning"])[29, 0].tolist() == [False] * 4
-    assert np.asarray(m["malfunctioning"])[30, 0].tolist() == [False, False, False, True]
+    assert m["malfunctioning"][29, 0].tolist() == [False] * 4
+    assert m["malfunctioning"][30, 0].tolist() == [False, False, False, True]
 
 
 def test_keep_total_weight_rescales_the_support_network_after_the_detection():
@@ -137,20 +135,20 @@ def test_keep_total_weight_rescales_the_support_network_after_the_detection():
     np.testing.assert_allclose(team, (w[31] @ returns).sum(), rtol=1e-5)
 
 
-def test_plain_variant_resets_exploration_but_keeps_self_interest():
-    tr = make_trainer(tiny_config(), "vdn")
-    _, m = tr.run_chunk(tr.init_batch([0]), 0, 40)
-    w = np.asarray(m["relation_weights"])[:, 0]
+def test_plain_variant_resets_exploration_but_keeps_self_interest(learn_run):
+    _, m = learn_run("vdn", (0,), 45)
+    w = m["relation_weights"][:, 0]
     assert all(np.array_equal(x, np.eye(4)) for x in w)
-    np.testing.assert_allclose(np.asarray(m["epsilon"])[31, 0], 1.0)
+    np.testing.assert_allclose(m["epsilon"][31, 0], 1.0)
 
 
-def test_target_network_syncs_every_k_episodes():
-    tr = make_trainer(tiny_config("learning.target_update_every=5"), "vdn")
-    init = tr.init_batch([0])
+def test_target_network_syncs_every_k_episodes(trainer):
+    tr = trainer("vdn")  # learning.target_update_every = 5
     leaf = lambda tree: np.asarray(jax.tree_util.tree_leaves(tree)[0])  # noqa: E731
-    start = leaf(init.target_params)
-    state, _ = tr.run_chunk(tr.init_batch([0]), 0, 4)
+    start = leaf(tr.init_batch([0]).target_params)
+    state = tr.init_batch([0])
+    for episode in range(4):  # chunks of one episode: one compile
+        state, _ = tr.run_chunk(state, episode, 1)
     np.testing.assert_array_equal(leaf(state.target_params), start)  # not yet
     assert not np.array_equal(leaf(state.params), start)  # but learning happened
     state, _ = tr.run_chunk(state, 4, 1)  # episode 4 ends: (4 + 1) % 5 == 0
@@ -159,11 +157,10 @@ def test_target_network_syncs_every_k_episodes():
     assert not np.array_equal(leaf(state.target_params), leaf(state.params))
 
 
-def test_tests_every_n_episodes_and_nan_elsewhere():
-    tr = make_trainer(tiny_config(), "vdn")
-    _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 25)
-    tested = ~np.isnan(np.asarray(m["test_reward"])[:, 0, 0])
-    assert np.flatnonzero(tested).tolist() == [0, 10, 20]
+def test_tests_every_n_episodes_and_nan_elsewhere(learn_run):
+    _, m = learn_run("vdn", (0,), 45)
+    tested = ~np.isnan(m["test_reward"][:, 0, 0])
+    assert np.flatnonzero(tested).tolist() == [0, 10, 20, 30, 40]
 
 
 def _same(a, b, skip=("loss",)):
@@ -174,22 +171,19 @@ def _same(a, b, skip=("loss",)):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def test_same_seed_is_identical_with_or_without_chunking_or_batching():
-    tr = make_trainer(tiny_config(), "ca-vdn")
-    _, whole = tr.run_chunk(tr.init_batch([0, 1]), 0, 45)
-    state, a = tr.run_chunk(tr.init_batch([0, 1]), 0, 17)
-    state, b = tr.run_chunk(state, 17, 28)
-    chunked = {k: np.concatenate([np.asarray(a[k]), np.asarray(b[k])]) for k in a}
-    _same({k: np.asarray(v) for k, v in whole.items()}, chunked)
-    _, alone = tr.run_chunk(tr.init_batch([1]), 0, 45)
-    _same(
-        {k: np.asarray(v)[:, 1] for k, v in whole.items()},
-        {k: np.asarray(v)[:, 0] for k, v in alone.items()},
-    )
+def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, learn_run, ca_vdn_45):
+    tr = trainer("ca-vdn")
+    whole = ca_vdn_45
+    state, parts = tr.init_batch([0, 1]), []
+    for start in (0, 15, 30):  # three chunks of one length: one compile
+        state, part = tr.run_chunk(state, start, 15)
+        parts.append(part)
+    chunked = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in whole}
+    _same(whole, chunked)
+    _, alone = learn_run("ca-vdn", (1,), 45)  # the one-seed batch of the tests above
+    _same({k: v[:, 1] for k, v in whole.items()}, {k: v[:, 0] for k, v in alone.items()})
     # Different seeds really differ.
-    assert not np.array_equal(
-        np.asarray(whole["train_reward"])[:, 0], np.asarray(whole["train_reward"])[:, 1]
-    )
+    assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
 def test_vdn_learns_the_paper_world_to_near_the_optimum():
@@ -211,3 +205,38 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
     team = np.asarray(m["test_reward"]).sum(-1)[::10]  # (tests, seeds)
     assert np.all(team[0] < -100)
     assert np.all(team[10:].max(axis=0) >= 24 - 4)
+
+
+#: A 45-episode ca-vdn run of ``tiny_config()`` (seeds 0 and 1), recorded with the trainer's
+#: own step loop before acting moved to the one rollout (env/rollout.py): team return and
+#: length per episode, the loss at episodes 0, 10, 20, 30 and 44 of seed 0, and the greedy
+#: team return at each test (every 10 episodes).
+RECORDED_TEAM = [
+    [-82, -74, -31, -37, -67, -98, -35, -53, -3, -174, -147, -121, -118, -75, -126, -117, -148,
+     -85, -202, -400, -400, -383, -271, -285, -227, -285, -400, -179, -400, -341, -348, -25,
+     -182, -122, -260, -125, -95, -122, -141, -237, -157, -124, -178, -89, -52],
+    [-97, -100, -116, -61, -180, -124, -187, -148, -116, -36, -98, -120, -69, -100, 0, -109,
+     -63, -87, -125, -199, -229, -229, -179, -232, -46, -33, -400, -272, -330, -285, -243,
+     -175, -194, -162, -150, -163, -138, -22, -170, -124, -140, -134, -78, -104, -280],
+]  # fmt: skip
+RECORDED_LENGTH = [
+    [25, 25, 12, 9, 16, 24, 11, 25, 5, 23, 23, 25, 25, 16, 25, 21, 25, 24, 25, 25, 25, 25, 25,
+     25, 25, 25, 25, 25, 25, 25, 25, 12, 25, 25, 25, 25, 18, 25, 24, 25, 25, 25, 25, 19, 13],
+    [18, 25, 25, 18, 25, 25, 25, 25, 25, 22, 25, 25, 25, 20, 6, 25, 25, 18, 25, 25, 25, 25, 25,
+     25, 25, 13, 25, 25, 25, 25, 25, 25, 25, 25, 25, 25, 25, 12, 25, 25, 25, 25, 25, 25, 25],
+]  # fmt: skip
+RECORDED_LOSS_0 = [36.832889556884766, 53.3573112487793, 89.65177154541016, 206.27532958984375,
+                   260.675048828125]  # fmt: skip
+RECORDED_TEST = [[-400, -400, -400, -400, -243], [-229, -229, -229, -250, -400]]
+
+
+def test_training_through_the_one_rollout_is_what_it_was(ca_vdn_45):
+    """Acting moved to env.rollout without changing one number of a training run."""
+    m = ca_vdn_45
+    np.testing.assert_array_equal(np.asarray(m["team_reward"]).T, RECORDED_TEAM)
+    np.testing.assert_array_equal(np.asarray(m["episode_length"]).T, RECORDED_LENGTH)
+    np.testing.assert_allclose(
+        np.asarray(m["loss"])[[0, 10, 20, 30, 44], 0], RECORDED_LOSS_0, rtol=1e-5
+    )
+    tests = np.asarray(m["test_reward"]).sum(-1)[::10]
+    np.testing.assert_array_equal(tests.T, RECORDED_TEST)
