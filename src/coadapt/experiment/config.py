@@ -397,4 +397,4 @@ def make_trainer(config: ExperimentConfig, algorithm: str) -> Any:
     schedule = schedule_from(
         [(m.agent, m.type, m.episode) for m in config.malfunctions], params.n_agents
     )
-    return Trainer(spec, params, jnp.asarray(network.weights), schedule)
+    return Trainer(spec, params, jnp.asarray(network.weights), schedule, config.run.chunk_episodes)

@@ -7,11 +7,18 @@ malfunction schedule and the trigger), and ``run_chunk`` (a ``lax.scan`` over ep
 
 Everything is a pure function of ``(config, seed)``: the key of episode ``e`` is
 ``fold_in(seed_key, e)``, so splitting the scan into chunks never changes a result.
+
+Compiled once: the chunk program has one fixed length (``chunk_length``) and takes the number
+of episodes to run as data (the tail is skipped by ``lax.cond``), and it takes the scenario
+(environment, base relational network, malfunction schedule, CA on or off) as arguments, so
+every chunk of every run of one shape (and a base algorithm and its CA- variant) shares one
+compiled program per process (and, with JAX's persistent cache, across processes).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,6 +61,16 @@ class TrainState:
     weights: jax.Array  # (n, n) float32: the relational network in force
     trigger: TriggerState
     key: jax.Array  # the seed's base key
+
+
+@struct.dataclass
+class Scenario:
+    """The data of a run that are arguments of the compiled chunk, not constants in it."""
+
+    env_params: core.EnvParams
+    base_weights: jax.Array  # (n, n) float32
+    schedule: Schedule
+    ca: jax.Array  # () bool: collaborative adaptation on (the CA- variants)
 
 
 @dataclass(frozen=True)
@@ -109,9 +126,13 @@ class Trainer:
         env_params: core.EnvParams,
         base_weights: jax.Array | np.ndarray,
         schedule: Schedule,
+        chunk_length: int = 500,
     ):
         self.spec = s = spec
         self.env_params = env_params
+        #: Whether the relational network switches to support on a firing (a Python bool, or
+        #: a traced one inside the compiled chunk, where it is data).
+        self.ca: bool | jax.Array = s.ca
         self.networks = AgentNetworks(
             s.n_agents, s.obs_dim, rules.N_ACTIONS, s.hidden, s.share_parameters
         )
@@ -124,7 +145,9 @@ class Trainer:
         self.trigger = s.trigger
         self.base_weights = jnp.asarray(base_weights, jnp.float32)
         self.schedule = schedule
-        self._run_chunk = jax.jit(self._chunk, static_argnums=(2,), donate_argnums=(0,))
+        if isinstance(chunk_length, bool) or not isinstance(chunk_length, int) or chunk_length < 1:
+            raise ValueError(f"chunk_length must be an integer >= 1, got {chunk_length!r}")
+        self.chunk_length = chunk_length
 
     # ----- state -------------------------------------------------------------------------
     def init(self, seed: int) -> TrainState:
@@ -331,12 +354,10 @@ class Trainer:
         )
         weights_used = state.weights
         supported = state.supported | (named & fired)
-        if s.ca:
-            # Fig. 1(c): edges toward the detected agents, kept on top of the base network.
-            support = relations.support_matrix(supported, s.support_weight)
-            weights = jnp.maximum(support, self.base_weights)
-        else:
-            weights = state.weights
+        # CA (Fig. 1c): edges toward the detected agents, kept on top of the base network;
+        # ``self.ca`` is data, so a base algorithm and its CA- variant share one program.
+        support = relations.support_matrix(supported, s.support_weight)
+        weights = jnp.where(self.ca, jnp.maximum(support, self.base_weights), state.weights)
         state = dataclasses.replace(
             state,
             trigger=trigger,
@@ -363,17 +384,63 @@ class Trainer:
         }
         return state, metrics
 
-    def _chunk(self, state: TrainState, start: jax.Array, length: int) -> tuple[TrainState, dict]:
-        episodes = start + jnp.arange(length, dtype=jnp.int32)
-
-        def body(batch_state: TrainState, episode: jax.Array) -> tuple:
-            return jax.vmap(self.episode, in_axes=(0, None))(batch_state, episode)
-
-        return jax.lax.scan(body, state, episodes)
+    def scenario(self) -> Scenario:
+        return Scenario(
+            env_params=self.env_params,
+            base_weights=self.base_weights,
+            schedule=self.schedule,
+            ca=jnp.asarray(self.spec.ca, bool),
+        )
 
     def run_chunk(self, state: TrainState, start: int, length: int) -> tuple[TrainState, dict]:
         """Episodes ``start .. start+length-1`` for a batch of seeds. Metrics: (length, seeds, ...).
 
-        ``state`` is donated: do not reuse the argument after the call.
+        Runs the one compiled chunk program (``chunk_length`` episodes, the tail skipped) as
+        often as ``length`` needs. ``state`` is donated: do not reuse the argument after it.
         """
-        return self._run_chunk(state, jnp.int32(start), int(length))
+        program = _chunk_program(_program_spec(self.spec), self.chunk_length)
+        scenario = self.scenario()
+        parts: list[dict] = []
+        done = 0
+        while done < length or not parts:
+            count = min(self.chunk_length, length - done)
+            state, metrics = program(state, jnp.int32(start + done), jnp.int32(count), scenario)
+            parts.append(jax.tree_util.tree_map(lambda x, c=count: x[:c], metrics))
+            done += count
+        if len(parts) == 1:
+            return state, parts[0]
+        return state, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
+
+
+def _program_spec(spec: TrainerSpec) -> TrainerSpec:
+    """What the compiled program depends on: the spec without the algorithm's name and CA
+    switch (those are data, see :class:`Scenario`)."""
+    return dataclasses.replace(spec, algorithm="", ca=False)
+
+
+@functools.cache
+def _chunk_program(spec: TrainerSpec, length: int) -> Any:
+    """The jitted chunk for one program spec and chunk length, shared by every trainer."""
+
+    def chunk(
+        state: TrainState, start: jax.Array, count: jax.Array, scenario: Scenario
+    ) -> tuple[TrainState, dict]:
+        trainer = Trainer(
+            spec, scenario.env_params, scenario.base_weights, scenario.schedule, length
+        )
+        trainer.ca = scenario.ca
+        run_episode = jax.vmap(trainer.episode, in_axes=(0, None))
+
+        def body(batch_state: TrainState, i: jax.Array) -> tuple:
+            episode = start + i
+            shapes = jax.eval_shape(run_episode, batch_state, episode)[1]
+
+            def skip(st: TrainState, _: jax.Array) -> tuple:
+                # Past ``count``: nothing runs (a real branch: ``i`` is not batched).
+                return st, jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+
+            return jax.lax.cond(i < count, run_episode, skip, batch_state, episode)
+
+        return jax.lax.scan(body, state, jnp.arange(length, dtype=jnp.int32))
+
+    return jax.jit(chunk, donate_argnums=(0,))
