@@ -22,9 +22,9 @@ app = typer.Typer(
 
 
 def _register() -> None:
-    from coadapt.cli import env_cmd, reproduce_cmd, sweep_cmd, train_cmd
+    from coadapt.cli import cache_cmd, env_cmd, reproduce_cmd, sweep_cmd, train_cmd
 
-    for module in (env_cmd, train_cmd, reproduce_cmd, sweep_cmd):
+    for module in (env_cmd, train_cmd, reproduce_cmd, sweep_cmd, cache_cmd):
         module.register(app)
 
 
@@ -38,6 +38,9 @@ def fail(message: str) -> None:
 
 
 def main() -> None:
+    from coadapt.experiment import jax_cache
+
+    jax_cache.enable()  # before JAX is imported: this process and its workers use the cache
     try:
         app()
     except CoadaptError as exc:

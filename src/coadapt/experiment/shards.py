@@ -104,6 +104,9 @@ def run_shard(
     stop_after_chunks: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Train ``algorithm`` for ``seeds`` (vmapped) chunk by chunk; returns stacked metrics."""
+    from coadapt.experiment import jax_cache
+
+    jax_cache.enable()
     import jax
 
     from coadapt.experiment.config import make_trainer

@@ -1,0 +1,40 @@
+"""``coadapt cache info|clear``: JAX's persistent compilation cache (see ``experiment.jax_cache``)."""
+
+from __future__ import annotations
+
+import typer
+
+cache_app = typer.Typer(
+    help="The compiled-program cache that lets a repeated run skip its compiles.",
+    no_args_is_help=True,
+)
+
+
+@cache_app.command("info")
+def info() -> None:
+    """Where the cache is, and how many compiled programs it holds."""
+    from coadapt.experiment import jax_cache
+
+    folder = jax_cache.cache_dir()
+    if folder is None:
+        typer.echo(f"compile cache: off ({jax_cache.ENV}=off)")
+        return
+    entries, size = jax_cache.usage(folder)
+    typer.echo(f"compile cache: {folder}: {entries} compiled programs, {size / 2**20:.1f} MiB")
+
+
+@cache_app.command("clear")
+def clear() -> None:
+    """Remove every compiled program from the cache (the next run compiles again)."""
+    from coadapt.experiment import jax_cache
+
+    folder = jax_cache.cache_dir()
+    if folder is None:
+        typer.echo(f"compile cache: off ({jax_cache.ENV}=off); nothing to clear")
+        return
+    removed = jax_cache.clear(folder)
+    typer.echo(f"compile cache: removed {removed} compiled programs from {folder}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(cache_app, name="cache")

@@ -1,0 +1,92 @@
+"""JAX's persistent compilation cache for runs and sweeps, in a per-user folder.
+
+Compiling the trainer costs 10-20 CPU-seconds per process; with the cache a second run of the
+same shapes (any episode count, malfunction schedule or seed set) loads the compiled program
+from disk instead. The folder is, in order:
+
+* ``JAX_COMPILATION_CACHE_DIR`` when it is set (JAX's own variable; the test suite uses it);
+* ``COADAPT_COMPILE_CACHE``: a folder, or ``off`` (also ``0``, ``none``, ``false``) to disable
+  the cache;
+* otherwise ``$XDG_CACHE_HOME/coadapt/jax`` (``~/.cache/coadapt/jax``).
+
+``coadapt cache info`` shows it, ``coadapt cache clear`` empties it. Entries are keyed by JAX on
+the program, the JAX/XLA version, the device and the XLA flags, so a stale entry is never used.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+#: Environment variable: a cache folder, or one of OFF to disable the cache.
+ENV = "COADAPT_COMPILE_CACHE"
+OFF = ("off", "0", "none", "false", "no")
+#: Programs that compile faster than this are not written (JAX's small eager ops).
+MIN_COMPILE_SECONDS = 0.5
+
+
+def cache_dir() -> Path | None:
+    """The folder this process uses, or None when the cache is disabled."""
+    jax_own = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if jax_own:
+        return Path(jax_own)
+    chosen = os.environ.get(ENV, "").strip()
+    if chosen.lower() in OFF:
+        return None
+    if chosen:
+        return Path(chosen).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "coadapt" / "jax"
+
+
+def enable() -> Path | None:
+    """Point JAX at :func:`cache_dir` (before the first compile it should cover).
+
+    Before JAX is imported this sets JAX's environment variables, which worker processes
+    spawned later inherit; after, it updates JAX's config."""
+    folder = cache_dir()
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # an unwritable home: run without the cache rather than fail
+    min_seconds = os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+    if "jax" not in sys.modules:
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
+        os.environ.setdefault(
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(MIN_COMPILE_SECONDS)
+        )
+        return folder
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    if min_seconds is None:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
+    return folder
+
+
+#: The file names of JAX's cache entries (``<key>-cache`` and its ``<key>-atime``).
+_SUFFIXES = ("-cache", "-atime")
+
+
+def _entries(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        return []
+    return [p for p in folder.iterdir() if p.is_file() and p.name.endswith(_SUFFIXES)]
+
+
+def usage(folder: Path) -> tuple[int, int]:
+    """``(compiled programs, bytes)`` in ``folder``."""
+    files = _entries(folder)
+    return sum(p.name.endswith("-cache") for p in files), sum(p.stat().st_size for p in files)
+
+
+def clear(folder: Path) -> int:
+    """Remove JAX's entries from ``folder`` and nothing else (the folder may be one the user
+    named); returns how many compiled programs were removed."""
+    files = _entries(folder)
+    for path in files:
+        path.unlink(missing_ok=True)
+    return sum(p.name.endswith("-cache") for p in files)
