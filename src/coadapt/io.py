@@ -30,8 +30,13 @@ def _current_umask() -> int:
 _UMASK = _current_umask()
 
 
-def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]) -> Path:
-    """Call ``write(handle)`` on a temp file beside ``path``, then move it into place."""
+def atomic_write(
+    path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any], *, exclusive: bool = False
+) -> Path:
+    """Call ``write(handle)`` on a temp file beside ``path``, then move it into place.
+
+    ``exclusive``: only if ``path`` does not exist yet (``FileExistsError`` otherwise, and
+    nothing is written): the file is linked into place, which fails on an existing name."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -42,7 +47,11 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
+        if exclusive:
+            os.link(tmp_name, target)
+            os.unlink(tmp_name)
+        else:
+            os.replace(tmp_name, target)
     except BaseException:
         # Never leave the temp file behind, whatever went wrong.
         Path(tmp_name).unlink(missing_ok=True)
@@ -60,18 +69,26 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def write_npz(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray]) -> Path:
-    """An uncompressed ``.npz`` of ``arrays``, atomically."""
+def write_npz(
+    path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray], *, exclusive: bool = False
+) -> Path:
+    """An uncompressed ``.npz`` of ``arrays``, atomically (``exclusive``: see atomic_write)."""
     buffer = io.BytesIO()
     np.savez(buffer, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
-    return atomic_write_bytes(path, buffer.getvalue())
+    data = buffer.getvalue()
+    return atomic_write(path, lambda handle: handle.write(data), exclusive=exclusive)
 
 
 def write_npz_with_meta(
-    path: str | os.PathLike[str], meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]
+    path: str | os.PathLike[str],
+    meta: Mapping[str, Any],
+    arrays: Mapping[str, np.ndarray],
+    *,
+    exclusive: bool = False,
 ) -> Path:
     """``arrays`` plus ``meta`` as a JSON string under the key ``meta``, atomically."""
-    return write_npz(path, {"meta": np.array(json.dumps(dict(meta), sort_keys=True)), **arrays})
+    arrays = {"meta": np.array(json.dumps(dict(meta), sort_keys=True)), **arrays}
+    return write_npz(path, arrays, exclusive=exclusive)
 
 
 def write_parquet(path: str | os.PathLike[str], frame: pd.DataFrame) -> Path:

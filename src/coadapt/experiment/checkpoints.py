@@ -93,10 +93,12 @@ def save_checkpoint(
     meta: Mapping[str, Any],
     state_leaves: Sequence[np.ndarray],
     metrics: Mapping[str, np.ndarray],
+    *,
+    exclusive: bool = False,
 ) -> None:
     arrays = {f"state/{i}": leaf for i, leaf in enumerate(state_leaves)}
     arrays.update({f"metrics/{k}": v for k, v in metrics.items()})
-    write_npz_with_meta(path, meta, arrays)
+    write_npz_with_meta(path, meta, arrays, exclusive=exclusive)
 
 
 def load_checkpoint(path: Path) -> tuple[dict[str, Any], list[np.ndarray], dict[str, np.ndarray]]:
@@ -111,8 +113,11 @@ def load_checkpoint(path: Path) -> tuple[dict[str, Any], list[np.ndarray], dict[
     return meta, leaves, metrics
 
 
-def save_params_snapshot(path: Path, meta: Mapping[str, Any], params: Sequence[np.ndarray]) -> None:
-    write_npz_with_meta(path, meta, {f"params/{i}": p for i, p in enumerate(params)})
+def save_params_snapshot(
+    path: Path, meta: Mapping[str, Any], params: Sequence[np.ndarray], *, exclusive: bool = False
+) -> None:
+    arrays = {f"params/{i}": p for i, p in enumerate(params)}
+    write_npz_with_meta(path, meta, arrays, exclusive=exclusive)
 
 
 def load_params_snapshot(path: Path) -> tuple[dict[str, Any], list[np.ndarray]]:

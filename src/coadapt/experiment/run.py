@@ -15,6 +15,7 @@ from pathlib import Path
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.engines import Engine, LocalEngine, ShardJob, ShardOutcome, plan_jobs
 from coadapt.experiment.outputs import results_from_checkpoints, write_outputs
+from coadapt.experiment.prefix import fork_order
 from coadapt.experiment.progress import ProgressDisplay, stderr_console
 from coadapt.experiment.provenance import config_text
 from coadapt.experiment.rundir import check_out_dir, effective_workers, resume_point
@@ -76,6 +77,7 @@ def run_experiment(
         # Workers without the driver's disk rerun only the shards that have not finished.
         if engine.shares_disk or start.get((job.algorithm, job.seeds), 0) < config.episodes
     ]
+    jobs = fork_order(jobs, n_workers)  # a CA- shard resumes from its base's shared prefix
     began = time.perf_counter()
     if not finished:
         engine.start()  # before anything is written: a bad address leaves no trace

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from coadapt.errors import CoadaptError
+from coadapt.experiment import prefix
 from coadapt.experiment.checkpoints import (
     check_fingerprint,
     config_fingerprint,
@@ -119,7 +120,8 @@ def run_shard(
     done = 0
     collected: dict[str, list[np.ndarray]] = {}
     ckpt = Path(checkpoint) if checkpoint else None
-    if ckpt is not None and resume and ckpt.exists():
+    # A fork (experiment/prefix.py) is this shard's own checkpoint, written by its base.
+    if ckpt is not None and ckpt.exists() and (resume or prefix.fork_file(ckpt)):
         meta, saved, metrics = load_checkpoint(ckpt)
         check_fingerprint(meta, fingerprint, ckpt, seeds=seeds)
         if len(saved) != len(leaves) or any(
@@ -131,6 +133,16 @@ def run_shard(
         state = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in saved])
         done = int(meta["episodes_done"])
         collected = {k: [v] for k, v in metrics.items()}
+    fork = prefix.PrefixFork(
+        config,
+        algorithm,
+        ckpt,
+        np.asarray(trainer.base_weights),
+        {"fingerprint": fingerprint, "seeds": seeds, "n_leaves": len(leaves)},
+    )
+    if done:
+        fired = bool(collected and np.concatenate(collected["trigger_fired"]).any())
+        fork.observe(done, fired, saved, {k: np.concatenate(v) for k, v in collected.items()})
     total = config.episodes
     chunk = config.run.chunk_episodes
     # Chunks also end at each scheduled malfunction episode, where the online parameters are
@@ -157,12 +169,13 @@ def run_shard(
                 "episodes_done": done,
                 "n_leaves": len(leaves),
             }
-            save_checkpoint(
-                ckpt, meta, [np.asarray(x) for x in jax.tree_util.tree_leaves(state)], merged
-            )
+            host_leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+            save_checkpoint(ckpt, meta, host_leaves, merged)
+            fork.observe(done, bool(host["trigger_fired"].any()), host_leaves, merged)
             if done in boundaries:
                 params = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
                 save_params_snapshot(snapshot_path(ckpt, done), meta, params)
+                fork.snapshot(done, params)
         if report is not None:
             tests = host["test_reward"].sum(axis=-1)  # team test reward per (episode, seed)
             tested = tests[~np.isnan(tests)]
@@ -223,7 +236,7 @@ def train(
     config_json = json.dumps(config.model_dump(mode="json"))
     root = Path(checkpoint_dir) if checkpoint_dir is not None else None
     algos = list(algorithms or config.algorithms)
-    jobs = plan_jobs(config_json, shards, algos, root, resume=resume)
+    jobs = prefix.fork_order(plan_jobs(config_json, shards, algos, root, resume=resume), n_workers)
     outcomes: dict[str, ShardOutcome] = {}
     start = time.perf_counter()
     LocalEngine(n_workers, in_process=len(shards) == 1).run(

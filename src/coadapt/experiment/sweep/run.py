@@ -16,7 +16,9 @@ from coadapt.experiment.checkpoints import (
     load_shard_result,
     save_shard_result,
 )
+from coadapt.experiment.prefix import fork_order
 from coadapt.experiment.rundir import FolderKind, guard_out_dir
+from coadapt.experiment.shards import worker_count
 from coadapt.experiment.sweep.spec import Cell, Sweep
 from coadapt.experiment.sweep.store import (
     INDEX_JSON,
@@ -195,6 +197,8 @@ def run_sweep(
             )
             for s in pending
         ]
+        # A CA- shard resumes from its base's shared prefix (experiment/prefix.py).
+        jobs = fork_order(jobs, worker_count(getattr(engine, "workers", None), len(jobs) or 1))
         failed: list[str] = []
         ran = 0
         shard_seconds = 0.0
