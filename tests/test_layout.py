@@ -10,7 +10,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "coadapt"
 #: The longest a source file may be.
 MAX_LINES = 500
 #: Over the limit today, to be split by their owner (issue 10, part 1); this list only shrinks.
-KNOWN_LONG = {"env/solver.py"}
+KNOWN_LONG: set[str] = set()
 
 
 def test_the_report_layer_imports_neither_jax_nor_the_experiment() -> None:

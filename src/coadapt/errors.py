@@ -1,6 +1,13 @@
-"""The one exception type that user-facing code raises for bad input."""
+"""The exception types that user-facing code raises for bad input and failed runs.
+
+Every one is a :class:`CoadaptError`: the CLI prints its one-line message to stderr without a
+traceback and exits with status 2; the Python API raises it as is.
+"""
 
 from __future__ import annotations
+
+import errno
+import os
 
 
 class CoadaptError(ValueError):
@@ -8,3 +15,49 @@ class CoadaptError(ValueError):
 
     The CLI prints it to stderr without a traceback and exits with status 2.
     """
+
+
+class ConfigError(CoadaptError):
+    """An experiment config that does not validate (a key, a type, a value, a schedule)."""
+
+
+class RunFolderError(CoadaptError):
+    """An ``--out`` folder that cannot be used: not a run, not empty, locked, not writable."""
+
+
+class ShardFailed(CoadaptError):
+    """A shard of a run failed: its worker died, or training stopped (see the message)."""
+
+
+class NonFiniteError(ShardFailed):
+    """Training produced a non-finite loss or Q-value (the numerical guard)."""
+
+
+class SolverBudgetError(CoadaptError):
+    """The exact solver ran out of its state or time budget."""
+
+
+def os_error_message(exc: OSError | UnicodeError, what: str | None = None) -> str:
+    """One line for a file-system error, naming the path and a fix."""
+    if isinstance(exc, UnicodeError):
+        return f"{what or 'a file'} is not UTF-8 text ({type(exc).__name__}); give a text file"
+    name = exc.filename if exc.filename is not None else what
+    path = repr(os.fsdecode(name)) if name is not None else "a path"
+    code = exc.errno
+    if isinstance(exc, PermissionError) or code in (errno.EACCES, errno.EPERM, errno.EROFS):
+        fix = "permission denied (or a read-only file system); choose a place you can write to"
+    elif isinstance(exc, IsADirectoryError):
+        fix = "is a folder; give a file"
+    elif isinstance(exc, NotADirectoryError):
+        fix = "a part of this path is a file, not a folder; choose another path"
+    elif isinstance(exc, FileNotFoundError):
+        fix = "no such file or folder; check the path"
+    elif isinstance(exc, FileExistsError):
+        fix = "already exists and is in the way; choose another path"
+    elif code == errno.ENAMETOOLONG:
+        fix = "a name in this path is too long; choose a shorter one"
+    elif code == errno.ENOSPC:
+        fix = "the disk is full; free some space, then rerun (with --resume for a run)"
+    else:
+        fix = f"{exc.strerror or type(exc).__name__}"
+    return f"{path}: {fix}"

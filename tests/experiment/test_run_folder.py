@@ -17,6 +17,7 @@ from coadapt.errors import CoadaptError
 from coadapt.experiment import (
     analysis,
     checkpoints,
+    manifest,
     optimum,
     outputs,
     progress,
@@ -33,24 +34,42 @@ TINY = load_config(preset="tiny")
 
 def test_a_nonempty_out_dir_is_refused_without_resume_or_force(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("mine")
-    with pytest.raises(CoadaptError, match=r"not empty.*--resume.*--force"):
+    with pytest.raises(CoadaptError, match=r"not empty and holds no coadapt run") as info:
         run.run_experiment(TINY, tmp_path, show_progress=False)
+    assert "--force" not in str(info.value)  # never advise deleting a folder that is not a run
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
     with pytest.raises(CoadaptError, match="no config.toml"):
         run.run_experiment(TINY, tmp_path, resume=True, show_progress=False)
     with pytest.raises(CoadaptError, match="exclude each other"):
         run.run_experiment(TINY, tmp_path, resume=True, force=True, show_progress=False)
-
-
-def test_force_removes_only_what_a_run_writes(tmp_path: Path) -> None:
-    for name in ("config.toml", "table.csv", "report.html", "evaluation.csv"):
-        (tmp_path / name).write_text("old")
-    (tmp_path / "checkpoints" / "vdn").mkdir(parents=True)
-    (tmp_path / "checkpoints" / "vdn" / "seeds-0-1.npz").write_text("old")
-    (tmp_path / "figures").mkdir()
-    (tmp_path / "notes.txt").write_text("mine")
-    rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    with pytest.raises(CoadaptError, match="no manifest.json"):
+        run.run_experiment(TINY, tmp_path, force=True, show_progress=False)
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+
+
+def _fake_run(folder: Path) -> list[Path]:
+    """A run folder as a run leaves it: its files, all listed in its manifest."""
+    files = [folder / n for n in ("config.toml", "table.csv", "report.html", "evaluation.csv")]
+    files += [folder / "checkpoints" / "vdn" / "seeds-0-1.npz", folder / "figures" / "table.png"]
+    for path in files:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("old")
+    manifest.record(folder, [*files, folder / "metrics.parquet"])  # listed, not yet written
+    return files
+
+
+def test_force_removes_only_what_the_manifest_lists(tmp_path: Path) -> None:
+    files = _fake_run(tmp_path)
+    # A write cut short by kill -9 leaves a temp file beside a listed file: the run's own too.
+    (tmp_path / "checkpoints" / "vdn" / ".seeds-0-1.npz.a1b2c3d4.tmp").write_text("partial")
+    rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert list(tmp_path.iterdir()) == []
+    # Anything else in the folder: refused, named, and nothing is deleted.
+    files = _fake_run(tmp_path)
+    (tmp_path / "figures" / "my-plot.png").write_text("mine")
+    with pytest.raises(CoadaptError, match=r"holds 'figures/my-plot.png', which no coadapt run"):
+        rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert all(p.read_text() == "old" for p in files)
 
 
 def test_resume_refuses_a_folder_of_another_config(tmp_path: Path) -> None:
@@ -87,11 +106,10 @@ def test_malfunction_schedule_helpers() -> None:
         overrides=[
             "malfunctions=[{agent='agent_3', type='immobile', episode=150},"
             " {agent='agent_1', type='one-way:up', episode=100},"
-            " {agent='agent_3', type='none', episode=200},"
-            " {agent='agent_0', type='immobile', episode=500}]"
+            " {agent='agent_3', type='none', episode=200}]"
         ],
     )
-    assert schedule.malfunction_episode(config) == 100  # agent_0's at 500 never happens
+    assert schedule.malfunction_episode(config) == 100
     assert schedule.malfunctions_in_force(config, 99) == {}
     assert schedule.malfunctions_in_force(config, 160) == {
         "agent_3": "immobile",
@@ -108,7 +126,7 @@ class _FakeSolver:
     def __init__(self) -> None:
         self.calls: list[np.ndarray] = []
 
-    def __call__(self, params: object, weights: object = None) -> SimpleNamespace:
+    def __call__(self, params: object, weights: object = None, **budget: object) -> SimpleNamespace:
         kind = np.asarray(params.malfunctions.kind)  # type: ignore[attr-defined]
         self.calls.append(kind)
         returns = tuple(4.0 if k == rules.IMMOBILE else 6.0 for k in kind)
@@ -142,7 +160,7 @@ def test_optimal_returns_solve_the_world_without_and_with_its_malfunction(
     assert optimum.optimal_returns(erratic) is None
     assert len(fake.calls) == 2
 
-    def too_large(params: object, weights: object = None) -> None:
+    def too_large(params: object, weights: object = None, **budget: object) -> None:
         raise CoadaptError("too large for the exact solver")
 
     monkeypatch.setattr(solver, "solve", too_large)
@@ -154,7 +172,7 @@ def test_optimal_returns_solve_the_world_without_and_with_its_malfunction(
 def test_progress_aggregates_shards_into_one_line_per_tenth() -> None:
     buffer = io.StringIO()
     console = Console(file=buffer, width=200, force_terminal=False)
-    config = load_config(preset="tiny", overrides=["seeds=3", "episodes=100"])
+    config = load_config(preset="tiny", overrides=["seeds=3", "episodes=100", "malfunctions=[]"])
     display = progress.ProgressDisplay(config, [[0, 1], [2]], console=console)
     with display:
 
@@ -184,7 +202,7 @@ def test_progress_aggregates_shards_into_one_line_per_tenth() -> None:
 def test_progress_bars_on_a_terminal_show_speed_and_reward() -> None:
     buffer = io.StringIO()
     console = Console(file=buffer, width=160, force_terminal=True, color_system=None)
-    config = load_config(preset="tiny", overrides=["episodes=100"])
+    config = load_config(preset="tiny", overrides=["episodes=100", "malfunctions=[]"])
     display = progress.ProgressDisplay(config, [[0], [1]], {("vdn", (0,)): 50}, console=console)
     with display:
         assert display.progress.tasks[0].completed == 25  # resumed: shard 0 had 50 of 100

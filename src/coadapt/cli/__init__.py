@@ -10,7 +10,7 @@ import sys
 
 import typer
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, os_error_message
 
 app = typer.Typer(
     name="coadapt",
@@ -42,8 +42,10 @@ def main() -> None:
         app()
     except CoadaptError as exc:
         fail(str(exc))
-    except FileNotFoundError as exc:
-        fail(f"{exc.filename or exc}: no such file; check the path")
+    except (OSError, UnicodeError) as exc:
+        # Whatever the file system refuses (a read-only --out, a path below a file, a name too
+        # long, a binary file read as text): one line, never a traceback.
+        fail(os_error_message(exc))
     except KeyboardInterrupt:
         typer.echo("coadapt: interrupted", err=True)
         sys.exit(130)

@@ -9,7 +9,7 @@ import typer
 from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 
 __all__ = ["CONNECT_TIMEOUT", "MAX_RETRIES", "Address", "ConnectTimeout", "EngineName"]
-__all__ += ["GpusPerShard", "MaxRetries"]
+__all__ += ["GpusPerShard", "MaxRetries", "Retries"]
 
 EngineName = Annotated[
     str, typer.Option("--engine", help="local (processes) or ray (one Ray task per shard).")
@@ -30,4 +30,12 @@ MaxRetries = Annotated[
 ]
 ConnectTimeout = Annotated[
     float, typer.Option("--connect-timeout", help="Seconds to wait for the Ray cluster's port.")
+]
+Retries = Annotated[
+    int,
+    typer.Option(
+        "--retries",
+        help="Local engine: times to rerun the unfinished shards, from their checkpoints, when "
+        "a worker process dies (0: stop and say --resume).",
+    ),
 ]

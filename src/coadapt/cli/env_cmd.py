@@ -42,11 +42,18 @@ def layout_spec(text: str) -> str:
     if text in PRESETS:
         return text
     try:
-        is_file = Path(text).is_file()
+        is_file, is_dir = Path(text).is_file(), Path(text).is_dir()
     except (OSError, ValueError):  # not a usable file name, e.g. far too long
-        is_file = False
+        is_file = is_dir = False
+    if is_dir:
+        raise CoadaptError(
+            f"--layout {text!r} is a folder; give a layout file, a preset or a text layout"
+        )
     if is_file:
-        return Path(text).read_text()
+        try:
+            return Path(text).read_bytes().decode("utf-8")
+        except UnicodeDecodeError:
+            raise CoadaptError(f"--layout file {text!r} is not UTF-8 text") from None
     return text.replace("\\n", "\n").replace("/", "\n")
 
 
@@ -187,6 +194,9 @@ def solve(
     max_states: int | None = typer.Option(
         None, "--max-states", help="Give up past this many expanded states."
     ),
+    max_seconds: float | None = typer.Option(
+        None, "--max-seconds", help="Give up after this many seconds of search."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
     color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
 ) -> None:
@@ -204,8 +214,16 @@ def solve(
     limit = solver.DEFAULT_MAX_STATES if max_states is None else max_states
     if limit < 1:
         raise CoadaptError(f"--max-states must be at least 1, got {limit}")
+    if max_seconds is not None and not max_seconds > 0:
+        raise CoadaptError(f"--max-seconds must be a positive number, got {max_seconds}")
+
+    def progress(states: int, seconds: float) -> None:
+        typer.echo(f"searching: {states} states expanded in {seconds:.0f} s", err=True)
+
     began = time.perf_counter()
-    solution = solver.solve(params, network, max_states=limit)
+    solution = solver.solve(
+        params, network, max_states=limit, max_seconds=max_seconds, progress=progress
+    )
     seconds = time.perf_counter() - began
     if as_json:
         typer.echo(json.dumps(solution_json(solution)))

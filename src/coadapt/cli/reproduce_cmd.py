@@ -21,6 +21,7 @@ from coadapt.cli.engine_options import (
     EngineName,
     GpusPerShard,
     MaxRetries,
+    Retries,
 )
 from coadapt.errors import CoadaptError
 from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
@@ -62,15 +63,13 @@ def preset_config(
             )
         for spec in data["malfunctions"]:
             spec["episode"] = malfunction_at
-    config = validate(data)
-    late = [m.episode for m in config.malfunctions if m.episode >= config.episodes]
-    if late:
-        raise CoadaptError(
-            f"the malfunction at episode {late[0]} is not before the end of training "
-            f"({config.episodes} episodes); give --malfunction-at below {config.episodes} or "
-            "more --episodes"
-        )
-    return config
+    # The config's own validation refuses a malfunction past the end of training.
+    try:
+        return validate(data)
+    except CoadaptError as exc:
+        if malfunction_at is not None and ".episode:" in str(exc):
+            raise CoadaptError(f"--malfunction-at {malfunction_at}: {exc}") from None
+        raise
 
 
 def _console() -> Console:
@@ -129,6 +128,7 @@ def run_and_report(
     gpus_per_shard: float = 0.0,
     max_retries: int = MAX_RETRIES,
     connect_timeout: float = CONNECT_TIMEOUT,
+    retries: int = 0,
 ) -> None:
     """Run ``config`` into ``out`` on the engine named (default: local processes), then print
     the summary."""
@@ -136,6 +136,7 @@ def run_and_report(
     from coadapt.experiment.run import run_experiment
 
     _positive(workers, "--workers")
+    _positive(retries, "--retries", 0)
     runner = None
     if engine != "local" or address is not None:
         runner = make_engine(
@@ -146,7 +147,9 @@ def run_and_report(
             max_retries=max_retries,
             connect_timeout=connect_timeout,
         )
-    run_experiment(config, out, resume=resume, force=force, workers=workers, engine=runner)
+    run_experiment(
+        config, out, resume=resume, force=force, workers=workers, engine=runner, retries=retries
+    )
     print_summary(out)
 
 
@@ -174,6 +177,7 @@ def reproduce(
     gpus_per_shard: GpusPerShard = 0.0,
     max_retries: MaxRetries = MAX_RETRIES,
     connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
+    retries: Retries = 0,
 ) -> None:
     """Reproduce the paper: VDN vs CA-VDN, the green robot immobile mid-training.
 
@@ -184,7 +188,7 @@ def reproduce(
     run_and_report(
         config, target, resume=resume, force=force, workers=workers, engine=engine,
         address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
-        connect_timeout=connect_timeout,
+        connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
 
 

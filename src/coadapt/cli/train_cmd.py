@@ -15,6 +15,7 @@ from coadapt.cli.engine_options import (
     EngineName,
     GpusPerShard,
     MaxRetries,
+    Retries,
 )
 from coadapt.errors import CoadaptError
 
@@ -53,6 +54,7 @@ def train(
     gpus_per_shard: GpusPerShard = 0.0,
     max_retries: MaxRetries = MAX_RETRIES,
     connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
+    retries: Retries = 0,
 ) -> None:
     """Train any experiment config and write the same outputs as `coadapt reproduce`."""
     from coadapt.cli.reproduce_cmd import run_and_report
@@ -65,7 +67,7 @@ def train(
     run_and_report(
         experiment, target, resume=resume, force=force, workers=workers, engine=engine,
         address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
-        connect_timeout=connect_timeout,
+        connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from coadapt.errors import CoadaptError
 from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.optimum import optimal_returns
+from coadapt.experiment.optimum import optimal_returns, unknown_optimum
 from coadapt.experiment.schedule import malfunction_episode, scheduled_malfunctions
 
 if TYPE_CHECKING:
@@ -96,7 +96,8 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
     split = malfunction_episode(config)
     episode = split if split is not None else config.episodes
     optimum = optimal_returns(config)
-    table = table_one(metrics, episode, window=TABLE_WINDOW, optimal=optimum)
+    shown = optimum if optimum is not None else unknown_optimum(config)  # "unknown" rows
+    table = table_one(metrics, episode, window=TABLE_WINDOW, optimal=shown)
     scores = per_run_scores(metrics, episode, TABLE_WINDOW)
     found = detections(metrics, config)
     recovery = pd.DataFrame()

@@ -7,6 +7,7 @@ docs/configuration.md.
 
 from __future__ import annotations
 
+import json
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -15,16 +16,24 @@ from typing import Any, Literal
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, ConfigError, os_error_message
+from coadapt.experiment.config_checks import check_consistent, check_run_name, format_error
 
 # The registry lives in learn/; re-exported for the config's validators and older imports.
 from coadapt.learn.algorithms import ALGORITHMS as ALGORITHMS
 from coadapt.learn.algorithms import MIXERS as MIXERS
 from coadapt.learn.algorithms import algorithm_parts as algorithm_parts
 
+#: Bounds that keep every count a small int32 on the device (and a run's arrays in memory).
+MAX_SEEDS = 10_000
+MAX_SEED = 2**31 - 1 - MAX_SEEDS
+MAX_EPISODES = 100_000_000
+
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Strict: no bool-as-int (``seeds=true``), no float-as-int (``seeds=1e20``), no strings as
+    # numbers; and every float finite (``learning.lr=inf`` would train on NaN losses).
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class EnvConfig(_Section):
@@ -55,8 +64,8 @@ class NetworkConfig(_Section):
     @field_validator("hidden")
     @classmethod
     def _positive(cls, value: tuple[int, ...]) -> tuple[int, ...]:
-        if any(h < 1 for h in value):
-            raise ValueError("every hidden layer needs at least 1 unit")
+        if any(h < 1 or h > 65_536 for h in value):
+            raise ValueError("every hidden layer needs 1 to 65536 units")
         return value
 
 
@@ -73,10 +82,10 @@ class LearningConfig(_Section):
     # the learners from forgetting the optimum (docs/stability.md); `paper-literal` uses 1e-8.
     adam_eps: float = Field(default=1.0, gt=0.0)
     gamma: float = Field(default=0.99, ge=0.0, le=1.0)
-    batch_size: int = Field(default=32, ge=1)
-    updates_per_episode: int = Field(default=10, ge=0)
-    buffer_size: int = Field(default=50_000, ge=1)
-    target_update_every: int = Field(default=200, ge=1)  # episodes (the paper's k)
+    batch_size: int = Field(default=32, ge=1, le=1_000_000)
+    updates_per_episode: int = Field(default=10, ge=0, le=100_000)
+    buffer_size: int = Field(default=50_000, ge=1, le=100_000_000)
+    target_update_every: int = Field(default=200, ge=1, le=MAX_EPISODES)  # episodes (paper's k)
     double_q: bool = False
     # Not in the paper (it says "the squared TD-error"); see docs/stability.md.
     loss: Literal["squared", "huber"] = "squared"
@@ -134,9 +143,9 @@ class RunConfig(_Section):
 class ExperimentConfig(_Section):
     name: str = "experiment"
     algorithms: tuple[str, ...] = ("vdn", "ca-vdn")
-    seeds: int = Field(default=10, ge=1)
-    seed_offset: int = Field(default=0, ge=0)
-    episodes: int = Field(default=25_000, ge=1)
+    seeds: int = Field(default=10, ge=1, le=MAX_SEEDS)
+    seed_offset: int = Field(default=0, ge=0, le=MAX_SEED)
+    episodes: int = Field(default=25_000, ge=1, le=MAX_EPISODES)
     env: EnvConfig = EnvConfig()
     malfunctions: tuple[MalfunctionSpec, ...] = (MalfunctionSpec(),)
     network: NetworkConfig = NetworkConfig()
@@ -156,18 +165,21 @@ class ExperimentConfig(_Section):
         for name in value:
             if name.lower() not in ALGORITHMS:
                 raise ValueError(f"unknown algorithm {name!r}; use one of {', '.join(ALGORITHMS)}")
-        if len(set(value)) != len(value):
-            raise ValueError("an algorithm is listed twice")
-        return tuple(v.lower() for v in value)
+        lowered = tuple(v.lower() for v in value)
+        twice = next((a for i, a in enumerate(lowered) if a in lowered[:i]), None)
+        if twice is not None:
+            raise ValueError(f"algorithm {twice!r} is listed twice; list each algorithm once")
+        return lowered
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, value: str) -> str:
+        check_run_name(value)
+        return value
 
     @model_validator(mode="after")
     def _consistent(self) -> ExperimentConfig:
-        from coadapt.env.core import agent_index
-        from coadapt.env.layouts import get_layout
-
-        layout = get_layout(self.env.layout)
-        for spec in self.malfunctions:
-            agent_index(spec.agent, layout.n_agents)
+        check_consistent(self)
         return self
 
     @property
@@ -186,21 +198,29 @@ def _drop_none(value: Any) -> Any:
     return value
 
 
-def _format_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    key = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    msg = err["msg"]
-    if err["type"] == "extra_forbidden":
-        msg = "unknown key; check the spelling against `coadapt config show paper`"
-    return f"config: {key}: {msg}"
-
-
 def validate(data: dict[str, Any]) -> ExperimentConfig:
-    """A dict to a config; an unknown key, a wrong type or a bad value names the key."""
+    """A dict to a config; an unknown key, a wrong type or a bad value names the key.
+
+    The one validation of a config: ``config validate``, ``train``, ``reproduce``, sweeps and
+    the Python API all come through here (strict types, finite numbers, and the checks across
+    sections of :func:`check_consistent`).
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"a config is a table of keys (a dict, a TOML file or a preset), not "
+            f"{type(data).__name__}; e.g. coadapt.experiment.config.load_config(preset='tiny')"
+        )
     try:
-        return ExperimentConfig.model_validate(data)
+        # JSON mode: TOML's arrays validate as tuples while strict mode still refuses
+        # bool-as-int and numeric strings. (TOML dates become strings and are refused.)
+        text = json.dumps(data, default=str, allow_nan=True)
+        return ExperimentConfig.model_validate_json(text)
     except ValidationError as exc:
-        raise CoadaptError(_format_error(exc)) from None
+        raise ConfigError(format_error(exc)) from None
+    except (TypeError, ValueError, RecursionError) as exc:
+        if isinstance(exc, CoadaptError):
+            raise
+        raise ConfigError(f"config: not a table of TOML values ({exc})") from None
 
 
 def _parse_value(raw: str) -> Any:
@@ -252,12 +272,18 @@ def preset_text(name: str) -> str:
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"config file {str(p)!r} is a folder; give a TOML file")
     if not p.is_file():
-        raise CoadaptError(f"config file {str(p)!r} does not exist; check the path")
+        raise ConfigError(f"config file {str(p)!r} does not exist; check the path")
     try:
-        return tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {str(p)!r} is not UTF-8 text; give a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
-        raise CoadaptError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+        raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"config file: {os_error_message(exc, str(p))}") from None
 
 
 def load_config(

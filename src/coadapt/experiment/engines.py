@@ -24,6 +24,7 @@ import dataclasses
 import multiprocessing as mp
 import os
 import queue as queue_module
+import signal
 import socket
 import sys
 import tempfile
@@ -39,7 +40,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, ShardFailed
 from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 from coadapt.experiment.shards import SINGLE_THREAD_XLA, Progress, worker_count
 
@@ -179,8 +180,18 @@ def execute_shard(
 
 
 def _execute_reporting(job: ShardJob, events: Any) -> ShardOutcome:
-    """:func:`execute_shard` in a local worker, its chunk events put on a manager queue."""
-    return execute_shard(job, report=None if events is None else events.put)
+    """:func:`execute_shard` in a local worker, its chunk events put on a manager queue (first
+    a ``started`` event with the worker's PID, so that the driver can name a dead worker's
+    shard). A dead queue (its manager killed) stops the events, never the shard."""
+
+    def put(event: dict[str, Any]) -> None:
+        try:
+            events.put(event)
+        except (OSError, EOFError):
+            pass
+
+    put({"started": job.shard_id, "pid": os.getpid()})
+    return execute_shard(job, report=put)
 
 
 def error_text(exc: BaseException) -> str:
@@ -206,15 +217,26 @@ def _child_env(single_thread: bool) -> Iterator[None]:
 
 class LocalEngine:
     """Shards in spawned, single-threaded worker processes on this machine, or (``in_process``)
-    one after another in the driver's own process."""
+    one after another in the driver's own process.
+
+    A worker that dies (``kill -9``, the out-of-memory killer) breaks the pool: the other
+    workers are stopped, and the dead worker's shard fails with a message naming it and
+    ``--resume``; with ``retries`` the unfinished shards first run again, in a fresh pool, from
+    their last checkpoints.
+    """
 
     name = "local"
     shares_disk = True
 
-    def __init__(self, workers: int | None = None, *, in_process: bool = False):
+    def __init__(
+        self, workers: int | None = None, *, in_process: bool = False, retries: int = 0
+    ) -> None:
         worker_count(workers, 1)  # refuses a negative count
+        if retries < 0:
+            raise CoadaptError(f"--retries must be 0 or more, got {retries}")
         self.workers = workers or None
         self.in_process = in_process
+        self.retries = retries
 
     def start(self) -> None:
         pass
@@ -235,30 +257,59 @@ class LocalEngine:
                     outcome = _failed(job, error_text(exc), exc)
                 on_result(outcome)
             return
-        n = worker_count(self.workers, len(jobs))
         single = all(job.single_thread_xla for job in jobs)
-        with _child_env(single), _progress_queue(progress) as events:
-            self._run_pool(jobs, on_result, n, events)
+        pending = list(jobs)
+        for attempt in range(self.retries + 1):
+            tracker = _Tracker(progress)
+            n = worker_count(self.workers, len(pending))
+            with _child_env(single), _progress_queue(tracker) as events:
+                lost = self._run_pool(pending, on_result, n, events, tracker)
+            if not lost:
+                return
+            dead = lost[0]
+            if attempt == self.retries:
+                for outcome in lost:
+                    on_result(outcome)
+                return
+            stderr_line(
+                f"coadapt: {dead.error}; retrying the unfinished shards "
+                f"({attempt + 1} of {self.retries})"
+            )
+            unfinished = {o.shard_id for o in lost}
+            # This run's own checkpoints are valid: the retry continues from them.
+            pending = [
+                dataclasses.replace(job, resume=job.checkpoint is not None)
+                for job in pending
+                if job.shard_id in unfinished
+            ]
 
-    def _run_pool(self, jobs: Sequence[ShardJob], on_result: OnResult, n: int, events: Any) -> None:
+    def _run_pool(
+        self,
+        jobs: Sequence[ShardJob],
+        on_result: OnResult,
+        n: int,
+        events: Any,
+        tracker: _Tracker,
+    ) -> list[ShardOutcome]:
+        """Run ``jobs``; returns the outcomes lost to a dead worker (the dead one's first)."""
         pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
+        broken: list[ShardJob] = []
         try:
             futures: dict[Future[ShardOutcome], ShardJob] = {
                 pool.submit(_execute_reporting, job, events): job for job in jobs
             }
             remaining = set(futures)
             while remaining:
-                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                done, remaining = wait(remaining, timeout=1.0, return_when=FIRST_COMPLETED)
+                tracker.watch(pool)  # note a worker's exit code while it can still be told
                 # Completion order within a batch: the submission order, for stable logs.
                 for future in sorted(done, key=lambda f: jobs.index(futures[f])):
                     job = futures[future]
                     try:
                         outcome = future.result()
                     except BrokenProcessPool:
-                        outcome = _failed(
-                            job,
-                            "a worker process died (killed or out of memory); rerun with --resume",
-                        )
+                        broken.append(job)
+                        continue
                     except Exception as exc:
                         outcome = _failed(job, error_text(exc), exc)
                     on_result(outcome)
@@ -266,6 +317,78 @@ class LocalEngine:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
+        if not broken:
+            return []
+        tracker.watch(pool)
+        return tracker.lost(broken)
+
+
+class _Tracker:
+    """Which shard each local worker runs (from the workers' ``started`` events), and which
+    worker died first: what names the shard of a dead worker. Forwards the other events."""
+
+    def __init__(self, progress: Progress | None) -> None:
+        self.progress = progress
+        self.running: dict[int, str] = {}  # worker PID -> shard id
+        self.exits: dict[int, int] = {}  # worker PID -> exit code, in the order seen
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        if "started" in event:
+            self.running[int(event["pid"])] = str(event["started"])
+        elif self.progress is not None:
+            self.progress(event)
+
+    def watch(self, pool: ProcessPoolExecutor) -> None:
+        # The pool's own process table: the one place that knows a worker's exit code.
+        for pid, process in list((getattr(pool, "_processes", None) or {}).items()):
+            code = process.exitcode
+            if code is not None and code != 0 and pid not in self.exits:
+                self.exits[pid] = code
+
+    def lost(self, broken: list[ShardJob]) -> list[ShardOutcome]:
+        time.sleep(0.3)  # let the last started events arrive through the queue
+        # The pool stops the other workers with SIGTERM once one has died: a worker that ended
+        # otherwise (SIGKILL from the OOM killer, a crash) is the one that died first.
+        stopped = -int(signal.SIGTERM)
+        order = sorted(self.exits.items(), key=lambda item: item[1] == stopped)
+        ids = {job.shard_id for job in broken}
+        dead = next(((pid, code) for pid, code in order if self.running.get(pid) in ids), None)
+        dead_shard = self.running.get(dead[0]) if dead else None
+        if dead_shard is None:
+            dead_shard = broken[0].shard_id
+        how = _exit_text(dead[1]) if dead else "died"
+        pid_text = f" (PID {dead[0]})" if dead else ""
+        first = next(job for job in broken if job.shard_id == dead_shard)
+        outcomes = [
+            _failed(
+                first,
+                f"the worker process{pid_text} of shard {dead_shard} {how}; the other workers "
+                "were stopped; rerun with --resume to continue from the last checkpoints",
+            )
+        ]
+        outcomes += [
+            _failed(job, f"stopped: the worker of shard {dead_shard} died; rerun with --resume")
+            for job in broken
+            if job is not first
+        ]
+        for outcome in outcomes:
+            outcome.exception = ShardFailed(f"shard {outcome.shard_id} failed: {outcome.error}")
+        return outcomes
+
+
+def _exit_text(code: int) -> str:
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        hint = ", e.g. by the out-of-memory killer" if -code == signal.SIGKILL else ""
+        return f"was killed ({name}{hint})"
+    return f"exited with status {code}"
+
+
+def stderr_line(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def _failed(job: ShardJob, error: str, exc: BaseException | None = None) -> ShardOutcome:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,26 @@ OUTPUT_FILES = (
     "evaluation.csv",
 )
 OUTPUT_DIRS = ("checkpoints", "figures")
+#: The formats of every figure (report.figures.save_figure's default).
+FIGURE_FORMATS = ("png", "svg")
+
+
+def run_files(out: Path, config: ExperimentConfig, jobs: Sequence[Any]) -> list[Path]:
+    """Every file a run of ``config`` writes into ``out`` (its manifest, for ``--force``):
+    the outputs, the figures, and each job's checkpoint with its malfunction snapshots."""
+    from coadapt.experiment.checkpoints import snapshot_path
+    from coadapt.report.names import algorithm_pairs
+
+    files = [out / name for name in OUTPUT_FILES]
+    stems = ["curves-" + "-".join(pair) for pair in algorithm_pairs(config.algorithms)]
+    for stem in [*stems, "detections", "table"]:
+        files += [out / "figures" / f"{stem}.{fmt}" for fmt in FIGURE_FORMATS]
+    boundaries = {m.episode for m in config.malfunctions if 0 < m.episode < config.episodes}
+    for job in jobs:
+        if job.checkpoint is not None:
+            checkpoint = Path(job.checkpoint)
+            files += [checkpoint, *(snapshot_path(checkpoint, b) for b in sorted(boundaries))]
+    return files
 
 
 def final_network(results: Results, algorithm: str) -> tuple[Any, int, int]:

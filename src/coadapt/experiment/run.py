@@ -14,7 +14,9 @@ from pathlib import Path
 
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.engines import Engine, LocalEngine, ShardJob, ShardOutcome, plan_jobs
-from coadapt.experiment.outputs import results_from_checkpoints, write_outputs
+from coadapt.experiment.manifest import lock_run_folder, record, undo_created
+from coadapt.experiment.optimum import solver_note
+from coadapt.experiment.outputs import results_from_checkpoints, run_files, write_outputs
 from coadapt.experiment.progress import ProgressDisplay, stderr_console
 from coadapt.experiment.provenance import config_text
 from coadapt.experiment.rundir import check_out_dir, effective_workers, resume_point
@@ -31,6 +33,7 @@ def run_experiment(
     workers: int | None = None,
     show_progress: bool = True,
     engine: Engine | None = None,
+    retries: int = 0,
 ) -> Path:
     """Train every algorithm of ``config`` with checkpoints in ``out_dir/checkpoints``, then
     :func:`write_outputs`. Returns the run folder.
@@ -41,31 +44,39 @@ def run_experiment(
     run ends with the same metrics as an uninterrupted one. ``engine`` (default: local
     processes, or this process for one worker) runs the shards; on an engine whose workers do
     not share the disk (Ray) a shard returns its checkpoint files, and an unfinished shard of
-    a resumed run starts over.
+    a resumed run starts over. ``retries``: reruns of a shard whose local worker died.
+
+    The folder is locked for the whole run (:mod:`~.manifest`): a second writer is refused.
     """
     out = Path(out_dir)
-    check_out_dir(out, config, resume, force)
+    # Every check that needs no lock comes first: a refused run writes nothing.
+    check_out_dir(out, config, resume, force, dry=True)
     n_workers = effective_workers(config, workers)
-    start: dict[tuple[str, tuple[int, ...]], int] = {}
-    if resume:
-        kept, start = resume_point(out, config, n_workers)
-        if kept != n_workers and show_progress:
-            stderr_console().print(
-                f"resuming with the run's own seed sharding: {kept} worker(s) instead of "
-                f"{n_workers}"
-            )
-        n_workers = kept
-    shards = shard_seeds(config.seed_list, n_workers)
-    if engine is None:
-        engine = LocalEngine(n_workers, in_process=len(shards) == 1)
-    finished = len(start) == len(config.algorithms) * len(shards) and all(
-        done >= config.episodes for done in start.values()
-    )
-    root = out / "checkpoints"
-    config_json = json.dumps(config.model_dump(mode="json"))
-    jobs = [
-        job
-        for job in plan_jobs(
+    # Known before training: whether the exact optimum can be solved (never hours later).
+    note = solver_note(config, log=_log if show_progress else None)
+    lock, created = lock_run_folder(out)
+    wrote = False
+    try:
+        # Under the lock: a second writer is refused before it can clear or mix the folder.
+        check_out_dir(out, config, resume, force)
+        start: dict[tuple[str, tuple[int, ...]], int] = {}
+        if resume:
+            kept, start = resume_point(out, config, n_workers)
+            if kept != n_workers and show_progress:
+                stderr_console().print(
+                    f"resuming with the run's own seed sharding: {kept} worker(s) instead of "
+                    f"{n_workers}"
+                )
+            n_workers = kept
+        shards = shard_seeds(config.seed_list, n_workers)
+        if engine is None:
+            engine = LocalEngine(n_workers, in_process=len(shards) == 1, retries=retries)
+        finished = len(start) == len(config.algorithms) * len(shards) and all(
+            done >= config.episodes for done in start.values()
+        )
+        root = out / "checkpoints"
+        config_json = json.dumps(config.model_dump(mode="json"))
+        all_jobs = plan_jobs(
             config_json,
             shards,
             config.algorithms,
@@ -73,47 +84,64 @@ def run_experiment(
             resume=resume,
             return_files=not engine.shares_disk,
         )
-        # Workers without the driver's disk rerun only the shards that have not finished.
-        if engine.shares_disk or start.get((job.algorithm, job.seeds), 0) < config.episodes
-    ]
-    began = time.perf_counter()
-    if not finished:
-        engine.start()  # before anything is written: a bad address leaves no trace
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "config.toml", config_text(config))
-        if show_progress:
-            stderr_console().print(
-                f"{config.name}: {', '.join(config.algorithms)}, {config.seeds} seeds x "
-                f"{config.episodes} episodes on {n_workers} worker(s)"
-                + (f" (--engine {engine.name})" if engine.name != "local" else "")
-                + f"; checkpoints in {root}",
-                highlight=False,
-                soft_wrap=True,
+        jobs = [
+            job
+            for job in all_jobs
+            # Workers without the driver's disk rerun only the shards that have not finished.
+            if engine.shares_disk or start.get((job.algorithm, job.seeds), 0) < config.episodes
+        ]
+        began = time.perf_counter()
+        if not finished:
+            engine.start()  # before anything is written: a bad address leaves no trace
+        try:
+            # The manifest first: whatever lands next is known to be the run's own (--force).
+            record(out, run_files(out, config, all_jobs))
+            wrote = True
+            atomic_write_text(out / "config.toml", config_text(config))
+            if show_progress and note:
+                stderr_console().print(note, highlight=False, soft_wrap=True)
+            if show_progress:
+                stderr_console().print(
+                    f"{config.name}: {', '.join(config.algorithms)}, {config.seeds} seeds x "
+                    f"{config.episodes} episodes on {n_workers} worker(s)"
+                    + (f" (--engine {engine.name})" if engine.name != "local" else "")
+                    + f"; checkpoints in {root}",
+                    highlight=False,
+                    soft_wrap=True,
+                )
+            if not finished:
+                # Nothing left to train otherwise: the outputs come from the checkpoints.
+                display = ProgressDisplay(config, shards, start, enabled=show_progress)
+                with display:
+                    _run_jobs(engine, jobs, root, config.episodes, display)
+        finally:
+            if not finished:
+                engine.close()
+        results = results_from_checkpoints(out, config)
+        if not finished:
+            results.wall_seconds = time.perf_counter() - began
+        info = {"workers": str(n_workers), "seed shards": ", ".join(shard_name(s) for s in shards)}
+        if engine.name != "local":
+            info["engine"] = engine.name
+        if finished:
+            info["resumed"] = "training had finished: outputs rewritten from the checkpoints"
+        elif start:
+            info["resumed"] = "; ".join(
+                f"{a} seeds {shard_name(list(s))} from episode {d}"
+                for (a, s), d in sorted(start.items())
             )
-        if not finished:
-            # Nothing left to train otherwise: the outputs come from the checkpoints.
-            display = ProgressDisplay(config, shards, start, enabled=show_progress)
-            with display:
-                _run_jobs(engine, jobs, root, config.episodes, display)
+        write_outputs(results, out, run_info=info)
+    except BaseException:
+        if not wrote:
+            undo_created(out, created)
+        raise
     finally:
-        if not finished:
-            engine.close()
-    results = results_from_checkpoints(out, config)
-    if not finished:
-        results.wall_seconds = time.perf_counter() - began
-    info = {"workers": str(n_workers), "seed shards": ", ".join(shard_name(s) for s in shards)}
-    if engine.name != "local":
-        info["engine"] = engine.name
-    if finished:
-        info["resumed"] = "training had finished: outputs rewritten from the checkpoints"
-    elif start:
-        info["resumed"] = "; ".join(
-            f"{a} seeds {shard_name(list(s))} from episode {d}"
-            for (a, s), d in sorted(start.items())
-        )
-    write_outputs(results, out, run_info=info)
+        lock.release()
     return out
+
+
+def _log(text: str) -> None:
+    stderr_console().print(text, highlight=False, soft_wrap=True)
 
 
 def _run_jobs(

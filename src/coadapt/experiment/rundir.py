@@ -3,12 +3,11 @@ sweeps, and the resume point a run's checkpoints give."""
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, RunFolderError, os_error_message
 from coadapt.experiment.checkpoints import (
     check_fingerprint,
     config_fingerprint,
@@ -16,71 +15,72 @@ from coadapt.experiment.checkpoints import (
     load_checkpoint,
 )
 from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.outputs import OUTPUT_DIRS, OUTPUT_FILES
+from coadapt.experiment.manifest import LOCK, clear_run
 from coadapt.experiment.provenance import config_differences, read_run_config
 from coadapt.experiment.shards import shard_seeds, worker_count
 
 
 def _is_nonempty_dir(path: Path) -> bool:
-    return path.is_dir() and any(path.iterdir())
-
-
-def clear_outputs(out: Path) -> None:
-    """--force: remove what a run writes (never anything else in the folder)."""
-    for name in OUTPUT_FILES:
-        (out / name).unlink(missing_ok=True)
-    for name in OUTPUT_DIRS:
-        if (out / name).is_dir():
-            shutil.rmtree(out / name)
+    # The lock file alone is left by a run refused under its lock: the folder is still empty.
+    return path.is_dir() and any(p.name != LOCK for p in path.iterdir())
 
 
 @dataclass(frozen=True)
 class FolderKind:
     """What an ``--out`` folder holds: a ``run`` (``config.toml``) or a ``sweep``
-    (``index.json``); ``clear`` removes what it writes (``--force``), None where there is no
-    ``--force``."""
+    (``index.json``); ``clear`` removes what it wrote (``--force``), None where there is no
+    ``--force``; ``clear(out, dry=True)`` only checks that it may)."""
 
     what: str
     marker: str
-    clear: Callable[[Path], None] | None = None
+    clear: Callable[[Path, bool], None] | None = None
 
 
-RUN_FOLDER = FolderKind("run", "config.toml", clear_outputs)
+RUN_FOLDER = FolderKind("run", "config.toml", clear_run)
 
 
-def guard_out_dir(out: Path, kind: FolderKind, *, resume: bool, force: bool = False) -> bool:
+def guard_out_dir(
+    out: Path, kind: FolderKind, *, resume: bool, force: bool = False, dry: bool = False
+) -> bool:
     """The one guard of an ``--out`` folder (a run's or a sweep's): never write into a folder
-    of something else, never replace a result without ``--force``. Returns True when ``out``
-    holds a ``kind`` to resume; the caller then checks that it is the same one."""
+    of something else, never replace a result without ``--force``, and ``--force`` deletes only
+    the files a run's manifest lists. Returns True when ``out`` holds a ``kind`` to resume; the
+    caller then checks that it is the same one. ``dry``: check only, delete nothing."""
     if resume and force:
-        raise CoadaptError(
+        raise RunFolderError(
             f"--resume and --force exclude each other: continue the {kind.what} or replace it"
         )
-    if out.exists() and not out.is_dir():
-        raise CoadaptError(f"--out {str(out)!r} is a file; give a folder")
-    if not _is_nonempty_dir(out):
-        return False
+    try:
+        if out.exists() and not out.is_dir():
+            raise RunFolderError(f"--out {str(out)!r} is a file; give a folder")
+        if not _is_nonempty_dir(out):
+            return False
+    except OSError as exc:
+        raise RunFolderError(f"--out: {os_error_message(exc, str(out))}") from None
+    ours = (out / kind.marker).is_file()
     if force and kind.clear is not None:
-        kind.clear(out)
+        kind.clear(out, dry)
         return False
-    replace = ", --force to start over (its results are replaced)" if kind.clear else ""
-    if not resume:
-        raise CoadaptError(
-            f"output folder {str(out)!r} is not empty; add --resume to continue the {kind.what} "
-            f"in it{replace}, or choose another --out"
+    if not ours:
+        raise RunFolderError(
+            f"output folder {str(out)!r} is not empty and holds no coadapt {kind.what} (no "
+            f"{kind.marker}); choose another --out, or an empty folder"
         )
-    if not (out / kind.marker).is_file():
-        raise CoadaptError(
-            f"{str(out)!r} is not empty but holds no coadapt {kind.what} (no {kind.marker}); "
-            "choose another --out"
-            + (f", or --force to write a {kind.what} into it" if kind.clear else "")
+    if not resume:
+        replace = ", --force to replace it" if kind.clear else ""
+        raise RunFolderError(
+            f"output folder {str(out)!r} holds a {kind.what}; add --resume to continue it"
+            f"{replace}, or choose another --out"
         )
     return True
 
 
-def check_out_dir(out: Path, config: ExperimentConfig, resume: bool, force: bool) -> None:
-    """:func:`guard_out_dir` for a run folder; a run being resumed must be of ``config``."""
-    if not guard_out_dir(out, RUN_FOLDER, resume=resume, force=force):
+def check_out_dir(
+    out: Path, config: ExperimentConfig, resume: bool, force: bool, *, dry: bool = False
+) -> None:
+    """:func:`guard_out_dir` for a run folder; a run being resumed must be of ``config``.
+    ``dry``: check only (before the folder is locked), never delete."""
+    if not guard_out_dir(out, RUN_FOLDER, resume=resume, force=force, dry=dry):
         return
     previous = read_run_config(out)
     if config_fingerprint(previous) != config_fingerprint(config):
@@ -88,7 +88,7 @@ def check_out_dir(out: Path, config: ExperimentConfig, resume: bool, force: bool
         shown = "; ".join(changes[:3]) + (
             f"; and {len(changes) - 3} more" if len(changes) > 3 else ""
         )
-        raise CoadaptError(
+        raise RunFolderError(
             f"{str(out)!r} holds a run of another config ({shown}); resume with its options, "
             "use a new --out, or --force to start over"
         )

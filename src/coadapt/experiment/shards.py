@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, NonFiniteError
 from coadapt.experiment.checkpoints import (
     check_fingerprint,
     config_fingerprint,
@@ -140,6 +140,8 @@ def run_shard(
         length = min(chunk, next_stop - done)
         state, metrics = trainer.run_chunk(state, done, length)
         host = {k: np.asarray(v) for k, v in metrics.items()}
+        # Before anything is saved: the last checkpoint stays the last good one.
+        check_finite(algorithm, seeds, done, host, jax.tree_util.tree_leaves(state.params))
         for k, v in host.items():
             collected.setdefault(k, []).append(v)
         done += length
@@ -178,6 +180,37 @@ def run_shard(
         if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
             break
     return {k: np.concatenate(v) for k, v in collected.items()}
+
+
+def check_finite(
+    algorithm: str,
+    seeds: list[int],
+    first_episode: int,
+    metrics: dict[str, np.ndarray],
+    params: list[Any],
+) -> None:
+    """The numerical guard: a non-finite TD loss (so a non-finite Q-value) or parameter stops
+    the shard, naming the algorithm, the seed and the episode (host side, once per chunk)."""
+    loss = metrics.get("loss")
+    bad = ~np.isfinite(loss) if loss is not None else None
+    if bad is not None and bad.any():
+        episode, column = (int(i) for i in np.argwhere(bad.reshape(bad.shape[0], -1))[0])
+        what, at = "TD loss", f"episode {first_episode + episode}"
+    else:
+        column = next(
+            (int(np.argwhere(~np.isfinite(np.asarray(p)).reshape(len(seeds), -1))[0][0])
+             for p in params if not np.isfinite(np.asarray(p)).all()),
+            -1,
+        )  # fmt: skip
+        if column < 0:
+            return
+        last = first_episode + len(next(iter(metrics.values())))
+        what, at = "network parameters", f"episodes {first_episode}..{last - 1}"
+    raise NonFiniteError(
+        f"{algorithm} seed {seeds[column]}: the {what} became non-finite (NaN or inf) at {at}; "
+        f"training stopped and the last good checkpoint (episode {first_episode}) is kept; "
+        "lower learning.lr or set learning.grad_clip_norm, then rerun with --force"
+    )
 
 
 def merge_results(

@@ -289,6 +289,9 @@ def format_table_one(
                 elif interval == "normal":
                     half = t_to_normal_half_width(half, int(row["n"]), confidence)
                 mean = float(row["mean"])
+                if algorithm == OPTIMAL and math.isnan(mean):
+                    cells.append("unknown")  # the exact solver ran out of its budget
+                    continue
                 cells.append(format_interval(mean, mean - half, mean + half, digits, style="pm"))
             columns[f"{PHASE_NAMES[phase].split()[0]}: {algorithm_name(algorithm)}"] = cells
     return pd.DataFrame(columns, index=pd.Index([agent_name(a) for a in agents], name="Agent"))

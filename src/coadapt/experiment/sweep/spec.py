@@ -121,8 +121,13 @@ def shipped_sweep_names() -> list[str]:
 def sweep_source(name_or_path: str | Path) -> tuple[str, str, Path | None]:
     """The text, a label and the folder of a sweep file, or of a shipped sweep by name."""
     path = Path(name_or_path)
+    if path.is_dir():
+        raise CoadaptError(f"sweep file {str(path)!r} is a folder; give a TOML file")
     if path.is_file():
-        return path.read_text(), str(path), path.parent
+        try:
+            return path.read_bytes().decode("utf-8"), str(path), path.parent
+        except UnicodeDecodeError:
+            raise CoadaptError(f"sweep file {str(path)!r} is not UTF-8 text") from None
     name = str(name_or_path)
     shipped = resources.files("coadapt") / "configs" / "sweeps" / f"{name}.toml"
     if "/" not in name and not name.endswith(".toml") and shipped.is_file():

@@ -1,0 +1,172 @@
+"""What a run folder's own files are (its manifest), and the one lock of a run folder.
+
+``manifest.json`` lists, relative to the folder, every file a run writes or is about to write
+(config, outputs, figures, checkpoints, snapshots). ``--force`` deletes only those (and the
+temp files of their atomic writes), and refuses a folder holding anything else: a folder that
+merely looks like a run (a ``config.toml``, a ``figures/``) keeps the user's files.
+
+``.coadapt.lock`` carries an advisory ``flock`` held by the process that trains into the folder
+for the whole run; a second writer is refused with the holder's PID. The kernel drops the lock
+when the holder exits, however it exits (``kill -9`` included), so a stale lock never blocks a
+``--resume``.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import re
+from collections.abc import Iterable
+from pathlib import Path
+from typing import IO
+
+from coadapt.errors import RunFolderError
+from coadapt.io import atomic_write_text
+
+MANIFEST = "manifest.json"
+LOCK = ".coadapt.lock"
+_KIND = "coadapt run manifest"
+# io.atomic_write's temp files: ".<name>.<8 random characters>.tmp" beside the target.
+_TEMP = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+def read_manifest(out: Path) -> set[str] | None:
+    """The files ``out``'s manifest lists (relative POSIX paths), or None without one."""
+    path = out / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeError, ValueError):
+        return None
+    if not isinstance(data, dict) or data.get("kind") != _KIND:
+        return None
+    files = data.get("files")
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        return None
+    return {f for f in files if _inside(f)}
+
+
+def _inside(name: str) -> bool:
+    parts = Path(name).parts
+    return bool(parts) and not Path(name).is_absolute() and ".." not in parts
+
+
+def record(out: Path, paths: Iterable[Path]) -> None:
+    """Add ``paths`` (inside ``out``) to its manifest, atomically. Only the driver calls it."""
+    listed = read_manifest(out) or set()
+    listed |= {p.relative_to(out).as_posix() for p in paths}
+    text = json.dumps({"kind": _KIND, "files": sorted(listed)}, indent=1)
+    atomic_write_text(out / MANIFEST, text + "\n")
+
+
+def foreign_file(out: Path, listed: set[str]) -> str | None:
+    """The first file under ``out`` (sorted) that is not the run's own, or None."""
+    own = listed | {MANIFEST, LOCK}
+    for path in sorted(out.rglob("*")):
+        if path.is_dir() and not path.is_symlink():
+            continue
+        rel = path.relative_to(out).as_posix()
+        if rel in own:
+            continue
+        temp = _TEMP.match(path.name)
+        if temp and (path.parent / temp.group("name")).relative_to(out).as_posix() in own:
+            continue  # a write of coadapt's own cut short (kill -9)
+        return rel
+    return None
+
+
+def clear_run(out: Path, dry: bool = False) -> None:
+    """``--force``: delete the files of the run in ``out``; refuse if anything else is there.
+    ``dry``: only check that it may."""
+    listed = read_manifest(out)
+    if listed is None:
+        raise RunFolderError(
+            f"--force: {str(out)!r} has no {MANIFEST}, so nothing in it is known to be a run's "
+            "own; --force deletes nothing there. Choose another --out (or empty it yourself)"
+        )
+    foreign = foreign_file(out, listed)
+    if foreign is not None:
+        raise RunFolderError(
+            f"--force: {str(out)!r} holds {foreign!r}, which no coadapt run wrote; --force "
+            "deletes only a run's own files: move it away or choose another --out"
+        )
+    if dry:
+        return
+    folders: set[Path] = set()
+    for path in sorted(out.rglob("*"), reverse=True):
+        if path.is_dir() and not path.is_symlink():
+            folders.add(path)
+        elif path.name != LOCK:
+            path.unlink(missing_ok=True)
+    for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
+        if not any(folder.iterdir()):  # only files of the run were in it
+            folder.rmdir()
+
+
+def lock_run_folder(out: Path) -> tuple[RunLock, bool]:
+    """Create ``out`` if needed and take its lock; returns (the lock, whether ``out`` was
+    created). Refused with the holder's PID while another process holds it."""
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(out)
+    try:
+        lock.acquire()
+    except BaseException:
+        undo_created(out, created)
+        raise
+    return lock, created
+
+
+def undo_created(out: Path, created: bool) -> None:
+    """Remove a folder this process created for a run that was refused before writing."""
+    if created:
+        (out / LOCK).unlink(missing_ok=True)
+        try:
+            out.rmdir()
+        except OSError:
+            pass  # something else landed in it meanwhile: keep it
+
+
+class RunLock:
+    """The advisory lock of a run folder (``flock`` on ``.coadapt.lock``), held until
+    :meth:`release` or the process exits."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / LOCK
+        self.handle: IO[str] | None = None
+
+    def acquire(self) -> RunLock:
+        handle = open(self.path, "a+", encoding="utf-8")  # noqa: SIM115 - held for the run
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            handle.close()
+            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise RunFolderError(
+                    f"{str(self.path.parent)!r} is in use by another coadapt process (PID "
+                    f"{holder}); wait for it to finish or stop it, or choose another --out"
+                ) from None
+            raise
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        self.handle = handle
+        return self
+
+    def release(self) -> None:
+        if self.handle is not None:
+            fcntl.flock(self.handle.fileno(), fcntl.LOCK_UN)
+            self.handle.close()
+            self.handle = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
