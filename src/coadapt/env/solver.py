@@ -131,7 +131,8 @@ def solve(
     ``w_ij`` or a :class:`coadapt.relations.RelationalNetwork` (paper eq. 2: agent ``j``'s
     reward counts ``sum_i w_ij`` times). ``max_states`` bounds the expanded states and
     ``max_seconds`` the wall time; past either a :class:`~coadapt.errors.SolverBudgetError` (a
-    CoadaptError) is raised. ``progress(states, seconds)`` is called every two seconds or so. Erratic malfunctions are refused (not deterministic).
+    CoadaptError) is raised. ``progress(states, seconds)`` is called every ten seconds or so.
+    Erratic malfunctions are refused (not deterministic).
 
     Sizes on the paper's world (25 steps): 324 expanded states without malfunction, 156 with
     ``agent_3`` immobile (a few seconds, mostly compilation); under ``support:agent_3`` about

@@ -29,12 +29,13 @@ _LOOKAHEAD = 2
 @dataclass
 class Budget:
     """What one solve may spend, over all its searches: expanded states and wall seconds;
-    ``progress(states, seconds)`` is called about every ``every`` seconds."""
+    ``progress(states, seconds)`` is called about every ``every`` seconds (first after
+    ``every``: a quick solve says nothing)."""
 
     max_states: int
     max_seconds: float | None = None
     progress: Callable[[int, float], None] | None = None
-    every: float = 2.0
+    every: float = 10.0
     visited: int = 0
     began: float = field(default_factory=clock.perf_counter)
     last_report: float = 0.0

@@ -300,8 +300,8 @@ class LocalEngine:
             }
             remaining = set(futures)
             while remaining:
+                tracker.watch(pool)  # the workers, while the pool still lists them
                 done, remaining = wait(remaining, timeout=1.0, return_when=FIRST_COMPLETED)
-                tracker.watch(pool)  # note a worker's exit code while it can still be told
                 # Completion order within a batch: the submission order, for stable logs.
                 for future in sorted(done, key=lambda f: jobs.index(futures[f])):
                     job = futures[future]
@@ -319,7 +319,6 @@ class LocalEngine:
         pool.shutdown(wait=True)
         if not broken:
             return []
-        tracker.watch(pool)
         return tracker.lost(broken)
 
 
@@ -330,7 +329,7 @@ class _Tracker:
     def __init__(self, progress: Progress | None) -> None:
         self.progress = progress
         self.running: dict[int, str] = {}  # worker PID -> shard id
-        self.exits: dict[int, int] = {}  # worker PID -> exit code, in the order seen
+        self.processes: dict[int, Any] = {}  # worker PID -> its multiprocessing Process
 
     def __call__(self, event: dict[str, Any]) -> None:
         if "started" in event:
@@ -339,18 +338,26 @@ class _Tracker:
             self.progress(event)
 
     def watch(self, pool: ProcessPoolExecutor) -> None:
-        # The pool's own process table: the one place that knows a worker's exit code.
+        # The pool's own process table (private, and cleared once the pool breaks): keep the
+        # Process objects, which still tell their exit codes after the pool has dropped them.
         for pid, process in list((getattr(pool, "_processes", None) or {}).items()):
-            code = process.exitcode
-            if code is not None and code != 0 and pid not in self.exits:
-                self.exits[pid] = code
+            self.processes.setdefault(pid, process)
+
+    def exits(self) -> list[tuple[int, int]]:
+        """(PID, exit code) of the workers that have ended abnormally."""
+        found = []
+        for pid, process in self.processes.items():
+            process.join(timeout=1.0)
+            if process.exitcode not in (None, 0):
+                found.append((pid, int(process.exitcode)))
+        return found
 
     def lost(self, broken: list[ShardJob]) -> list[ShardOutcome]:
         time.sleep(0.3)  # let the last started events arrive through the queue
         # The pool stops the other workers with SIGTERM once one has died: a worker that ended
         # otherwise (SIGKILL from the OOM killer, a crash) is the one that died first.
         stopped = -int(signal.SIGTERM)
-        order = sorted(self.exits.items(), key=lambda item: item[1] == stopped)
+        order = sorted(self.exits(), key=lambda item: item[1] == stopped)
         ids = {job.shard_id for job in broken}
         dead = next(((pid, code) for pid, code in order if self.running.get(pid) in ids), None)
         dead_shard = self.running.get(dead[0]) if dead else None

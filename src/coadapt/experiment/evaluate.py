@@ -228,6 +228,8 @@ def render_episode(
             f"{config.seed_list[0]}..{config.seed_list[-1]}"
         )
     target = Path(gif) if gif is not None else out / f"{algorithm}-seed{seed}-{when}.gif"
+    if target.is_dir():
+        raise CoadaptError(f"--gif {str(target)!r} is a folder; give a file name such as run.gif")
     if target.exists() and not force:
         raise CoadaptError(f"{str(target)!r} exists; pass --force to overwrite it or another --gif")
     policies = load_policies(out, algorithm, when, config=config, log=log, seed=seed)

@@ -52,13 +52,13 @@ def run_experiment(
     # Every check that needs no lock comes first: a refused run writes nothing.
     check_out_dir(out, config, resume, force, dry=True)
     n_workers = effective_workers(config, workers)
-    # Known before training: whether the exact optimum can be solved (never hours later).
-    note = solver_note(config, log=_log if show_progress else None)
     lock, created = lock_run_folder(out)
     wrote = False
     try:
         # Under the lock: a second writer is refused before it can clear or mix the folder.
         check_out_dir(out, config, resume, force)
+        # Known before training: whether the exact optimum can be solved (never hours later).
+        note = solver_note(config, log=_log if show_progress else None)
         start: dict[tuple[str, tuple[int, ...]], int] = {}
         if resume:
             kept, start = resume_point(out, config, n_workers)

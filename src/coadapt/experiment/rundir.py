@@ -15,7 +15,7 @@ from coadapt.experiment.checkpoints import (
     load_checkpoint,
 )
 from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.manifest import LOCK, clear_run
+from coadapt.experiment.manifest import LOCK, clear_run, read_manifest
 from coadapt.experiment.provenance import config_differences, read_run_config
 from coadapt.experiment.shards import shard_seeds, worker_count
 
@@ -67,9 +67,11 @@ def guard_out_dir(
             f"{kind.marker}); choose another --out, or an empty folder"
         )
     if not resume:
-        replace = ", --force to replace it" if kind.clear else ""
+        # --force only where a manifest says which files are the run's own.
+        replace = ", --force to replace it" if kind.clear and read_manifest(out) is not None else ""
         raise RunFolderError(
-            f"output folder {str(out)!r} holds a {kind.what}; add --resume to continue it"
+            f"output folder {str(out)!r} is not empty: it holds a {kind.what}; add --resume to "
+            f"continue it"
             f"{replace}, or choose another --out"
         )
     return True

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -206,10 +206,15 @@ def check_finite(
             return
         last = first_episode + len(next(iter(metrics.values())))
         what, at = "network parameters", f"episodes {first_episode}..{last - 1}"
+    kept = (
+        f"the last good checkpoint (episode {first_episode}) is kept"
+        if first_episode
+        else "before its first checkpoint"
+    )
     raise NonFiniteError(
         f"{algorithm} seed {seeds[column]}: the {what} became non-finite (NaN or inf) at {at}; "
-        f"training stopped and the last good checkpoint (episode {first_episode}) is kept; "
-        "lower learning.lr or set learning.grad_clip_norm, then rerun with --force"
+        f"training stopped, {kept}; lower learning.lr or set learning.grad_clip_norm, then "
+        "rerun with --force"
     )
 
 
@@ -246,7 +251,7 @@ def train(
     from coadapt.experiment.engines import LocalEngine, ShardOutcome, plan_jobs
 
     if not isinstance(config, ExperimentConfig):
-        config = validate(dict(config))
+        config = validate(dict(config) if isinstance(config, Mapping) else config)
     seeds = config.seed_list
     n_workers = worker_count(workers if workers is not None else config.run.workers, len(seeds))
     shards = shard_seeds(seeds, n_workers)
