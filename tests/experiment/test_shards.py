@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import load_checkpoint, shard_checkpoint_path, snapshot_path
+from coadapt.experiment.checkpoints import (
+    load_checkpoint,
+    metrics_chunk_path,
+    shard_checkpoint_path,
+    snapshot_path,
+)
 from coadapt.experiment.shards import run_shard, shard_seeds, train
 
 
@@ -50,8 +55,19 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, one_proc
     run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), False, stop_after_chunks=1)
     meta, _, partial = load_checkpoint(ckpt)
     assert meta["episodes_done"] == 20 and partial["train_reward"].shape[0] == 20
+    # Killed again one chunk later: the metrics come back from the appended chunk files.
+    run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), True, stop_after_chunks=1)
+    assert load_checkpoint(ckpt)[2]["train_reward"].shape[0] == 25
     resumed = run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), True)
     _assert_same(one_process.algorithms["ca-vdn"].metrics, resumed)
+    _assert_same(one_process.algorithms["ca-vdn"].metrics, load_checkpoint(ckpt)[2])
+    # Append-only: the checkpoint holds the state; each chunk's metrics are a file of their own.
+    with np.load(ckpt) as data:
+        assert not [k for k in data.files if k.startswith("metrics/")]
+    assert metrics_chunk_path(ckpt, 25).exists()
+    metrics_chunk_path(ckpt, 25).unlink()  # a lost chunk is refused, never silently skipped
+    with pytest.raises(CoadaptError, match="corrupt"):
+        load_checkpoint(ckpt)
     # The chunk that crosses the malfunction ends at it, and the policy there is kept.
     assert snapshot_path(ckpt, 25).exists()
 

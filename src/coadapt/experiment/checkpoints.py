@@ -3,7 +3,11 @@
 Three formats, all ``.npz`` with a JSON ``meta`` entry (written by :mod:`coadapt.io`):
 
 * the shard checkpoint ``checkpoints/<algorithm>/seeds-<a>-<b>.npz``: the full training state
-  (``state/<i>``) and the metrics so far (``metrics/<name>``), rewritten after every chunk;
+  (``state/<i>``), rewritten after every chunk, and the metrics so far: those of the episodes
+  ``[0, s)`` inline (``metrics/<name>``: a fork, experiment/prefix.py, or a resumed shard's
+  first save), then one appended file per chunk, ``seeds-<a>-<b>.metrics-<s>.npz`` for the
+  episodes ``[s, e)``, chained up to ``meta["episodes_done"]`` (a chunk file is written before
+  the checkpoint that counts it, so a kill never leaves a gap; later ones are ignored);
 * its parameter snapshot ``seeds-<a>-<b>.params-ep<M>.npz`` at a malfunction episode ``M``
   (``params/<i>``): the policy "before" for ``evaluate`` and ``render``;
 * a sweep's landed shard result ``<cell>/shards/<algorithm>-seeds-<a>-<b>.npz`` (metrics only).
@@ -96,18 +100,62 @@ def save_checkpoint(
     *,
     exclusive: bool = False,
 ) -> None:
+    """The state and (``metrics``) the inline metrics of the episodes ``[0, s)``."""
     arrays = {f"state/{i}": leaf for i, leaf in enumerate(state_leaves)}
     arrays.update({f"metrics/{k}": v for k, v in metrics.items()})
     write_npz_with_meta(path, meta, arrays, exclusive=exclusive)
 
 
-def load_checkpoint(path: Path) -> tuple[dict[str, Any], list[np.ndarray], dict[str, np.ndarray]]:
-    """Read a shard checkpoint; a truncated or foreign file is refused clearly."""
+def metrics_chunk_path(checkpoint: Path, start: int) -> Path:
+    """The appended metrics of the chunk that starts at episode ``start``."""
+    return checkpoint.with_name(f"{checkpoint.stem}.metrics-{start}.npz")
+
+
+def append_metrics(
+    checkpoint: Path, start: int, end: int, metrics: Mapping[str, np.ndarray]
+) -> None:
+    """One chunk's metrics beside ``checkpoint`` (before the checkpoint that counts them)."""
+    arrays = {f"metrics/{k}": np.asarray(v) for k, v in metrics.items()}
+    write_npz_with_meta(metrics_chunk_path(checkpoint, start), {"start": start, "end": end}, arrays)
+
+
+def remove_checkpoint(checkpoint: Path) -> None:
+    """The checkpoint and its metrics chunks (its parameter snapshots stay)."""
+    for path in checkpoint.parent.glob(f"{checkpoint.stem}.metrics-*.npz"):
+        path.unlink(missing_ok=True)
+    checkpoint.unlink(missing_ok=True)
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    """The ``meta`` of any of these files alone (nothing else is read)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return dict(json.loads(str(data["meta"])))
+    except Exception as exc:
+        raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None
+
+
+def load_checkpoint(
+    path: Path, *, with_metrics: bool = True
+) -> tuple[dict[str, Any], list[np.ndarray], dict[str, np.ndarray]]:
+    """Read a shard checkpoint and (``with_metrics``) its metrics up to ``episodes_done``; a
+    truncated or foreign file, or a missing chunk, is refused clearly."""
     try:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
             leaves = [data[f"state/{i}"] for i in range(int(meta["n_leaves"]))]
-            metrics = {k[8:]: data[k] for k in data.files if k.startswith("metrics/")}
+            parts = [{k[8:]: data[k] for k in data.files if k.startswith("metrics/")}]
+        done = int(meta["episodes_done"]) if with_metrics else 0
+        start = len(next(iter(parts[0].values()))) if parts[0] else 0
+        while start < done:
+            with np.load(metrics_chunk_path(path, start), allow_pickle=False) as data:
+                end = int(json.loads(str(data["meta"]))["end"])
+                if not start < end <= done:
+                    raise ValueError(f"metrics chunk {start}-{end} does not fit {done}")
+                parts.append({k[8:]: data[k] for k in data.files if k.startswith("metrics/")})
+            start = end
+        parts = [p for p in parts if p]
+        metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
     except Exception as exc:
         raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None
     return meta, leaves, metrics

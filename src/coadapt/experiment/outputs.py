@@ -24,7 +24,7 @@ import numpy as np
 
 from coadapt.errors import CoadaptError
 from coadapt.experiment.analysis import analyse
-from coadapt.experiment.checkpoints import existing_shards, load_checkpoint
+from coadapt.experiment.checkpoints import existing_shards, load_checkpoint, read_meta
 from coadapt.experiment.config import ExperimentConfig, paper_departures
 from coadapt.experiment.provenance import config_text, git_revision, package_version
 from coadapt.experiment.schedule import describe_malfunctions, malfunctions_in_force
@@ -147,19 +147,16 @@ def results_from_checkpoints(out_dir: str | os.PathLike[str], config: Experiment
     """The results of a finished run, read back from its shard checkpoints (wall time NaN)."""
     results = Results(config=config, wall_seconds=math.nan)
     for algorithm in config.algorithms:
-        parts = [
-            load_checkpoint(p)
-            for p in existing_shards(Path(out_dir) / "checkpoints", algorithm).values()
-        ]
-        if not parts:
+        paths = list(existing_shards(Path(out_dir) / "checkpoints", algorithm).values())
+        if not paths:
             raise CoadaptError(f"{str(out_dir)!r} has no checkpoints of {algorithm}")
-        parts.sort(key=lambda part: part[0]["seeds"][0])
-        for meta, _, _ in parts:
+        for meta in map(read_meta, paths):
             if int(meta["episodes_done"]) < config.episodes:
                 raise CoadaptError(
                     f"{algorithm} seeds {shard_name(meta['seeds'])} trained only "
                     f"{meta['episodes_done']} of {config.episodes} episodes; resume the run"
                 )
+        parts = sorted(map(load_checkpoint, paths), key=lambda part: part[0]["seeds"][0])
         seeds = [int(s) for meta, _, _ in parts for s in meta["seeds"]]
         metrics = {k: np.concatenate([m[k] for _, _, m in parts], axis=1) for k in parts[0][2]}
         results.algorithms[algorithm] = AlgorithmResult(algorithm, seeds, metrics)

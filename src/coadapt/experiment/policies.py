@@ -63,7 +63,7 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
     if is_snapshot:
         meta, leaves = load_params_snapshot(path)
     else:
-        meta, leaves, _ = load_checkpoint(path)
+        meta, leaves, _ = load_checkpoint(path, with_metrics=False)
     check_fingerprint(meta, config, path, fix="pass a checkpoint of this run folder")
     name = str(meta["algorithm"])
     if algorithm is not None and name != algorithm:
@@ -145,7 +145,7 @@ def load_policies(
         if snapshot.is_file():
             policies.append(read_policy_file(snapshot, config, algorithm))
             continue
-        meta, _, _ = load_checkpoint(path)
+        meta, _, _ = load_checkpoint(path, with_metrics=False)
         seeds = [int(s) for s in meta["seeds"]]
         if log is not None:
             log(

@@ -19,14 +19,19 @@ Engines whose workers do not share the disk (Ray) never fork.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
-from coadapt.experiment.checkpoints import save_checkpoint, save_params_snapshot, snapshot_path
+from coadapt.errors import CoadaptError
+from coadapt.experiment.checkpoints import (
+    read_meta,
+    save_checkpoint,
+    save_params_snapshot,
+    snapshot_path,
+)
 from coadapt.experiment.config import ExperimentConfig
 
 #: The ``meta`` key of a fork: the base algorithm whose prefix it is.
@@ -50,9 +55,8 @@ def identical_start(base_weights: np.ndarray) -> bool:
 def fork_file(path: Path) -> bool:
     """Whether the checkpoint at ``path`` is a fork (an unreadable file is not)."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return bool(json.loads(str(data["meta"])).get(FORKED_FROM))
-    except Exception:
+        return bool(read_meta(path).get(FORKED_FROM))
+    except CoadaptError:
         return False
 
 
@@ -85,7 +89,7 @@ class PrefixFork:
         self.fired = False  # some seed's trigger fired at an episode already trained
         self.point = 0  # the latest episode whose state is shared, held below
         self.leaves: list[np.ndarray] | None = None
-        self.metrics: Mapping[str, np.ndarray] = {}
+        self.metrics: dict[str, list[np.ndarray]] = {}
 
     @property
     def active(self) -> bool:
@@ -96,9 +100,10 @@ class PrefixFork:
         done: int,
         fired: bool,
         leaves: Sequence[np.ndarray],
-        metrics: Mapping[str, np.ndarray],
+        metrics: Mapping[str, Sequence[np.ndarray]],
     ) -> None:
-        """After training up to ``done`` (``fired``: a firing at some episode before it)."""
+        """After training up to ``done`` (``fired``: a firing at some episode before it);
+        ``metrics``: each metric's chunks so far."""
         if self.target is None:
             return
         self.fired = self.fired or fired
@@ -106,9 +111,10 @@ class PrefixFork:
             self._write(self.point, self.leaves, self.metrics)
             return
         # Copies: the device buffers behind ``leaves`` are donated to the next chunk.
-        self.point, self.leaves, self.metrics = done, [np.array(x) for x in leaves], metrics
+        self.point, self.leaves = done, [np.array(x) for x in leaves]
+        self.metrics = {k: list(v) for k, v in metrics.items()}  # the chunks up to ``done``
         if done >= self.total:
-            self._write(done, self.leaves, metrics)
+            self._write(done, self.leaves, self.metrics)
 
     def snapshot(self, episode: int, params: Sequence[np.ndarray]) -> None:
         """The CA- variant's parameter snapshot at a malfunction episode, while shared."""
@@ -122,14 +128,17 @@ class PrefixFork:
             pass  # the variant's own (identical) snapshot, or an earlier fork's
 
     def _write(
-        self, point: int, leaves: list[np.ndarray] | None, metrics: Mapping[str, np.ndarray]
+        self, point: int, leaves: list[np.ndarray] | None, metrics: dict[str, list[np.ndarray]]
     ) -> None:
         target, self.target = self.target, None  # one fork per shard
         if target is None or leaves is None or point <= 0:
             return  # nothing shared (a firing in the first chunk)
         meta = {**self.meta, "episodes_done": point}
+        # Inline metrics, in the one file created exclusively: never a chunk file, which could
+        # replace one of a CA- shard that started on its own.
+        inline = {k: np.concatenate(v) for k, v in metrics.items()}
         try:
-            save_checkpoint(target, meta, leaves, metrics, exclusive=True)
+            save_checkpoint(target, meta, leaves, inline, exclusive=True)
         except FileExistsError:
             pass  # the variant started on its own: its checkpoint is the same run
 

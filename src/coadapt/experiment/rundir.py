@@ -119,7 +119,7 @@ def resume_point(
     done: dict[tuple[str, tuple[int, ...]], int] = {}
     for algorithm, shards in found.items():
         for path in shards.values():
-            meta, _, _ = load_checkpoint(path)  # refuses a corrupt file clearly
+            meta, _, _ = load_checkpoint(path, with_metrics=False)  # refuses a corrupt file clearly
             check_fingerprint(meta, fingerprint, path)
             done[(algorithm, tuple(meta["seeds"]))] = int(meta["episodes_done"])
     return workers, done

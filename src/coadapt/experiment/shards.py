@@ -22,6 +22,7 @@ import numpy as np
 from coadapt.errors import CoadaptError
 from coadapt.experiment import prefix
 from coadapt.experiment.checkpoints import (
+    append_metrics,
     check_fingerprint,
     config_fingerprint,
     load_checkpoint,
@@ -133,6 +134,8 @@ def run_shard(
         state = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in saved])
         done = int(meta["episodes_done"])
         collected = {k: [v] for k, v in metrics.items()}
+        if done:  # one chunk file for what came before, then this process's chunks
+            append_metrics(ckpt, 0, done, metrics)
     fork = prefix.PrefixFork(
         config,
         algorithm,
@@ -142,7 +145,7 @@ def run_shard(
     )
     if done:
         fired = bool(collected and np.concatenate(collected["trigger_fired"]).any())
-        fork.observe(done, fired, saved, {k: np.concatenate(v) for k, v in collected.items()})
+        fork.observe(done, fired, saved, collected)
     total = config.episodes
     chunk = config.run.chunk_episodes
     # Chunks also end at each scheduled malfunction episode, where the online parameters are
@@ -160,8 +163,7 @@ def run_shard(
         done += length
         chunks_run += 1
         if ckpt is not None:
-            merged = {k: np.concatenate(v) for k, v in collected.items()}
-            collected = {k: [v] for k, v in merged.items()}
+            append_metrics(ckpt, done - length, done, host)  # append-only: linear in the run
             meta = {
                 "fingerprint": fingerprint,
                 "algorithm": algorithm,
@@ -170,8 +172,8 @@ def run_shard(
                 "n_leaves": len(leaves),
             }
             host_leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
-            save_checkpoint(ckpt, meta, host_leaves, merged)
-            fork.observe(done, bool(host["trigger_fired"].any()), host_leaves, merged)
+            save_checkpoint(ckpt, meta, host_leaves, {})
+            fork.observe(done, bool(host["trigger_fired"].any()), host_leaves, collected)
             if done in boundaries:
                 params = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
                 save_params_snapshot(snapshot_path(ckpt, done), meta, params)

@@ -14,6 +14,7 @@ from coadapt.errors import CoadaptError
 from coadapt.experiment.checkpoints import (
     check_fingerprint,
     load_shard_result,
+    remove_checkpoint,
     save_shard_result,
 )
 from coadapt.experiment.prefix import fork_order
@@ -232,7 +233,7 @@ def run_sweep(
             if not keep_checkpoints:
                 # The full training state (replay buffers) is large; the landed result and the
                 # shard's parameter snapshots at the malfunction episodes stay.
-                (root / shard.checkpoint_path).unlink(missing_ok=True)
+                remove_checkpoint(root / shard.checkpoint_path)
             entry.update(
                 status="done",
                 seconds=meta["seconds"],
