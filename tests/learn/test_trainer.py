@@ -197,3 +197,19 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
     team = np.asarray(m["test_reward"]).sum(-1)[::10]  # (tests, seeds)
     assert np.all(team[0] < -100)
     assert np.all(team[10:].max(axis=0) >= 24 - 4)
+
+
+def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algorithms():
+    from coadapt.learn.trainer import _chunk_program, _program_spec
+
+    vdn = make_trainer(tiny_config(), "vdn")
+    moved = "malfunctions=[{agent='agent_1', type='one-way:up', episode=10}]"
+    others = [make_trainer(tiny_config(), "ca-vdn"), make_trainer(tiny_config(moved), "vdn")]
+    program = _chunk_program(_program_spec(vdn.spec), vdn.chunk_length)
+    assert all(_chunk_program(_program_spec(t.spec), t.chunk_length) is program for t in others)
+    state, a = vdn.run_chunk(vdn.init_batch([0, 1]), 0, 7)
+    state, b = vdn.run_chunk(state, 7, 30)  # longer than the compiled 25 episodes: two calls
+    assert a["train_reward"].shape[:2] == (7, 2) and b["train_reward"].shape[:2] == (30, 2)
+    for other in others:
+        other.run_chunk(other.init_batch([0, 1]), 0, 3)
+    assert program._cache_size() == 1

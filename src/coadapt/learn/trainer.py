@@ -393,7 +393,8 @@ class Trainer:
         )
 
     def run_chunk(self, state: TrainState, start: int, length: int) -> tuple[TrainState, dict]:
-        """Episodes ``start .. start+length-1`` for a batch of seeds. Metrics: (length, seeds, ...).
+        """Episodes ``start .. start+length-1`` for a batch of seeds. Metrics: (length, seeds, ...)
+        host arrays.
 
         Runs the one compiled chunk program (``chunk_length`` episodes, the tail skipped) as
         often as ``length`` needs. ``state`` is donated: do not reuse the argument after it.
@@ -405,11 +406,12 @@ class Trainer:
         while done < length or not parts:
             count = min(self.chunk_length, length - done)
             state, metrics = program(state, jnp.int32(start + done), jnp.int32(count), scenario)
-            parts.append(jax.tree_util.tree_map(lambda x, c=count: x[:c], metrics))
+            # Cut on the host: a device slice would compile once per distinct length.
+            parts.append(jax.tree_util.tree_map(lambda x, c=count: np.asarray(x)[:c], metrics))
             done += count
         if len(parts) == 1:
             return state, parts[0]
-        return state, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
+        return state, jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
 
 
 def _program_spec(spec: TrainerSpec) -> TrainerSpec:
