@@ -25,17 +25,25 @@ def child(args: list[str]) -> None:
     """One run in this process, with JAX's compile events counted."""
     from jax import monitoring
 
-    totals = {"compile_seconds": 0.0, "compiles": 0, "cache_hits": 0, "big_compiles": 0}
+    totals = {"compile_seconds": 0.0, "compiles": 0, "big_compiles": 0}
+    totals.update(cache_hits=0, load_seconds=0.0)
+    hit = [False]  # a cache hit is reported just before its (load) duration
 
     def on_duration(event: str, seconds: float, **_: object) -> None:
-        if event == "/jax/core/compile/backend_compile_duration":
-            totals["compile_seconds"] += seconds
-            totals["compiles"] += 1
-            totals["big_compiles"] += seconds > 0.5
+        if event != "/jax/core/compile/backend_compile_duration":
+            return
+        if hit[0]:
+            hit[0] = False
+            totals["cache_hits"] += 1
+            totals["load_seconds"] += seconds
+            return
+        totals["compile_seconds"] += seconds
+        totals["compiles"] += 1
+        totals["big_compiles"] += seconds > 0.5
 
     def on_event(event: str, **_: object) -> None:
         if event == "/jax/compilation_cache/cache_hits":
-            totals["cache_hits"] += 1
+            hit[0] = True
 
     monitoring.register_event_duration_secs_listener(on_duration)
     monitoring.register_event_listener(on_event)
@@ -88,9 +96,9 @@ def main() -> None:
                 sys.exit(f"{label}: the run failed:\n{proc.stderr[-3000:]}")
             r = json.loads(line[-1][7:])
             print(
-                f"{label}: wall {r['wall_seconds']:.1f} s, {r['compiles']} programs compiled or "
-                f"loaded in {r['compile_seconds']:.1f} s ({r['big_compiles']} over 0.5 s), "
-                f"{r['cache_hits']} loaded from the cache"
+                f"{label}: wall {r['wall_seconds']:.1f} s; compiled {r['compiles']} programs in "
+                f"{r['compile_seconds']:.1f} s ({r['big_compiles']} took over 0.5 s); loaded "
+                f"{r['cache_hits']} from the cache in {r['load_seconds']:.1f} s"
             )
 
 

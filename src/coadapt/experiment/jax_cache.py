@@ -22,8 +22,10 @@ from pathlib import Path
 #: Environment variable: a cache folder, or one of OFF to disable the cache.
 ENV = "COADAPT_COMPILE_CACHE"
 OFF = ("off", "0", "none", "false", "no")
-#: Programs that compile faster than this are not written (JAX's small eager ops).
-MIN_COMPILE_SECONDS = 0.5
+#: Programs that compile faster than this are not written. Zero: also JAX's small eager ops
+#: (a hundred or so per run, each a few milliseconds to load), so a repeated run compiles
+#: nothing at all.
+MIN_COMPILE_SECONDS = 0.0
 
 
 def cache_dir() -> Path | None:
