@@ -240,3 +240,19 @@ def test_training_through_the_one_rollout_is_what_it_was(ca_vdn_45):
     )
     tests = np.asarray(m["test_reward"]).sum(-1)[::10]
     np.testing.assert_array_equal(tests.T, RECORDED_TEST)
+
+
+def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algorithms():
+    from coadapt.learn.trainer import _chunk_program, _program_spec
+
+    vdn = make_trainer(tiny_config(), "vdn")
+    moved = "malfunctions=[{agent='agent_1', type='one-way:up', episode=10}]"
+    others = [make_trainer(tiny_config(), "ca-vdn"), make_trainer(tiny_config(moved), "vdn")]
+    program = _chunk_program(_program_spec(vdn.spec), vdn.chunk_length)
+    assert all(_chunk_program(_program_spec(t.spec), t.chunk_length) is program for t in others)
+    state, a = vdn.run_chunk(vdn.init_batch([0, 1]), 0, 7)
+    state, b = vdn.run_chunk(state, 7, 30)  # longer than the compiled 25 episodes: two calls
+    assert a["train_reward"].shape[:2] == (7, 2) and b["train_reward"].shape[:2] == (30, 2)
+    for other in others:
+        other.run_chunk(other.init_batch([0, 1]), 0, 3)
+    assert program._cache_size() == 1
