@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -49,12 +50,15 @@ def test_render_shows_evaluation_episode_zero_under_an_erratic_malfunction(tmp_p
     out = tmp_path / "run"
     _finished_run(out)
     policies = load_policies(out, "vdn", "after")
-    returns = evaluate_policies(ERRATIC, policies, episodes=3)
+    returns = evaluate_policies(ERRATIC, policies, episodes=1)
     for seed in ERRATIC.seed_list:
         rendering = render_episode(out, "vdn", seed, "after", tmp_path / f"seed{seed}.gif")
         assert "erratic" in rendering.malfunctions
-        np.testing.assert_allclose(list(rendering.returns.values()), returns[("vdn", seed)][0])
-    # The episodes differ (the keys matter), so the match above is not a coincidence.
-    assert not np.allclose(returns[("vdn", 0)][0], returns[("vdn", 0)][1]) or not np.allclose(
-        returns[("vdn", 0)][0], returns[("vdn", 1)][0]
+        np.testing.assert_array_equal(list(rendering.returns.values()), returns[("vdn", seed)][0])
+    # The same parameters under other episode keys play other episodes (the erratic agent's
+    # draws), so the match above is not a coincidence.
+    relabelled = [dataclasses.replace(p, seeds=[s + 2 for s in p.seeds]) for p in policies]
+    others = evaluate_policies(ERRATIC, relabelled, episodes=1)
+    assert any(
+        not np.array_equal(returns[("vdn", s)], others[("vdn", s + 2)]) for s in ERRATIC.seed_list
     )

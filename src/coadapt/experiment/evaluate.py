@@ -220,13 +220,13 @@ def render_episode(
     if policy is None:
         raise CoadaptError(f"{str(out)!r} has no checkpoint of {algorithm} for seed {seed}")
     _, env_params = _evaluation_env(config, algorithm, policy.episodes_done)
-    params = policy.for_seed(seed)
-    # Evaluation episode 0 of this seed, through the evaluator evaluate_policies uses.
-    batch = jax.tree_util.tree_map(lambda leaf: leaf[None], params)
-    trajectory = jax.tree_util.tree_map(
-        lambda leaf: leaf[0, 0],
-        _greedy_episodes(config, algorithm)(batch, env_params, _episode_keys([seed], 1)),
+    # Evaluation episode 0 of this seed: the evaluator of evaluate_policies, on the policy's
+    # seeds as `evaluate --episodes 1` runs it, so the GIF is that episode by construction.
+    episodes = _greedy_episodes(config, algorithm)(
+        policy.params, env_params, _episode_keys(policy.seeds, 1)
     )
+    index = policy.seeds.index(seed)
+    trajectory = jax.tree_util.tree_map(lambda leaf: leaf[index, 0], episodes)
     states = episode_states(trajectory)
     total = np.asarray(trajectory.returns(), dtype=np.float64)
     taken = len(states) - 1
