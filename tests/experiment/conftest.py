@@ -52,7 +52,8 @@ malfunction.stagger = 50
 """
 
 
-#: A run small enough to train in seconds: one algorithm, 2 seeds, 40 episodes in 2 chunks.
+#: A run small enough to train in seconds: one algorithm, 2 seeds, 40 episodes in chunks of
+#: 20 that also end at the malfunction (20, 30, 40): two chunk lengths, so two compiles.
 SMALL_RUN = [
     "episodes=40",
     "seeds=2",
@@ -63,7 +64,7 @@ SMALL_RUN = [
     "exploration.decay_episodes=10",
     "evaluation.test_every=10",
     "trigger.mode='oracle'",
-    "malfunctions=[{agent='agent_3', type='immobile', episode=25}]",
+    "malfunctions=[{agent='agent_3', type='immobile', episode=30}]",
     "run.chunk_episodes=20",
 ]
 

@@ -169,6 +169,6 @@ def test_a_run_folder_on_ray_equals_the_local_run(ray_instance, small_config, tm
     for seed in config.seed_list:
         path = ray / "checkpoints" / "ca-vdn" / f"seeds-{seed}-{seed}.npz"
         assert load_checkpoint(path)[0]["episodes_done"] == config.episodes
-        assert snapshot_path(path, 25).is_file()
+        assert snapshot_path(path, 30).is_file()
     assert "ray" in (ray / "report.html").read_text()
     assert not list(ray.rglob("*.tmp"))

@@ -34,8 +34,8 @@ def test_two_processes_give_the_one_process_result(one_process, small_config):
     two = train(small_config(), workers=2, progress=events.append)
     # The worker processes' chunk events reach the driver (through the pool's manager queue).
     done = sorted((tuple(e["seeds"]), e["episodes_done"]) for e in events)
-    # Chunks of 20 episodes, also ending at the malfunction episode 25.
-    assert done == [((s,), d) for s in (0, 1) for d in (20, 25, 40)]
+    # Chunks of 20 episodes, also ending at the malfunction episode 30.
+    assert done == [((s,), d) for s in (0, 1) for d in (20, 30, 40)]
     a, b = one_process.algorithms["ca-vdn"], two.algorithms["ca-vdn"]
     assert a.seeds == b.seeds == [0, 1]
     assert a.metrics["train_reward"].shape == (40, 2, 4)
@@ -53,7 +53,7 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, one_proc
     resumed = run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), True)
     _assert_same(one_process.algorithms["ca-vdn"].metrics, resumed)
     # The chunk that crosses the malfunction ends at it, and the policy there is kept.
-    assert snapshot_path(ckpt, 25).exists()
+    assert snapshot_path(ckpt, 30).exists()
 
 
 def test_a_checkpoint_of_another_config_is_refused(tmp_path, small_config):
