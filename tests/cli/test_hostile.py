@@ -1,21 +1,28 @@
 """Hostile input and faults thrown at the CLI (issue 9): one line and exit 2 for every bad
 input, nothing written by a refused run, nothing of the user's deleted, no hang.
 
-Most cases are refused before any training, in-process through the CLI's own ``main()``; each
-class also has a real subprocess case. The fault cases share one short training (2 worker
-processes, 40 episodes): a second writer is refused while it holds its folder, a worker is
-killed and ``--retries`` reruns its shard; a second run has every worker killed and must fail
-in one line instead of waiting forever.
+The refusals run in-process through the CLI's own ``main()``; one test runs a few of them as
+real ``python -m coadapt`` processes, side by side (the exit status, no traceback). The faults
+share one short training (``fault_run``: 2 worker processes, 40 episodes): a second writer is
+refused while it holds its folder; every worker is killed and ``--retries 1`` reruns the shards;
+one worker of the retry is killed and, no retry left, the run fails in one line instead of
+waiting forever. Its folder then serves the resume, damaged-checkpoint and render cases. The
+numerical guard has one short in-process training of its own.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,28 +30,29 @@ import pandas as pd
 import pytest
 
 import coadapt
+from coadapt.cli import main
 from coadapt.errors import CoadaptError, ConfigError, NonFiniteError, SolverBudgetError
 from coadapt.experiment import manifest, optimum
+from coadapt.experiment.checkpoints import load_checkpoint
 from coadapt.experiment.config import load_config, preset_text
 from coadapt.experiment.shards import check_finite
 from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
 from tests.helpers import assert_refused, run_main
-from tests.helpers import coadapt as run_cli
 
-#: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10.
+#: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10 (one compile).
 SMALL = [
     "episodes=40",
     "seeds=2",
-    "algorithms=['ca-vdn']",
+    "algorithms=['vdn']",
     "network.hidden=[16]",
     "learning.buffer_size=200",
     "learning.updates_per_episode=2",
     "exploration.decay_episodes=10",
     "evaluation.test_every=10",
-    "trigger.mode='oracle'",
     "malfunctions=[{agent='agent_3', type='immobile', episode=20}]",
     "run.chunk_episodes=10",
 ]
+SMALL_ARGS = ["--preset", "paper", *(a for o in SMALL for a in ("--set", o))]
 TWO_AT_ONCE = (
     "malfunctions=[{agent='agent_3', type='immobile', episode=100},"
     " {agent='agent_3', type='one-way:up', episode=100}]"
@@ -93,14 +101,6 @@ def test_validate_and_train_refuse_the_same_configs(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exp.toml"]  # nothing written
 
 
-def test_a_refused_config_in_a_subprocess_is_one_line(cli_env: dict, tmp_path: Path) -> None:
-    result = run_cli(
-        "train", "--preset", "tiny", "--set", "seeds=1e20", "--out", tmp_path / "r", env=cli_env
-    )
-    assert_refused(result.returncode, result.stderr, "seeds", "whole number")
-    assert not (tmp_path / "r").exists()
-
-
 def test_python_api_raises_coadapt_errors() -> None:
     with pytest.raises(ConfigError, match="not NoneType"):
         coadapt.train(None)
@@ -140,44 +140,63 @@ def test_file_system_errors_are_one_line(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "binary.toml", "folder"]
 
 
-def test_a_binary_layout_in_a_subprocess_is_one_line(cli_env: dict, tmp_path: Path) -> None:
+def test_refusals_through_the_real_entry_point(cli_env: dict, tmp_path: Path) -> None:
+    """``python -m coadapt`` itself: exit status 2, one line, no traceback, nothing written,
+    for one case of each class (the processes run side by side)."""
     layout = tmp_path / "layout.txt"
     layout.write_bytes(bytes(range(256)))
-    result = run_cli("env", "show", "--layout", layout, env=cli_env)
-    assert_refused(result.returncode, result.stderr, "not UTF-8")
-
-
-def test_render_refuses_a_folder_or_an_unwritable_gif(
-    tiny_run: Path, cli_env: dict, tmp_path: Path
-) -> None:
-    folder = tmp_path / "gifs"
-    folder.mkdir()
-    for extra in ((), ("--force",)):
-        result = run_cli("render", tiny_run, "--gif", folder, *extra, env=cli_env)
-        assert_refused(result.returncode, result.stderr, "is a folder")
-    result = run_cli("render", tiny_run, "--gif", "/sys/coadapt.gif", env=cli_env)
-    assert_refused(result.returncode, result.stderr, "/sys/coadapt.gif")
-    assert list(folder.iterdir()) == []
+    mine = _users_folder(tmp_path / "mine")
+    cases = [
+        (("train", "--preset", "tiny", "--set", "seeds=1e20", "--out", tmp_path / "r"),
+         ("seeds", "whole number")),
+        (("env", "show", "--layout", layout), ("not UTF-8",)),
+        (("train", "--preset", "tiny", "--out", mine, "--force"), ("no manifest.json",)),
+        (("train", "--preset", "tiny", "--out", tmp_path / "mine" / "report.html" / "x"),
+         ("is a file, not a folder",)),
+    ]  # fmt: skip
+    processes = [
+        subprocess.Popen(
+            [sys.executable, "-m", "coadapt", *map(str, args)],
+            env=cli_env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for args, _ in cases
+    ]
+    for process, (_, needles) in zip(processes, cases, strict=True):
+        _, err = process.communicate(timeout=300)
+        assert_refused(process.returncode, err, *needles)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["layout.txt", "mine"]
+    assert (mine / "report.html").read_text() == "mine"
 
 
 # ----- --force deletes only what a run wrote ----------------------------------------------------
-def test_force_never_deletes_the_users_files(cli_env: dict, tmp_path: Path) -> None:
-    """The issue's case: a folder that looks like a run (config.toml, report.html, figures/,
-    checkpoints/) but is the user's. Neither the refusal nor --force touches it."""
-    mine = tmp_path / "mine"
+def _users_folder(root: Path) -> Path:
+    """A folder that looks like a run (config.toml, report.html, figures/, checkpoints/) but
+    is the user's."""
     for name in ("config.toml", "report.html", "figures/plot.png", "checkpoints/notes.txt"):
-        (mine / name).parent.mkdir(parents=True, exist_ok=True)
-        (mine / name).write_text("mine")
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text("mine")
+    return root
+
+
+def test_force_never_deletes_the_users_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The issue's case: neither the refusal nor --force touches a folder of the user's."""
+    mine = _users_folder(tmp_path / "mine")
     before = {p: p.read_text() for p in mine.rglob("*") if p.is_file()}
-    result = run_cli("train", "--preset", "tiny", "--out", mine, env=cli_env)
-    assert_refused(result.returncode, result.stderr, "holds a run", "--resume")
-    assert "--force" not in result.stderr  # no manifest: nothing to advise deleting
-    result = run_cli("train", "--preset", "tiny", "--out", mine, "--force", env=cli_env)
-    assert_refused(result.returncode, result.stderr, "no manifest.json", "deletes nothing")
+    train = ("train", "--preset", "tiny", "--out", mine)
+    code, _, err = run_main(monkeypatch, capsys, *train)
+    assert_refused(code, err, "holds a run", "--resume")
+    assert "--force" not in err  # no manifest: nothing to advise deleting
+    code, _, err = run_main(monkeypatch, capsys, *train, "--force")
+    assert_refused(code, err, "no manifest.json", "deletes nothing")
     # With a manifest (a real run's folder) and one file of the user's: refused, named.
     manifest.record(mine, [mine / "config.toml", mine / "report.html"])
-    result = run_cli("train", "--preset", "tiny", "--out", mine, "--force", env=cli_env)
-    assert_refused(result.returncode, result.stderr, "'checkpoints/notes.txt'")
+    code, _, err = run_main(monkeypatch, capsys, *train, "--force")
+    assert_refused(code, err, "'checkpoints/notes.txt'")
     assert {p: p.read_text() for p in before} == before
 
 
@@ -190,20 +209,7 @@ def test_a_folder_of_other_files_is_never_advised_force(
     assert "--force" not in err
 
 
-# ----- a damaged checkpoint, a non-finite loss, the solver's budget ---------------------------
-def test_a_damaged_checkpoint_is_refused_on_resume(
-    tiny_run: Path, cli_env: dict, tmp_path: Path
-) -> None:
-    copy = tmp_path / "copy"
-    shutil.copytree(tiny_run, copy)
-    checkpoint = sorted((copy / "checkpoints").rglob("seeds-*-*.npz"))[0]
-    data = checkpoint.read_bytes()
-    checkpoint.write_bytes(data[: len(data) // 2])
-    result = run_cli("reproduce", "--preset", "tiny", "--out", copy, "--resume", env=cli_env)
-    assert_refused(result.returncode, result.stderr, "corrupt or unreadable", checkpoint.name)
-    assert checkpoint.read_bytes() == data[: len(data) // 2]  # left as it was
-
-
+# ----- the numerical guard, the solver's budget ---------------------------------------------
 def test_the_numerical_guard_names_algorithm_seed_and_episode() -> None:
     loss = np.zeros((10, 3), np.float32)
     loss[4, 2] = np.nan
@@ -216,6 +222,33 @@ def test_the_numerical_guard_names_algorithm_seed_and_episode() -> None:
         check_finite("vdn", [5, 6, 7], 0, {"loss": loss}, params)
     params[0][1, 3] = 0.0
     check_finite("vdn", [5, 6, 7], 0, {"loss": loss}, params)  # all finite: nothing raised
+
+
+#: One Adam step of lr 1e30 after episode 0 (its TD loss from the initial, finite network):
+#: the parameters are then about 1e30, still finite (float32), so the checkpoint after episode
+#: 0 is good; episode 1's Q-values overflow and its TD loss is not finite.
+HUGE_LR = ["learning.lr=1e30", "learning.updates_per_episode=1", "run.chunk_episodes=1"]
+
+
+def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    extra = [a for o in HUGE_LR for a in ("--set", o)]
+    code, _, err = run_main(
+        monkeypatch, capsys, "train", *SMALL_ARGS, *extra, "--out", out, "--workers", "1"
+    )
+    assert code == 2 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert re.fullmatch(
+        r"coadapt: error: vdn seed [01]: the TD loss became non-finite \(NaN or inf\) at episode "
+        r"1; training stopped, the last good checkpoint \(episode 1\) is kept; lower "
+        r"learning.lr or set learning.grad_clip_norm, then rerun with --force",
+        last,
+    ), last
+    meta, _, metrics = load_checkpoint(out / "checkpoints" / "vdn" / "seeds-0-1.npz")
+    assert meta["episodes_done"] == 1 and np.isfinite(metrics["loss"]).all()
+    assert not (out / "table.csv").exists() and not (out / "report.html").exists()
 
 
 def test_the_solver_budget_marks_the_optimum_unknown(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -254,32 +287,28 @@ def test_the_solver_budget_marks_the_optimum_unknown(monkeypatch: pytest.MonkeyP
     assert optimal.size and (optimal == "unknown").all().all()
 
 
-# ----- faults: a second writer, a killed worker, every worker killed ---------------------------
-def _workers(pid: int) -> list[int]:
+# ----- faults: a second writer, every worker killed, a killed worker, a damaged checkpoint ----
+def _workers(pid: int) -> set[int]:
     """The worker processes of a run: its children that have loaded XLA (not the manager)."""
-    found = []
-    try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    except OSError:
-        return []
+    found = set()
+    children = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            children += (task / "children").read_text().split()
+        except OSError:
+            pass
     for child in children:
         try:
             if "jaxlib" in Path(f"/proc/{child}/maps").read_text():
-                found.append(int(child))
+                found.add(int(child))
         except OSError:
             pass
     return found
 
 
-def _start(out: Path, env: dict, *extra: str) -> subprocess.Popen[str]:
-    args = ["train", "--preset", "paper", *(a for o in SMALL for a in ("--set", o))]
-    return subprocess.Popen(
-        [sys.executable, "-m", "coadapt", *args, "--out", str(out), "--workers", "2", *extra],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-
-
-def _wait_for(condition, process: subprocess.Popen[str], timeout: float = 240) -> None:
+def _wait_for(
+    condition: Callable[[], object], process: subprocess.Popen[str], timeout: float = 300
+) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         assert process.poll() is None, process.communicate()[1][-3000:]
@@ -287,50 +316,133 @@ def _wait_for(condition, process: subprocess.Popen[str], timeout: float = 240) -
         time.sleep(0.05)
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_faults_second_writer_killed_worker_and_retries(cli_env: dict, tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    first = _start(out, cli_env, "--retries", "1")
+def _main(*args: str | Path) -> tuple[int, str]:
+    """The CLI's ``main()`` in this process (where no function-scoped fixture reaches): (exit
+    status, stderr)."""
+    argv, err = sys.argv, io.StringIO()
+    sys.argv = ["coadapt", *map(str, args)]
+    try:
+        with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as exit_info:
+            main()
+    finally:
+        sys.argv = argv
+    code = exit_info.value.code
+    return (code if isinstance(code, int) else 1), err.getvalue()
+
+
+@dataclass
+class FaultRun:
+    """What the shared faulty training saw (see the module docstring)."""
+
+    out: Path
+    pid: int
+    second_writer: tuple[int, str]
+    returncode: int
+    stderr: str
+
+
+@pytest.fixture(scope="module")
+def fault_run(cli_env: dict, tmp_path_factory: pytest.TempPathFactory) -> FaultRun:
+    if not Path("/proc/self/task").is_dir():
+        pytest.skip("needs Linux /proc")
+    out = tmp_path_factory.mktemp("faults") / "run"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "coadapt", "train", *SMALL_ARGS, "--out", str(out),
+         "--workers", "2", "--retries", "1"],
+        env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
     try:
         lock = out / manifest.LOCK
-        _wait_for(lambda: lock.is_file() and lock.read_text().strip() != "", first)
-        # A second writer, even with --force, is refused while the first holds the folder.
-        second = subprocess.run(
-            [sys.executable, "-m", "coadapt", "train", "--preset", "paper",
-             *(a for o in SMALL for a in ("--set", o)), "--out", str(out), "--force"],
-            env=cli_env, capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert_refused(second.returncode, second.stderr, f"PID {first.pid}", "in use")
-        # Kill one worker (what the out-of-memory killer does): --retries 1 reruns its shard.
-        _wait_for(lambda: len(_workers(first.pid)) == 2, first)
-        os.kill(_workers(first.pid)[0], signal.SIGKILL)
-        _, err = first.communicate(timeout=300)
-    finally:
-        if first.poll() is None:
-            first.kill()
-            first.communicate()
-    assert first.returncode == 0, err[-3000:]
-    assert "was killed (SIGKILL" in err and "retrying the unfinished shards (1 of 1)" in err
-    assert (out / "table.csv").is_file() and "Traceback" not in err
-    assert manifest.foreign_file(out, manifest.read_manifest(out) or set()) is None
-
-
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_every_worker_killed_fails_in_one_line_without_hanging(
-    cli_env: dict, tmp_path: Path
-) -> None:
-    out = tmp_path / "run"
-    run = _start(out, cli_env)
-    try:
-        _wait_for(lambda: len(_workers(run.pid)) == 2, run)
-        for pid in _workers(run.pid):
+        _wait_for(lambda: lock.is_file() and lock.read_text().strip() != "", run)
+        # A second writer (this process), even with --force, is refused while the first holds
+        # the folder.
+        second = _main("train", *SMALL_ARGS, "--out", out, "--force")
+        # Every worker killed once the first chunk's checkpoints have landed (so the retry
+        # continues from them): --retries 1 reruns both shards in a fresh pool.
+        first = out / "checkpoints" / "vdn" / "seeds-0-0.npz"
+        _wait_for(lambda: first.is_file() and len(_workers(run.pid)) == 2, run)
+        killed = _workers(run.pid)
+        for pid in killed:
             os.kill(pid, signal.SIGKILL)
-        _, err = run.communicate(timeout=120)
+        # One worker of the retry killed: no retry is left, the run fails in one line.
+        _wait_for(lambda: _workers(run.pid) - killed, run)
+        os.kill(min(_workers(run.pid) - killed), signal.SIGKILL)
+        _, err = run.communicate(timeout=300)
     finally:
         if run.poll() is None:
             run.kill()
             run.communicate()
-    assert run.returncode == 2, err[-3000:]
+    return FaultRun(out, run.pid, second, run.returncode, err)
+
+
+def test_a_second_writer_is_refused_with_the_holders_pid(fault_run: FaultRun) -> None:
+    assert_refused(*fault_run.second_writer, f"PID {fault_run.pid}", "in use")
+
+
+def test_every_worker_killed_is_retried_then_a_killed_worker_fails_in_one_line(
+    fault_run: FaultRun,
+) -> None:
+    err = fault_run.stderr
+    assert fault_run.returncode == 2, err[-3000:]
+    assert "was killed (SIGKILL" in err and "retrying the unfinished shards (1 of 1)" in err
     last = err.strip().splitlines()[-1]
-    assert last.startswith("coadapt: error: shard ca-vdn/seeds-") and "--resume" in last
+    assert last.startswith("coadapt: error: shard vdn/seeds-") and "--resume" in last
     assert "was killed (SIGKILL" in last and "Traceback" not in err
+    assert not (fault_run.out / "table.csv").exists()
+    assert (
+        manifest.foreign_file(fault_run.out, manifest.read_manifest(fault_run.out) or set()) is None
+    )
+
+
+def test_resume_after_a_dead_worker_finishes_the_run(
+    fault_run: FaultRun,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = tmp_path / "run"
+    shutil.copytree(fault_run.out, out)
+    code, stdout, err = run_main(
+        monkeypatch, capsys, "train", *SMALL_ARGS, "--out", out, "--workers", "2", "--resume"
+    )
+    assert code == 0, err[-3000:]
+    assert "Table I" in stdout and (out / "table.csv").is_file()
+    for shard in ("seeds-0-0.npz", "seeds-1-1.npz"):
+        assert load_checkpoint(out / "checkpoints" / "vdn" / shard)[0]["episodes_done"] == 40
+    assert manifest.foreign_file(out, manifest.read_manifest(out) or set()) is None
+
+
+def test_a_damaged_checkpoint_is_refused_on_resume(
+    fault_run: FaultRun,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    copy = tmp_path / "copy"
+    shutil.copytree(fault_run.out, copy)
+    checkpoint = copy / "checkpoints" / "vdn" / "seeds-1-1.npz"
+    data = checkpoint.read_bytes()
+    checkpoint.write_bytes(data[: len(data) // 2])
+    code, _, err = run_main(
+        monkeypatch, capsys, "train", *SMALL_ARGS, "--out", copy, "--workers", "2", "--resume"
+    )
+    assert_refused(code, err, "corrupt or unreadable", checkpoint.name)
+    assert checkpoint.read_bytes() == data[: len(data) // 2]  # left as it was
+
+
+def test_render_refuses_a_folder_as_the_gif(
+    fault_run: FaultRun,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # (An unwritable --gif is an OSError at the write, after the episode is rendered: the
+    # file-system cases above cover that path without a rendering.)
+    folder = tmp_path / "gifs"
+    folder.mkdir()
+    for extra in ((), ("--force",)):
+        code, _, err = run_main(
+            monkeypatch, capsys, "render", fault_run.out, "--gif", folder, *extra
+        )
+        assert_refused(code, err, "is a folder")
+    assert list(folder.iterdir()) == []
