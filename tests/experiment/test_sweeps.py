@@ -15,9 +15,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, RunFolderError
 from coadapt.experiment.checkpoints import config_fingerprint, load_shard_result
 from coadapt.experiment.engines import LocalEngine, make_engine
+from coadapt.experiment.manifest import LOCK, RunLock
 from coadapt.experiment.ray_engine import import_ray
 from coadapt.experiment.sweep import load_sweep, parse_sweep, read_index, run_sweep
 from coadapt.experiment.sweep.store import INDEX_COLUMNS
@@ -54,6 +55,7 @@ def test_grid_is_a_cartesian_product_with_scenarios():
     text = """
     [base]
     episodes = 100
+    malfunction.episode = 50
     [grid]
     algorithms = ["qmix", "ca-qmix"]
     "trigger.mode" = ["detect", "oracle"]
@@ -335,7 +337,9 @@ def test_an_existing_sweep_folder_needs_resume_and_the_same_file(
     text = tiny_sweep_file.read_text()
     copy = tmp_path / "copy"
     shutil.copytree(local_run, copy)
-    with pytest.raises(CoadaptError, match=r"not empty; add --resume to continue the sweep"):
+    with pytest.raises(
+        CoadaptError, match=r"not empty: it holds a sweep; add --resume to continue"
+    ):
         run_sweep(expand(text), copy, LocalEngine(1))
     changed = expand(text.replace("episodes = 200", "episodes = 250"))
     with pytest.raises(CoadaptError, match="different sweep file"):
@@ -346,13 +350,39 @@ def test_the_out_guard_refuses_what_is_not_a_sweep_folder(tmp_path, tiny_sweep_f
     """The run folders' guard (rundir.guard_out_dir), for sweeps: nothing is written."""
     sweep = expand(tiny_sweep_file.read_text())
     (tmp_path / "notes.txt").write_text("mine")
-    with pytest.raises(CoadaptError, match="not empty; add --resume"):
-        run_sweep(sweep, tmp_path, LocalEngine(1))
-    with pytest.raises(CoadaptError, match=r"holds no coadapt sweep \(no index.json\)"):
-        run_sweep(sweep, tmp_path, LocalEngine(1), resume=True)
+    # Neither a fresh sweep nor --resume is advised for a folder of other files.
+    for resume in (False, True):
+        with pytest.raises(CoadaptError, match=r"holds no coadapt sweep \(no index.json\)") as info:
+            run_sweep(sweep, tmp_path, LocalEngine(1), resume=resume)
+        assert "--resume" not in str(info.value)
     with pytest.raises(CoadaptError, match="is a file; give a folder"):
         run_sweep(sweep, tmp_path / "notes.txt", LocalEngine(1))
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+
+
+def test_a_second_sweep_writer_is_refused_with_the_holders_pid(
+    local_run, tmp_path, tiny_sweep_file
+):
+    """The run folders' lock, for sweeps: a sweep folder held by another writer (here a lock
+    this process holds) is refused, fresh or resumed, and nothing is written."""
+    sweep = expand(tiny_sweep_file.read_text())
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    copy = tmp_path / "copy"
+    shutil.copytree(local_run, copy)
+
+    def files() -> dict[Path, bytes]:  # but the lock file, which holds its holder's PID
+        return {p: p.read_bytes() for p in copy.rglob("*") if p.is_file() and p.name != LOCK}
+
+    before = files()
+    for root, resume in ((fresh, False), (copy, True)):
+        with RunLock(root), pytest.raises(RunFolderError, match=rf"in use .*PID {os.getpid()}"):
+            run_sweep(sweep, root, LocalEngine(1), resume=resume)
+    assert [p.name for p in fresh.iterdir()] == [LOCK]  # the holder's lock file only
+    assert files() == before
+    # Released, the folder is the sweep's again: nothing is left to run.
+    summary = run_sweep(sweep, copy, LocalEngine(1), resume=True)
+    assert (summary.shards_skipped, summary.shards_run) == (4, 0)
 
 
 def test_resume_after_sigkill_matches_an_uninterrupted_run(local_run, tiny_sweep_file, tmp_path):

@@ -16,6 +16,7 @@ from coadapt.experiment.checkpoints import (
     load_shard_result,
     save_shard_result,
 )
+from coadapt.experiment.manifest import lock_run_folder, undo_created
 from coadapt.experiment.rundir import FolderKind, guard_out_dir
 from coadapt.experiment.sweep.spec import Cell, Sweep
 from coadapt.experiment.sweep.store import (
@@ -124,17 +125,26 @@ def run_sweep(
     leaves no trace. Each landed shard is saved atomically, then the index is rewritten; once a
     cell's shards have all landed, its outputs are written. ``keep_checkpoints`` keeps each
     shard's final training state (``<cell>/checkpoints/``, engines that share the disk) for
-    ``coadapt evaluate`` and ``render``.
+    ``coadapt evaluate`` and ``render``. The folder is locked for the whole sweep, as a run
+    folder is (:mod:`~coadapt.experiment.manifest`): a second writer is refused.
     """
     from coadapt.experiment.engines import ShardJob, ShardOutcome
 
     root = Path(out)
-    previous = _check_out(root, sweep, resume)
+    _check_out(root, sweep, resume)  # refused before the engine starts: nothing written
     engine.start()
+    lock = None
     try:
+        # The run folders' lock: a second writer is refused with the holder's PID, and the
+        # folder is checked again under it (another sweep may have written it meanwhile).
+        lock, created = lock_run_folder(root)
+        try:
+            previous = _check_out(root, sweep, resume)
+        except BaseException:
+            undo_created(root, created)
+            raise
         if progress is not None:
             progress({"event": "started", "engine": engine.name, "root": str(root)})
-        root.mkdir(parents=True, exist_ok=True)
         index = SweepIndex(root, sweep, engine.name)
         if previous is not None:
             index.started_at = str(previous.get("started_at", index.started_at))
@@ -267,6 +277,8 @@ def run_sweep(
             engine.run(jobs, landed)
         seconds = time.perf_counter() - start
     finally:
+        if lock is not None:
+            lock.release()
         engine.close()
     return SweepSummary(
         root=root,
