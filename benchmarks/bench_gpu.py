@@ -74,7 +74,7 @@ def main() -> None:
     shared = (FULL + (len(rates) - 1) * (FULL - MALFUNCTION)) / rate
     where, mib = peak_memory_mib()
     print(f"projected paper protocol ({len(rates)} x {opts.seeds} seeds x {FULL:,} episodes, "
-          f"one process): {alone / 60:.1f} min; with the shared prefix {shared / 60:.1f} min")  # fmt: skip
+          f"one process): {alone / 60:.2f} min; with the shared prefix {shared / 60:.2f} min")  # fmt: skip
     print(f"peak memory ({where}): {mib:.0f} MiB")
     sys.stdout.flush()
 

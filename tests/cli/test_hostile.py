@@ -420,7 +420,9 @@ def test_a_damaged_checkpoint_is_refused_on_resume(
 ) -> None:
     copy = tmp_path / "copy"
     shutil.copytree(fault_run.out, copy)
-    checkpoint = copy / "checkpoints" / "vdn" / "seeds-1-1.npz"
+    # Whichever shard got a checkpoint before the kills (the other may have none yet).
+    shards = sorted((copy / "checkpoints" / "vdn").glob("seeds-*.npz"))
+    checkpoint = next(p for p in shards if p.name.count(".") == 1)
     data = checkpoint.read_bytes()
     checkpoint.write_bytes(data[: len(data) // 2])
     code, _, err = run_main(

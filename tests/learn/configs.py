@@ -17,5 +17,9 @@ def tiny_config(*overrides: str):
         "trigger.mode='oracle'",
         "malfunctions=[{agent='agent_3', type='immobile', episode=30}]",
         "run.chunk_episodes=25",
+        # The presets' Adam eps of 3 is chosen for the paper's 2x128 networks over thousands
+        # of episodes (docs/stability.md); this 2x32 net with 2 updates per episode learns
+        # within the tests' 60 episodes at 1. Recorded numbers in tests/learn assume it.
+        "learning.adam_eps=1.0",
     ]
     return load_config(preset="paper", overrides=base + list(overrides))

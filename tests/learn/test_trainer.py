@@ -198,6 +198,9 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
             "exploration.decay_episodes=150",
             "learning.target_update_every=50",
             "evaluation.test_every=10",
+            # Adam eps 1 learns within 250 episodes; the default 3 first scores the optimum
+            # after 500-950 (docs/stability.md), too long for a unit test.
+            "learning.adam_eps=1.0",
         ],
     )
     tr = make_trainer(cfg, "vdn")
@@ -251,8 +254,10 @@ def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algori
     program = _chunk_program(_program_spec(vdn.spec), vdn.chunk_length)
     assert all(_chunk_program(_program_spec(t.spec), t.chunk_length) is program for t in others)
     state, a = vdn.run_chunk(vdn.init_batch([0, 1]), 0, 7)
+    # The program is shared by the whole session; count only what this test adds to it.
+    compiled = program._cache_size()
     state, b = vdn.run_chunk(state, 7, 30)  # longer than the compiled 25 episodes: two calls
     assert a["train_reward"].shape[:2] == (7, 2) and b["train_reward"].shape[:2] == (30, 2)
     for other in others:
         other.run_chunk(other.init_batch([0, 1]), 0, 3)
-    assert program._cache_size() == 1
+    assert program._cache_size() == compiled

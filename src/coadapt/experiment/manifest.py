@@ -30,6 +30,10 @@ LOCK = ".coadapt.lock"
 _KIND = "coadapt run manifest"
 # io.atomic_write's temp files: ".<name>.<8 random characters>.tmp" beside the target.
 _TEMP = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
+# A checkpoint's appended metrics, one file per chunk (experiment/checkpoints.py): their
+# starts depend on where runs were cut and resumed, so the manifest lists the checkpoint and
+# its chunk files count as its own.
+_CHUNK = re.compile(r"^(?P<stem>.+)\.metrics-\d+\.npz$")
 
 
 def read_manifest(out: Path) -> set[str] | None:
@@ -69,13 +73,21 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
         if path.is_dir() and not path.is_symlink():
             continue
         rel = path.relative_to(out).as_posix()
-        if rel in own:
+        if _owned(out, path, own):
             continue
         temp = _TEMP.match(path.name)
-        if temp and (path.parent / temp.group("name")).relative_to(out).as_posix() in own:
+        if temp and _owned(out, path.parent / temp.group("name"), own):
             continue  # a write of coadapt's own cut short (kill -9)
         return rel
     return None
+
+
+def _owned(out: Path, path: Path, own: set[str]) -> bool:
+    """Whether ``path`` is listed, or is a chunk-metrics file of a listed checkpoint."""
+    if path.relative_to(out).as_posix() in own:
+        return True
+    chunk = _CHUNK.match(path.name)
+    return bool(chunk) and (path.parent / f"{chunk['stem']}.npz").relative_to(out).as_posix() in own
 
 
 def clear_run(out: Path, dry: bool = False) -> None:
