@@ -87,7 +87,9 @@ def _owned(out: Path, path: Path, own: set[str]) -> bool:
     if path.relative_to(out).as_posix() in own:
         return True
     chunk = _CHUNK.match(path.name)
-    return bool(chunk) and (path.parent / f"{chunk['stem']}.npz").relative_to(out).as_posix() in own
+    if chunk is None:
+        return False
+    return (path.parent / f"{chunk['stem']}.npz").relative_to(out).as_posix() in own
 
 
 def clear_run(out: Path, dry: bool = False) -> None:
