@@ -57,15 +57,16 @@ def test_resume_from_a_checkpoint_equals_an_uninterrupted_run(tmp_path, one_proc
     assert meta["episodes_done"] == 20 and partial["train_reward"].shape[0] == 20
     # Killed again one chunk later: the metrics come back from the appended chunk files.
     run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), True, stop_after_chunks=1)
-    assert load_checkpoint(ckpt)[2]["train_reward"].shape[0] == 25
+    # That chunk ends at the malfunction episode, 30.
+    assert load_checkpoint(ckpt)[2]["train_reward"].shape[0] == 30
     resumed = run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), True)
     _assert_same(one_process.algorithms["ca-vdn"].metrics, resumed)
     _assert_same(one_process.algorithms["ca-vdn"].metrics, load_checkpoint(ckpt)[2])
     # Append-only: the checkpoint holds the state; each chunk's metrics are a file of their own.
     with np.load(ckpt) as data:
         assert not [k for k in data.files if k.startswith("metrics/")]
-    assert metrics_chunk_path(ckpt, 25).exists()
-    metrics_chunk_path(ckpt, 25).unlink()  # a lost chunk is refused, never silently skipped
+    assert metrics_chunk_path(ckpt, 30).exists()
+    metrics_chunk_path(ckpt, 30).unlink()  # a lost chunk is refused, never silently skipped
     with pytest.raises(CoadaptError, match="corrupt"):
         load_checkpoint(ckpt)
     # The chunk that crosses the malfunction ends at it, and the policy there is kept.
