@@ -111,6 +111,16 @@ def metrics_chunk_path(checkpoint: Path, start: int) -> Path:
     return checkpoint.with_name(f"{checkpoint.stem}.metrics-{start}.npz")
 
 
+_METRICS_CHUNK = re.compile(r"^(?P<stem>.+)\.metrics-\d+\.npz$")
+
+
+def metrics_chunk_owner(path: Path) -> Path | None:
+    """The checkpoint whose appended metrics ``path`` is (see :func:`metrics_chunk_path`),
+    or None when ``path`` is no such file."""
+    match = _METRICS_CHUNK.match(path.name)
+    return None if match is None else path.with_name(f"{match['stem']}.npz")
+
+
 def append_metrics(
     checkpoint: Path, start: int, end: int, metrics: Mapping[str, np.ndarray]
 ) -> None:

@@ -30,10 +30,6 @@ LOCK = ".coadapt.lock"
 _KIND = "coadapt run manifest"
 # io.atomic_write's temp files: ".<name>.<8 random characters>.tmp" beside the target.
 _TEMP = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
-# A checkpoint's appended metrics, one file per chunk (experiment/checkpoints.py): their
-# starts depend on where runs were cut and resumed, so the manifest lists the checkpoint and
-# its chunk files count as its own.
-_CHUNK = re.compile(r"^(?P<stem>.+)\.metrics-\d+\.npz$")
 
 
 def read_manifest(out: Path) -> set[str] | None:
@@ -83,13 +79,14 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
 
 
 def _owned(out: Path, path: Path, own: set[str]) -> bool:
-    """Whether ``path`` is listed, or is a chunk-metrics file of a listed checkpoint."""
+    """Whether ``path`` is listed, or is a chunk-metrics file of a listed checkpoint (their
+    starts depend on where runs were cut and resumed, so the manifest lists the checkpoint)."""
+    from coadapt.experiment.checkpoints import metrics_chunk_owner
+
     if path.relative_to(out).as_posix() in own:
         return True
-    chunk = _CHUNK.match(path.name)
-    if chunk is None:
-        return False
-    return (path.parent / f"{chunk['stem']}.npz").relative_to(out).as_posix() in own
+    owner = metrics_chunk_owner(path)
+    return owner is not None and owner.relative_to(out).as_posix() in own
 
 
 def clear_run(out: Path, dry: bool = False) -> None:
