@@ -3,7 +3,9 @@ input, nothing written by a refused run, nothing of the user's deleted, no hang.
 
 The refusals run in-process through the CLI's own ``main()``; one test runs a few of them as
 real ``python -m coadapt`` processes, side by side (the exit status, no traceback). The faults
-share one short training (``fault_run``: 2 worker processes, 40 episodes): a second writer is
+share one training (``fault_run``: 2 worker processes, 1,000 episodes in 100 chunks, long enough
+that a kill after the first checkpoint finds the run still going even with a warm compile
+cache on a fast machine, where 40 episodes once finished inside one 50 ms poll): a second writer is
 refused while it holds its folder; every worker is killed and ``--retries 1`` reruns the shards;
 one worker of the retry is killed and, no retry left, the run fails in one line instead of
 waiting forever. Its folder then serves the resume, damaged-checkpoint and render cases. The
@@ -53,6 +55,9 @@ SMALL = [
     "run.chunk_episodes=10",
 ]
 SMALL_ARGS = ["--preset", "paper", *(a for o in SMALL for a in ("--set", o))]
+#: The faulty training: as SMALL, but 1,000 episodes (see the module docstring).
+FAULT_EPISODES = 1000
+FAULT_ARGS = [*SMALL_ARGS, "--set", f"episodes={FAULT_EPISODES}"]
 TWO_AT_ONCE = (
     "malfunctions=[{agent='agent_3', type='immobile', episode=100},"
     " {agent='agent_3', type='one-way:up', episode=100}]"
@@ -307,13 +312,14 @@ def _workers(pid: int) -> set[int]:
 
 
 def _wait_for(
-    condition: Callable[[], object], process: subprocess.Popen[str], timeout: float = 300
-) -> None:
+    condition: Callable[[], object], process: subprocess.Popen[str], stderr: Path,
+    timeout: float = 300,
+) -> None:  # fmt: skip
     deadline = time.monotonic() + timeout
     while not condition():
-        assert process.poll() is None, process.communicate()[1][-3000:]
+        assert process.poll() is None, stderr.read_text()[-3000:]
         assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.05)
+        time.sleep(0.01)
 
 
 def _main(*args: str | Path) -> tuple[int, str]:
@@ -339,6 +345,7 @@ class FaultRun:
     second_writer: tuple[int, str]
     returncode: int
     stderr: str
+    left_behind: set[int]  # worker PIDs still alive once the run had ended
 
 
 @pytest.fixture(scope="module")
@@ -346,33 +353,39 @@ def fault_run(cli_env: dict, tmp_path_factory: pytest.TempPathFactory) -> FaultR
     if not Path("/proc/self/task").is_dir():
         pytest.skip("needs Linux /proc")
     out = tmp_path_factory.mktemp("faults") / "run"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "coadapt", "train", *SMALL_ARGS, "--out", str(out),
-         "--workers", "2", "--retries", "1"],
-        env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    # stderr to a file, not a pipe: a worker left behind by a broken run would hold a pipe
+    # open, and reading it would then wait forever instead of failing the test.
+    stderr = out.with_name("stderr.txt")
+    with stderr.open("w") as stderr_file:
+        run = subprocess.Popen(
+            [sys.executable, "-m", "coadapt", "train", *FAULT_ARGS, "--out", str(out),
+             "--workers", "2", "--retries", "1"],
+            env=cli_env, stdout=subprocess.DEVNULL, stderr=stderr_file, text=True,
+        )  # fmt: skip
     try:
         lock = out / manifest.LOCK
-        _wait_for(lambda: lock.is_file() and lock.read_text().strip() != "", run)
+        _wait_for(lambda: lock.is_file() and lock.read_text().strip() != "", run, stderr)
         # A second writer (this process), even with --force, is refused while the first holds
         # the folder.
-        second = _main("train", *SMALL_ARGS, "--out", out, "--force")
+        second = _main("train", *FAULT_ARGS, "--out", out, "--force")
         # Every worker killed once the first chunk's checkpoints have landed (so the retry
         # continues from them): --retries 1 reruns both shards in a fresh pool.
         first = out / "checkpoints" / "vdn" / "seeds-0-0.npz"
-        _wait_for(lambda: first.is_file() and len(_workers(run.pid)) == 2, run)
+        _wait_for(lambda: first.is_file() and len(_workers(run.pid)) == 2, run, stderr)
         killed = _workers(run.pid)
         for pid in killed:
             os.kill(pid, signal.SIGKILL)
         # One worker of the retry killed: no retry is left, the run fails in one line.
-        _wait_for(lambda: _workers(run.pid) - killed, run)
-        os.kill(min(_workers(run.pid) - killed), signal.SIGKILL)
-        _, err = run.communicate(timeout=300)
+        _wait_for(lambda: _workers(run.pid) - killed, run, stderr)
+        retry = _workers(run.pid) - killed
+        os.kill(min(retry), signal.SIGKILL)
+        run.wait(timeout=300)
+        left_behind = {pid for pid in retry if Path(f"/proc/{pid}").is_dir()}
     finally:
         if run.poll() is None:
             run.kill()
-            run.communicate()
-    return FaultRun(out, run.pid, second, run.returncode, err)
+            run.wait()
+    return FaultRun(out, run.pid, second, run.returncode, stderr.read_text(), left_behind)
 
 
 def test_a_second_writer_is_refused_with_the_holders_pid(fault_run: FaultRun) -> None:
@@ -389,6 +402,7 @@ def test_every_worker_killed_is_retried_then_a_killed_worker_fails_in_one_line(
     assert last.startswith("coadapt: error: shard vdn/seeds-") and "--resume" in last
     assert "was killed (SIGKILL" in last and "Traceback" not in err
     assert not (fault_run.out / "table.csv").exists()
+    assert not fault_run.left_behind, "the failed run left workers running"
     assert (
         manifest.foreign_file(fault_run.out, manifest.read_manifest(fault_run.out) or set()) is None
     )
@@ -403,12 +417,13 @@ def test_resume_after_a_dead_worker_finishes_the_run(
     out = tmp_path / "run"
     shutil.copytree(fault_run.out, out)
     code, stdout, err = run_main(
-        monkeypatch, capsys, "train", *SMALL_ARGS, "--out", out, "--workers", "2", "--resume"
+        monkeypatch, capsys, "train", *FAULT_ARGS, "--out", out, "--workers", "2", "--resume"
     )
     assert code == 0, err[-3000:]
     assert "Table I" in stdout and (out / "table.csv").is_file()
     for shard in ("seeds-0-0.npz", "seeds-1-1.npz"):
-        assert load_checkpoint(out / "checkpoints" / "vdn" / shard)[0]["episodes_done"] == 40
+        meta = load_checkpoint(out / "checkpoints" / "vdn" / shard)[0]
+        assert meta["episodes_done"] == FAULT_EPISODES
     assert manifest.foreign_file(out, manifest.read_manifest(out) or set()) is None
 
 
@@ -426,7 +441,7 @@ def test_a_damaged_checkpoint_is_refused_on_resume(
     data = checkpoint.read_bytes()
     checkpoint.write_bytes(data[: len(data) // 2])
     code, _, err = run_main(
-        monkeypatch, capsys, "train", *SMALL_ARGS, "--out", copy, "--workers", "2", "--resume"
+        monkeypatch, capsys, "train", *FAULT_ARGS, "--out", copy, "--workers", "2", "--resume"
     )
     assert_refused(code, err, "corrupt or unreadable", checkpoint.name)
     assert checkpoint.read_bytes() == data[: len(data) // 2]  # left as it was

@@ -89,3 +89,24 @@ def test_a_corrupt_checkpoint_is_refused(tmp_path, small_config):
     cfg_json = json.dumps(small_config().model_dump(mode="json"))
     with pytest.raises(CoadaptError, match="corrupt"):
         run_shard(cfg_json, "ca-vdn", [0, 1], str(ckpt), True)
+
+
+def test_a_pool_stopped_on_an_error_leaves_no_worker_running():
+    # What the local engine does when the driver itself fails mid-run (an exception, Ctrl-C):
+    # shutdown(wait=False) alone would leave this worker sleeping on, orphaned.
+    import multiprocessing as mp
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+
+    from coadapt.experiment.engines import _stop_workers
+
+    pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+    pool.submit(time.sleep, 60)
+    deadline = time.monotonic() + 60
+    while not pool._processes and time.monotonic() < deadline:
+        time.sleep(0.01)
+    processes = list(pool._processes.values())
+    assert processes and all(p.is_alive() for p in processes)
+    _stop_workers(pool)
+    pool.shutdown(wait=False, cancel_futures=True)
+    assert not any(p.is_alive() for p in processes)

@@ -314,12 +314,27 @@ class LocalEngine:
                         outcome = _failed(job, error_text(exc), exc)
                     on_result(outcome)
         except BaseException:
+            # shutdown(wait=False) alone leaves running workers training on, orphaned once
+            # this process exits: stop them first.
+            _stop_workers(pool)
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
         if not broken:
             return []
         return tracker.lost(broken)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Terminate a pool's worker processes (the pool's private table: Python < 3.14 has no
+    public ``terminate_workers``)."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            process.terminate()
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.join(timeout=5.0)
+        if process.is_alive():
+            process.kill()
 
 
 class _Tracker:
