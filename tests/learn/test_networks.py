@@ -65,3 +65,26 @@ def test_sum_and_none_mixers():
     qs = jnp.array([[1.0, 2.0, 3.0, -1.0]])
     assert float(Mixer("sum", 4, 12).apply({}, qs, jnp.zeros((1, 12)))[0]) == 5.0
     np.testing.assert_array_equal(Mixer("none", 4, 12).apply({}, qs, jnp.zeros((1, 12))), qs)
+
+
+def test_dense_backward_equals_autodiff_of_the_plain_product():
+    # The hand-laid-out backward (coadapt.learn.networks.dense): every cotangent, with extra
+    # leading axes (episode batches) and under vmap (seeds, agents).
+    from coadapt.learn.networks import dense
+
+    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    x = jax.random.normal(keys[0], (3, 7, 2, 6))
+    kernel = jax.random.normal(keys[1], (3, 6, 4))
+    bias = jax.random.normal(keys[2], (3, 4))
+    g = jax.random.normal(keys[3], (3, 7, 2, 4))
+
+    def plain(x, k, b):
+        return x @ k + b
+
+    for f in (plain, dense):
+        np.testing.assert_allclose(jax.vmap(f)(x, kernel, bias), jax.vmap(plain)(x, kernel, bias))
+    want = jax.vmap(lambda *a: jax.vjp(plain, *a[:3])[1](a[3]))(x, kernel, bias, g)
+    got = jax.vmap(lambda *a: jax.vjp(dense, *a[:3])[1](a[3]))(x, kernel, bias, g)
+    for w, o in zip(want, got, strict=True):
+        assert w.shape == o.shape
+        np.testing.assert_allclose(o, w, rtol=1e-5, atol=1e-5)

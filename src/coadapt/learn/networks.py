@@ -10,6 +10,46 @@ import jax
 import jax.numpy as jnp
 
 
+@jax.custom_vjp
+def dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """``x @ kernel + bias`` over any leading axes: ``nn.Dense``'s arithmetic, with a
+    backward pass laid out for XLA's CPU dot (see ``_dense_bwd``)."""
+    return x @ kernel + bias
+
+
+def _dense_fwd(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> tuple:
+    return x @ kernel + bias, (x, kernel)
+
+
+def _dense_bwd(residuals: tuple, g: jax.Array) -> tuple:
+    x, kernel = residuals
+    rows = x.reshape(-1, x.shape[-1])
+    g_rows = g.reshape(-1, g.shape[-1])
+    # The kernel's gradient contracts the batch: with the inputs materialised feature-major
+    # (the barrier keeps XLA from folding the transpose back into the dot), XLA's CPU dot
+    # runs this contraction about 2.7x faster for the trainer's 40 networks x 32 x 128 x 128
+    # (benchmarks/profile_episode.py, docs/performance.md).
+    rows_t = jax.lax.optimization_barrier(rows.T)
+    return g @ kernel.T, rows_t @ g_rows, g_rows.sum(axis=0)
+
+
+dense.defvjp(_dense_fwd, _dense_bwd)
+
+
+class Dense(nn.Module):
+    """``nn.Dense`` (the same parameters, names and initialisation) computed by :func:`dense`."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features), jnp.float32
+        )
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return dense(x, kernel, bias)
+
+
 class QNetwork(nn.Module):
     """MLP ``obs -> Q(obs, .)``: ``len(hidden)`` ReLU layers, then a linear head.
 
@@ -23,8 +63,8 @@ class QNetwork(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         # Every hidden width gets its own layer; tests check the built parameter shapes.
         for i, width in enumerate(self.hidden):
-            x = nn.relu(nn.Dense(width, name=f"hidden_{i}")(x))
-        return nn.Dense(self.n_actions, name="head")(x)
+            x = nn.relu(Dense(width, name=f"hidden_{i}")(x))
+        return Dense(self.n_actions, name="head")(x)
 
 
 class AgentNetworks:
