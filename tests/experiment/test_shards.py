@@ -110,3 +110,35 @@ def test_a_pool_stopped_on_an_error_leaves_no_worker_running():
     _stop_workers(pool)
     pool.shutdown(wait=False, cancel_futures=True)
     assert not any(p.is_alive() for p in processes)
+
+
+class _Exited:
+    """A worker process as the local engine's tracker sees it, already ended."""
+
+    def __init__(self, exitcode: int) -> None:
+        self.exitcode = exitcode
+
+    def join(self, timeout: float | None = None) -> None:
+        pass
+
+
+@pytest.mark.parametrize("heard", [True, False])
+def test_a_killed_worker_is_named_even_before_it_reported_its_shard(monkeypatch, heard):
+    import signal
+
+    from coadapt.experiment import engines
+
+    monkeypatch.setattr(engines.time, "sleep", lambda _: None)
+    tracker = engines._Tracker(None)
+    # PID 11 killed; PID 12 stopped by the pool (SIGTERM) once the pool broke.
+    tracker.processes = {11: _Exited(-signal.SIGKILL), 12: _Exited(-signal.SIGTERM)}
+    if heard:
+        tracker.running = {11: "vdn/seeds-1", 12: "vdn/seeds-0"}
+    jobs = [engines.ShardJob(f"vdn/seeds-{s}", "{}", "vdn", (s,)) for s in (0, 1)]
+    first, other = tracker.lost(jobs)
+    assert "(PID 11) " in first.error and "was killed (SIGKILL" in first.error
+    assert "--resume" in first.error and "died" in other.error
+    if heard:
+        assert first.shard_id == "vdn/seeds-1" and "of shard vdn/seeds-1" in first.error
+    else:  # killed before its started event arrived: which shard it ran is not known
+        assert "while running one of the shards vdn/seeds-0, vdn/seeds-1" in first.error

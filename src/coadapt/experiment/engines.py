@@ -375,17 +375,24 @@ class _Tracker:
         order = sorted(self.exits(), key=lambda item: item[1] == stopped)
         ids = {job.shard_id for job in broken}
         dead = next(((pid, code) for pid, code in order if self.running.get(pid) in ids), None)
-        dead_shard = self.running.get(dead[0]) if dead else None
-        if dead_shard is None:
-            dead_shard = broken[0].shard_id
+        if dead is None and order and order[0][1] != stopped:
+            # Killed before its ``started`` event was heard: still the cause, shard unknown.
+            dead = order[0]
+        known = self.running.get(dead[0]) if dead else None
+        dead_shard = known if known in ids else broken[0].shard_id
         how = _exit_text(dead[1]) if dead else "died"
         pid_text = f" (PID {dead[0]})" if dead else ""
+        if known in ids or dead is None:
+            cause = f"the worker process{pid_text} of shard {dead_shard} {how}"
+        else:
+            shards = ", ".join(sorted(ids))
+            cause = f"a worker process{pid_text} {how} while running one of the shards {shards}"
         first = next(job for job in broken if job.shard_id == dead_shard)
         outcomes = [
             _failed(
                 first,
-                f"the worker process{pid_text} of shard {dead_shard} {how}; the other workers "
-                "were stopped; rerun with --resume to continue from the last checkpoints",
+                f"{cause}; the other workers were stopped; rerun with --resume to continue from "
+                "the last checkpoints",
             )
         ]
         outcomes += [

@@ -28,7 +28,7 @@ def _dense_bwd(residuals: tuple, g: jax.Array) -> tuple:
     # The kernel's gradient contracts the batch: with the inputs materialised feature-major
     # (the barrier keeps XLA from folding the transpose back into the dot), XLA's CPU dot
     # runs this contraction about 2.7x faster for the trainer's 40 networks x 32 x 128 x 128
-    # (benchmarks/profile_episode.py, docs/performance.md).
+    # (benchmarks/profile_episode.py; README, "Performance").
     rows_t = jax.lax.optimization_barrier(rows.T)
     return g @ kernel.T, rows_t @ g_rows, g_rows.sum(axis=0)
 
