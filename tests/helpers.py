@@ -40,3 +40,13 @@ def assert_refused(code: int, err: str, *needles: str) -> None:
     assert "Traceback" not in err
     for needle in needles:
         assert needle in lines[0], lines[0]
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (Linux ``/proc``): a zombie, ended but not yet reaped
+    by whichever process adopted it, counts as ended."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"

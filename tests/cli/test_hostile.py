@@ -39,7 +39,7 @@ from coadapt.experiment.checkpoints import load_checkpoint
 from coadapt.experiment.config import load_config, preset_text
 from coadapt.experiment.shards import check_finite
 from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
-from tests.helpers import assert_refused, run_main
+from tests.helpers import assert_refused, process_alive, run_main
 
 #: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10 (one compile).
 SMALL = [
@@ -376,11 +376,18 @@ def fault_run(cli_env: dict, tmp_path_factory: pytest.TempPathFactory) -> FaultR
         for pid in killed:
             os.kill(pid, signal.SIGKILL)
         # One worker of the retry killed: no retry is left, the run fails in one line.
-        _wait_for(lambda: _workers(run.pid) - killed, run, stderr)
-        retry = _workers(run.pid) - killed
-        os.kill(min(retry), signal.SIGKILL)
+        retry: set[int] = set()
+
+        def retry_started() -> set[int]:
+            retry.clear()
+            retry.update(_workers(run.pid) - killed)
+            return retry
+
+        _wait_for(retry_started, run, stderr)
+        with contextlib.suppress(ProcessLookupError):  # gone meanwhile: the asserts tell why
+            os.kill(min(retry), signal.SIGKILL)
         run.wait(timeout=300)
-        left_behind = {pid for pid in retry if Path(f"/proc/{pid}").is_dir()}
+        left_behind = {pid for pid in retry if process_alive(pid)}
     finally:
         if run.poll() is None:
             run.kill()

@@ -142,3 +142,41 @@ def test_a_killed_worker_is_named_even_before_it_reported_its_shard(monkeypatch,
         assert first.shard_id == "vdn/seeds-1" and "of shard vdn/seeds-1" in first.error
     else:  # killed before its started event arrived: which shard it ran is not known
         assert "while running one of the shards vdn/seeds-0, vdn/seeds-1" in first.error
+
+
+_DRIVER = """
+import multiprocessing as mp, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from coadapt.experiment.engines import exit_with_parent
+if __name__ == "__main__":
+    pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"),
+                               initializer=exit_with_parent, initargs=(os.getpid(),))
+    pool.submit(time.sleep, 120)
+    while not pool._processes:
+        time.sleep(0.01)
+    print(*pool._processes, flush=True)
+    time.sleep(120)
+"""
+
+
+def test_a_driver_killed_with_sigkill_leaves_no_worker_behind(tmp_path):
+    # The local engine's workers watch their driver (exit_with_parent): a run killed with
+    # kill -9 must not leave them training, or waiting on its pipes, for good.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.helpers import process_alive
+
+    script = tmp_path / "driver.py"
+    script.write_text(_DRIVER)
+    driver = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    worker = int(driver.stdout.readline())
+    assert process_alive(worker)
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+    deadline = time.monotonic() + 30
+    while process_alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not process_alive(worker), "the worker outlived its killed driver"

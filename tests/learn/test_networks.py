@@ -88,3 +88,22 @@ def test_dense_backward_equals_autodiff_of_the_plain_product():
     for w, o in zip(want, got, strict=True):
         assert w.shape == o.shape
         np.testing.assert_allclose(o, w, rtol=1e-5, atol=1e-5)
+
+
+def test_the_q_network_has_nn_dense_parameters_and_initialisation():
+    import flax.linen as nn
+
+    from coadapt.learn.networks import QNetwork
+
+    class WithFlaxDense(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            x = nn.relu(nn.Dense(8, name="hidden_0")(x))
+            return nn.Dense(5, name="head")(x)
+
+    key, x = jax.random.PRNGKey(4), jnp.zeros((6,))
+    ours, flax_dense = QNetwork((8,), 5).init(key, x), WithFlaxDense().init(key, x)
+    assert jax.tree_util.tree_structure(ours) == jax.tree_util.tree_structure(flax_dense)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(ours), leaves(flax_dense), strict=True):
+        np.testing.assert_array_equal(a, b)

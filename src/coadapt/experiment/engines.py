@@ -35,6 +35,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
+from multiprocessing.managers import SyncManager
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -292,7 +293,10 @@ class LocalEngine:
         tracker: _Tracker,
     ) -> list[ShardOutcome]:
         """Run ``jobs``; returns the outcomes lost to a dead worker (the dead one's first)."""
-        pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
+        pool = ProcessPoolExecutor(
+            n, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
+            initargs=(os.getpid(),),
+        )  # fmt: skip
         broken: list[ShardJob] = []
         try:
             futures: dict[Future[ShardOutcome], ShardJob] = {
@@ -323,6 +327,18 @@ class LocalEngine:
         if not broken:
             return []
         return tracker.lost(broken)
+
+
+def exit_with_parent(parent: int) -> None:
+    """In a worker (or manager) process: exit once ``parent``, the driver, is gone, so that a
+    driver killed with SIGKILL leaves no process behind training or waiting on its pipes."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="coadapt-exit-with-parent", daemon=True).start()
 
 
 def _stop_workers(pool: ProcessPoolExecutor) -> None:
@@ -432,7 +448,9 @@ def _progress_queue(progress: Progress | None) -> Iterator[Any]:
     if progress is None:
         yield None
         return
-    with mp.get_context("spawn").Manager() as manager:
+    manager = SyncManager(ctx=mp.get_context("spawn"))
+    manager.start(exit_with_parent, (os.getpid(),))
+    with manager:
         events = manager.Queue()
         stop = threading.Event()
 
