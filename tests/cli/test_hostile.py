@@ -3,13 +3,14 @@ input, nothing written by a refused run, nothing of the user's deleted, no hang.
 
 The refusals run in-process through the CLI's own ``main()``; one test runs a few of them as
 real ``python -m coadapt`` processes, side by side (the exit status, no traceback). The faults
-share one training (``fault_run``: 2 worker processes, 1,000 episodes in 100 chunks, long enough
-that a kill after the first checkpoint finds the run still going even with a warm compile
-cache on a fast machine, where 40 episodes once finished inside one 50 ms poll): a second writer is
-refused while it holds its folder; every worker is killed and ``--retries 1`` reruns the shards;
-one worker of the retry is killed and, no retry left, the run fails in one line instead of
-waiting forever. Its folder then serves the resume, damaged-checkpoint and render cases. The
-numerical guard has one short in-process training of its own.
+share one training (``fault_run``: 2 worker processes, 1,000 episodes in 100 chunks: long
+enough that a kill after the first checkpoint finds the run still going, even with a warm
+compile cache on a fast machine, where 40 episodes once ended inside one 50 ms poll). A second
+writer is refused while it holds its folder; every worker is killed and ``--retries 1`` reruns
+the shards; one worker of the retry is killed and, no retry left, the run fails in one line
+instead of waiting forever, leaving no worker behind. Its folder then serves the resume,
+damaged-checkpoint and render cases. The numerical guard has one short in-process training
+of its own.
 """
 
 from __future__ import annotations

@@ -267,15 +267,12 @@ class LocalEngine:
                 lost = self._run_pool(pending, on_result, n, events, tracker)
             if not lost:
                 return
-            dead = lost[0]
             if attempt == self.retries:
                 for outcome in lost:
                     on_result(outcome)
                 return
-            stderr_line(
-                f"coadapt: {dead.error}; retrying the unfinished shards "
-                f"({attempt + 1} of {self.retries})"
-            )
+            retrying = f"retrying the unfinished shards ({attempt + 1} of {self.retries})"
+            print(f"coadapt: {lost[0].error}; {retrying}", file=sys.stderr, flush=True)
             unfinished = {o.shard_id for o in lost}
             # This run's own checkpoints are valid: the retry continues from them.
             pending = [
@@ -330,27 +327,28 @@ class LocalEngine:
 
 
 def exit_with_parent(parent: int) -> None:
-    """In a worker (or manager) process: exit once ``parent``, the driver, is gone, so that a
-    driver killed with SIGKILL leaves no process behind training or waiting on its pipes."""
+    """A worker's (or the manager's) initializer: exit once the driver ``parent`` is gone, so
+    that a driver killed with SIGKILL leaves nothing training or waiting on its pipes."""
 
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(1.0)
         os._exit(1)
 
-    threading.Thread(target=watch, name="coadapt-exit-with-parent", daemon=True).start()
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _stop_workers(pool: ProcessPoolExecutor) -> None:
-    """Terminate a pool's worker processes (the pool's private table: Python < 3.14 has no
-    public ``terminate_workers``)."""
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        if process.is_alive():
-            process.terminate()
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
+    """Terminate a pool's workers (its private table: Python < 3.14 has no public way)."""
+    # One snapshot: the pool's own thread may clear its table once a worker has ended.
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for process in processes:
+        process.terminate()
+    for process in processes:
         process.join(timeout=5.0)
         if process.is_alive():
             process.kill()
+            process.join(timeout=5.0)
 
 
 class _Tracker:
@@ -398,19 +396,15 @@ class _Tracker:
         dead_shard = known if known in ids else broken[0].shard_id
         how = _exit_text(dead[1]) if dead else "died"
         pid_text = f" (PID {dead[0]})" if dead else ""
-        if known in ids or dead is None:
-            cause = f"the worker process{pid_text} of shard {dead_shard} {how}"
-        else:
-            shards = ", ".join(sorted(ids))
-            cause = f"a worker process{pid_text} {how} while running one of the shards {shards}"
+        cause = (
+            f"the worker process{pid_text} of shard {dead_shard} {how}"
+            if known in ids or dead is None
+            else f"a worker process{pid_text} {how} while running one of the shards "
+            + ", ".join(sorted(ids))
+        )
         first = next(job for job in broken if job.shard_id == dead_shard)
-        outcomes = [
-            _failed(
-                first,
-                f"{cause}; the other workers were stopped; rerun with --resume to continue from "
-                "the last checkpoints",
-            )
-        ]
+        rerun = "rerun with --resume to continue from the last checkpoints"
+        outcomes = [_failed(first, f"{cause}; the other workers were stopped; {rerun}")]
         outcomes += [
             _failed(job, f"stopped: the worker of shard {dead_shard} died; rerun with --resume")
             for job in broken
@@ -430,10 +424,6 @@ def _exit_text(code: int) -> str:
         hint = ", e.g. by the out-of-memory killer" if -code == signal.SIGKILL else ""
         return f"was killed ({name}{hint})"
     return f"exited with status {code}"
-
-
-def stderr_line(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
 
 
 def _failed(job: ShardJob, error: str, exc: BaseException | None = None) -> ShardOutcome:
