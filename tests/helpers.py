@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -50,3 +51,14 @@ def process_alive(pid: int) -> bool:
     except OSError:
         return False
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def ended_within(pids: list[int], seconds: float) -> bool:
+    """Whether every process in ``pids`` has ended within ``seconds``: a process whose pipes
+    have closed may still be tearing down for a few milliseconds before ``/proc`` says so."""
+    deadline = time.monotonic() + seconds
+    while any(process_alive(pid) for pid in pids):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True

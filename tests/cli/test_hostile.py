@@ -40,7 +40,7 @@ from coadapt.experiment.checkpoints import load_checkpoint
 from coadapt.experiment.config import load_config, preset_text
 from coadapt.experiment.shards import check_finite
 from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
-from tests.helpers import assert_refused, process_alive, run_main
+from tests.helpers import assert_refused, ended_within, run_main
 
 #: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10 (one compile).
 SMALL = [
@@ -388,7 +388,7 @@ def fault_run(cli_env: dict, tmp_path_factory: pytest.TempPathFactory) -> FaultR
         with contextlib.suppress(ProcessLookupError):  # gone meanwhile: the asserts tell why
             os.kill(min(retry), signal.SIGKILL)
         run.wait(timeout=300)
-        left_behind = {pid for pid in retry if process_alive(pid)}
+        left_behind = {pid for pid in retry if not ended_within([pid], 2.0)}
     finally:
         if run.poll() is None:
             run.kill()

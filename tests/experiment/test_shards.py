@@ -99,6 +99,7 @@ def test_a_pool_stopped_on_an_error_leaves_no_worker_running():
     from concurrent.futures import ProcessPoolExecutor
 
     from coadapt.experiment.engines import _stop_workers
+    from tests.helpers import ended_within, process_alive
 
     pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
     pool.submit(time.sleep, 60)
@@ -106,10 +107,12 @@ def test_a_pool_stopped_on_an_error_leaves_no_worker_running():
     while not pool._processes and time.monotonic() < deadline:
         time.sleep(0.01)
     processes = list(pool._processes.values())
-    assert processes and all(p.is_alive() for p in processes)
+    pids = [p.pid for p in processes]
+    assert pids and all(process_alive(pid) for pid in pids)
     _stop_workers(pool)
     pool.shutdown(wait=False, cancel_futures=True)
-    assert not any(p.is_alive() for p in processes)
+    # Read from /proc, not Process.is_alive: the pool's own thread may have reaped the worker.
+    assert ended_within(pids, 2.0)
 
 
 class _Exited:
@@ -165,9 +168,8 @@ def test_a_driver_killed_with_sigkill_leaves_no_worker_behind(tmp_path):
     import signal
     import subprocess
     import sys
-    import time
 
-    from tests.helpers import process_alive
+    from tests.helpers import ended_within, process_alive
 
     script = tmp_path / "driver.py"
     script.write_text(_DRIVER)
@@ -176,7 +178,4 @@ def test_a_driver_killed_with_sigkill_leaves_no_worker_behind(tmp_path):
     assert process_alive(worker)
     driver.send_signal(signal.SIGKILL)
     driver.wait()
-    deadline = time.monotonic() + 30
-    while process_alive(worker) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not process_alive(worker), "the worker outlived its killed driver"
+    assert ended_within([worker], 30.0), "the worker outlived its killed driver"

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
 import queue as queue_module
 import signal
@@ -344,11 +345,22 @@ def _stop_workers(pool: ProcessPoolExecutor) -> None:
     processes = list((getattr(pool, "_processes", None) or {}).values())
     for process in processes:
         process.terminate()
-    for process in processes:
-        process.join(timeout=5.0)
-        if process.is_alive():
-            process.kill()
-            process.join(timeout=5.0)
+    for process in _not_ended(processes, timeout=5.0):
+        process.kill()
+    _not_ended(processes, timeout=5.0)
+
+
+def _not_ended(processes: list[Any], timeout: float) -> list[Any]:
+    """Those of ``processes`` that have not ended within ``timeout`` seconds."""
+    # Told by each sentinel (the pipe a worker holds closes as it ends), not Process.is_alive:
+    # the pool's own thread reaps its workers, and is_alive reads a child reaped by another
+    # thread as still alive.
+    deadline = time.monotonic() + timeout
+    running = {p.sentinel: p for p in processes}
+    while running and (left := deadline - time.monotonic()) > 0:
+        for sentinel in mp_connection.wait(list(running), left):
+            running.pop(sentinel)  # type: ignore[call-overload]
+    return list(running.values())
 
 
 class _Tracker:
