@@ -340,27 +340,19 @@ def exit_with_parent(parent: int) -> None:
 
 
 def _stop_workers(pool: ProcessPoolExecutor) -> None:
-    """Terminate a pool's workers (its private table: Python < 3.14 has no public way)."""
-    # One snapshot: the pool's own thread may clear its table once a worker has ended.
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    for process in processes:
-        process.terminate()
-    for process in _not_ended(processes, timeout=5.0):
-        process.kill()
-    _not_ended(processes, timeout=5.0)
-
-
-def _not_ended(processes: list[Any], timeout: float) -> list[Any]:
-    """Those of ``processes`` that have not ended within ``timeout`` seconds."""
-    # Told by each sentinel (the pipe a worker holds closes as it ends), not Process.is_alive:
-    # the pool's own thread reaps its workers, and is_alive reads a child reaped by another
-    # thread as still alive.
-    deadline = time.monotonic() + timeout
-    running = {p.sentinel: p for p in processes}
-    while running and (left := deadline - time.monotonic()) > 0:
-        for sentinel in mp_connection.wait(list(running), left):
-            running.pop(sentinel)  # type: ignore[call-overload]
-    return list(running.values())
+    """Terminate a pool's workers (its private table: Python < 3.14 has no public way), then
+    kill those still running after 5 s."""
+    # One snapshot: the pool's own thread may clear its table once a worker has ended. That
+    # thread also reaps the workers, so an end is told by the worker's sentinel (its pipe
+    # closes): Process.is_alive reads a worker that another thread reaped as still alive.
+    running = {p.sentinel: p for p in (getattr(pool, "_processes", None) or {}).values()}
+    for stop in ("terminate", "kill"):
+        for process in running.values():
+            getattr(process, stop)()
+        deadline = time.monotonic() + 5.0
+        while running and (left := deadline - time.monotonic()) > 0:
+            for sentinel in mp_connection.wait(list(running), left):
+                running.pop(sentinel)  # type: ignore[call-overload]
 
 
 class _Tracker:
