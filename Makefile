@@ -26,11 +26,12 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-# The Ray tests run in a pytest process of their own, last: a Ray session that goes down can
-# take its driver process with it, and must not take the rest of the suite along.
+# Two pytest-xdist workers: most tests are one single-threaded compile, so the second core
+# halves the wall time; tests that share a trained run share a worker (tests/conftest.py). A
+# worker that dies (a Ray session going down can take its driver process along) is reported
+# as its test's failure and replaced, so it cannot take the rest of the suite with it.
 pytest: $(STAMP)
-	$(BIN)/python -m pytest -m "not ray"
-	$(BIN)/python -m pytest -m ray
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 test: lint typecheck pytest
 

@@ -20,13 +20,34 @@ os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 )
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-_CACHE = Path(tempfile.mkdtemp(prefix="coadapt-jax-cache-"))
+# One cache folder per session: pytest-xdist's workers inherit the controller's.
+_OWNS_CACHE = "COADAPT_TEST_JAX_CACHE" not in os.environ
+if _OWNS_CACHE:
+    os.environ["COADAPT_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="coadapt-jax-cache-")
+_CACHE = Path(os.environ["COADAPT_TEST_JAX_CACHE"])
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    shutil.rmtree(_CACHE, ignore_errors=True)
+    if _OWNS_CACHE:
+        shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+# Under pytest-xdist (``make test``'s ``-n 2 --dist loadgroup``), the tests that share one of
+# these trained runs go to one worker, so that each run is trained once per session. The Ray
+# tests join the sweep's group: one of them compares Ray's sweep with ``local_run``, and all
+# of them share one Ray instance.
+_TRAINING_FIXTURES = {"tiny_run": "tiny_run", "fault_run": "fault_run",
+                      "one_process": "one_process", "local_run": "sweep", "ray_instance": "sweep"}  # fmt: skip
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        names = getattr(item, "fixturenames", ())
+        group = next((g for name, g in _TRAINING_FIXTURES.items() if name in names), None)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture(scope="session")
