@@ -26,7 +26,8 @@ def test_the_cache_folder_follows_jax_then_coadapt_then_xdg(monkeypatch, tmp_pat
 
 @pytest.fixture
 def cache_env(cli_env: dict, tmp_path: Path) -> dict:
-    env = {k: v for k, v in cli_env.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    # JAX's own cache variables (the suite's folder, a user's bound) would win over coadapt's.
+    env = {k: v for k, v in cli_env.items() if not k.startswith("JAX_COMPILATION_CACHE")}
     env[jax_cache.ENV] = str(tmp_path / "cache")
     return env
 
@@ -40,6 +41,9 @@ def test_cache_info_and_clear_remove_only_jax_entries(cache_env, tmp_path):
     info = coadapt("cache", "info", env=cache_env)
     assert info.returncode == 0, info.stderr
     assert f"{folder}: 1 compiled programs" in info.stdout
+    assert "(at most 2.0 GiB, least recently used evicted first)" in info.stdout
+    unbounded = coadapt("cache", "info", env={**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"})
+    assert "(unbounded)" in unbounded.stdout
     cleared = coadapt("cache", "clear", env=cache_env)
     assert cleared.returncode == 0, cleared.stderr
     assert "removed 1 compiled programs" in cleared.stdout
@@ -49,3 +53,39 @@ def test_cache_info_and_clear_remove_only_jax_entries(cache_env, tmp_path):
 def test_cache_off_says_so(cache_env):
     result = coadapt("cache", "clear", env={**cache_env, jax_cache.ENV: "off"})
     assert result.returncode == 0 and "off" in result.stdout
+
+
+_COMPILE_ONE = """
+import sys
+if sys.argv[1] == "after":
+    import jax
+from coadapt.experiment import jax_cache
+jax_cache.enable()
+import jax
+import jax.numpy as jnp
+jax.jit(lambda x: x * 3 + 1)(jnp.arange(4.0)).block_until_ready()
+print(jax.config.jax_compilation_cache_max_size)
+"""
+
+
+@pytest.mark.parametrize("jax_imported", ["before", "after"])
+def test_the_cache_is_bounded_and_locked_and_jax_variables_win(jax_imported, cache_env, tmp_path):
+    # Bounded, JAX evicts the least recently used entries past MAX_BYTES and locks each read
+    # and write (its .lockfile, and an -atime file beside each entry); unbounded it does neither.
+    # enable() runs before JAX is imported (the CLI) or after (a shard in a worker).
+    import subprocess
+    import sys
+
+    def compile_one(env: dict) -> int:
+        command = [sys.executable, "-c", _COMPILE_ONE, jax_imported]
+        run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        return int(run.stdout.split()[-1])
+
+    env = cache_env
+    assert compile_one(env) == jax_cache.MAX_BYTES
+    names = [p.name for p in (tmp_path / "cache").iterdir()]
+    assert ".lockfile" in names
+    entries = [n for n in names if n.endswith("-cache")]
+    assert entries and all(n.removesuffix("-cache") + "-atime" in names for n in entries)
+    assert compile_one({**env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}) == -1

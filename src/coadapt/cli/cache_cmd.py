@@ -20,7 +20,10 @@ def info() -> None:
         typer.echo(f"compile cache: off ({jax_cache.ENV}=off)")
         return
     entries, size = jax_cache.usage(folder)
-    typer.echo(f"compile cache: {folder}: {entries} compiled programs, {size / 2**20:.1f} MiB")
+    typer.echo(
+        f"compile cache: {folder}: {entries} compiled programs, {size / 2**20:.1f} MiB "
+        f"({jax_cache.bound()})"
+    )
 
 
 @cache_app.command("clear")

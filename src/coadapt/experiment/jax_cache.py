@@ -26,6 +26,12 @@ OFF = ("off", "0", "none", "false", "no")
 #: (a hundred or so per run, each a few milliseconds to load), so a repeated run compiles
 #: nothing at all.
 MIN_COMPILE_SECONDS = 0.0
+#: The cache's bound in bytes (JAX's ``jax_compilation_cache_max_size``): past it, the least
+#: recently used entries are evicted. Bounded, JAX also takes a file lock around each read and
+#: write. Unbounded, it takes none: two workers that finish compiling one program together
+#: write one file at once, with different bytes (a serialised program differs from process to
+#: process), and a torn entry is never rewritten, so every later run would warn and recompile.
+MAX_BYTES = 2 * 1024**3
 
 
 def cache_dir() -> Path | None:
@@ -54,18 +60,21 @@ def enable() -> Path | None:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:
         return None  # an unwritable home: run without the cache rather than fail
-    min_seconds = os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+    # JAX's own variables, where the user set them, win.
+    defaults = {
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": MIN_COMPILE_SECONDS,
+        "JAX_COMPILATION_CACHE_MAX_SIZE": MAX_BYTES,
+    }
+    unset = {name: value for name, value in defaults.items() if name not in os.environ}
     if "jax" not in sys.modules:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
-        os.environ.setdefault(
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(MIN_COMPILE_SECONDS)
-        )
+        os.environ.update({name: str(value) for name, value in unset.items()})
         return folder
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    if min_seconds is None:
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
+    for name, value in unset.items():
+        jax.config.update(name.lower(), value)
     return folder
 
 
@@ -77,6 +86,19 @@ def _entries(folder: Path) -> list[Path]:
     if not folder.is_dir():
         return []
     return [p for p in folder.iterdir() if p.is_file() and p.name.endswith(_SUFFIXES)]
+
+
+def bound() -> str:
+    """The cache's bound, in words: JAX's ``JAX_COMPILATION_CACHE_MAX_SIZE`` where the user set
+    it, else :data:`MAX_BYTES`."""
+    raw = os.environ.get("JAX_COMPILATION_CACHE_MAX_SIZE", str(MAX_BYTES)).strip()
+    try:
+        limit = int(raw)
+    except ValueError:
+        return f"bound {raw!r} (JAX_COMPILATION_CACHE_MAX_SIZE)"
+    if limit < 0:
+        return "unbounded"
+    return f"at most {limit / 2**30:.1f} GiB, least recently used evicted first"
 
 
 def usage(folder: Path) -> tuple[int, int]:
