@@ -4,7 +4,8 @@
 
 Runs the paper preset (or --preset) with no malfunction and the trigger off, and prints, per
 seed, the share of greedy tests from --from on that score the exact optimum (team 24), plus
-Q_total at the start state under the greedy joint action at every chunk end.
+Q_total at the start state under the greedy joint action at every chunk end (through the
+mixer: VDN's sum, QMIX's hypernetwork mixer; IQL's sum of the agents' values).
 """
 
 from __future__ import annotations
@@ -27,6 +28,14 @@ from coadapt.experiment.config import (
     load_config,  # noqa: E402
     make_trainer,  # noqa: E402
 )
+
+
+def q_total_start(tr, params, obs0):
+    """Q_total(start, greedy joint action): the mixer over each agent's best value (QMIX's
+    monotonic mixer makes the per-agent argmax the greedy joint action); IQL's sum."""
+    best = tr.networks.apply(params["agents"], obs0).max(-1)
+    q_total = tr.mixer.apply(params["mixer"], best, obs0)
+    return q_total.sum(-1) if tr.mixer.per_agent else q_total
 
 
 def main() -> None:
@@ -65,8 +74,7 @@ def main() -> None:
         tests.append(tr_)
         lengths.append(np.asarray(m["episode_length"]))
         train_returns.append(np.asarray(m["train_reward"]))
-        q = jax.vmap(lambda p: tr.networks.apply(p["agents"], obs0))(state.params)
-        qstart.append(np.asarray(q.max(-1).sum(-1)))
+        qstart.append(np.asarray(jax.vmap(lambda p: q_total_start(tr, p, obs0))(state.params)))
     test = np.concatenate(tests)  # (E, S, n)
     length = np.concatenate(lengths)
     eps = np.arange(args.episodes)

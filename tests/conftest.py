@@ -27,6 +27,10 @@ if _OWNS_CACHE:
 _CACHE = Path(os.environ["COADAPT_TEST_JAX_CACHE"])
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# Unbounded here: bounded (coadapt's default, tests/experiment/test_jax_cache.py), JAX scans
+# every entry under a lock on each write, and the session's one cache gathers every test's
+# programs, many more than a user's folder.
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", "-1")
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
