@@ -42,8 +42,13 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 # these trained runs go to one worker, so that each run is trained once per session. The Ray
 # tests join the sweep's group: one of them compares Ray's sweep with ``local_run``, and all
 # of them share one Ray instance.
-_TRAINING_FIXTURES = {"tiny_run": "tiny_run", "fault_run": "fault_run",
-                      "one_process": "one_process", "local_run": "sweep", "ray_instance": "sweep"}  # fmt: skip
+_TRAINING_FIXTURES = {
+    "tiny_run": "tiny_run",
+    "fault_run": "fault_run",
+    "one_process": "one_process",
+    "local_run": "sweep",
+    "ray_instance": "sweep",
+}
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -82,10 +82,9 @@ def test_the_cache_is_bounded_and_locked_and_jax_variables_win(jax_imported, cac
         assert run.returncode == 0, run.stderr
         return int(run.stdout.split()[-1])
 
-    env = cache_env
-    assert compile_one(env) == jax_cache.MAX_BYTES
+    assert compile_one(cache_env) == jax_cache.MAX_BYTES
     names = [p.name for p in (tmp_path / "cache").iterdir()]
     assert ".lockfile" in names
     entries = [n for n in names if n.endswith("-cache")]
     assert entries and all(n.removesuffix("-cache") + "-atime" in names for n in entries)
-    assert compile_one({**env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}) == -1
+    assert compile_one({**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}) == -1

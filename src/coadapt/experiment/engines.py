@@ -352,7 +352,7 @@ def _stop_workers(pool: ProcessPoolExecutor) -> None:
         deadline = time.monotonic() + 5.0
         while running and (left := deadline - time.monotonic()) > 0:
             for sentinel in mp_connection.wait(list(running), left):
-                running.pop(sentinel)  # type: ignore[call-overload]
+                running.pop(sentinel)
 
 
 class _Tracker:
