@@ -31,3 +31,23 @@ def test_each_scenario_changes_one_thing_from_the_literal_protocol():
         # episode batches also set m = 1, epsilon in steps also its length: one idea each
         assert len(changed) <= 2, (name, changed)
         assert config.learning.adam_eps == 1e-8 and config.algorithms == ("vdn",)
+
+
+def test_the_qmix_sweep_changes_one_thing_from_the_presets():
+    sweep = load_sweep("qmix-stability")
+    cells = {cell.scenario: cell.config for cell in sweep.cells}
+    default = cells.pop("default")
+    assert default.algorithms == ("qmix",) and default.learning.adam_eps == 3.0
+    assert default.malfunctions == () and default.trigger.mode == "off"
+    assert (default.seeds, default.episodes) == (4, 10_000)
+    expected = {
+        "adam-eps-30": {"adam_eps": 30.0},
+        "lr-1e-4": {"lr": 1e-4},
+        "clip10": {"grad_clip_norm": 10.0},
+        "double-q": {"double_q": True},
+    }
+    assert set(cells) == set(expected)
+    for name, change in expected.items():
+        learning = default.learning.model_copy(update=change)
+        same = cells[name].model_copy(update={"name": default.name})
+        assert same == default.model_copy(update={"learning": learning}), name
