@@ -24,8 +24,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from stability import before_phase_config  # noqa: E402  (this folder's, as a script)
 
-from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
+from coadapt.experiment.config import make_trainer  # noqa: E402
 
 
 def main() -> None:
@@ -35,16 +36,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
-    cfg = load_config(
-        preset="paper",
-        overrides=[
-            f"episodes={args.episodes}",
-            f"seeds={args.seeds}",
-            "malfunctions=[]",
-            "trigger.mode='off'",
-            *args.overrides,
-        ],
-    )
+    cfg = before_phase_config("paper", args.episodes, args.seeds, args.overrides)
     tr = make_trainer(cfg, args.algorithm)
     state = tr.init_batch(cfg.seed_list)
     for start in range(0, args.episodes, 500):

@@ -34,12 +34,10 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from stability import before_phase_config  # noqa: E402  (this folder's, as a script)
 
 from coadapt.env import core  # noqa: E402
-from coadapt.experiment.config import (
-    load_config,  # noqa: E402
-    make_trainer,
-)
+from coadapt.experiment.config import make_trainer  # noqa: E402
 from coadapt.learn.trainer import Trainer  # noqa: E402
 
 OPTIMAL_START = -16.0 + 0.99 * 40.0  # two steps: every agent pays 4, then all four consume
@@ -137,16 +135,7 @@ def analyse(tr: Trainer, params_batch, key, horizon: int, opt_batch=None) -> lis
 
 
 def run_variant(name: str, overrides: list[str], args) -> dict:
-    cfg = load_config(
-        preset="paper",
-        overrides=[
-            f"episodes={args.episodes}",
-            f"seeds={args.seeds}",
-            "malfunctions=[]",
-            "trigger.mode='off'",
-            *overrides,
-        ],
-    )
+    cfg = before_phase_config("paper", args.episodes, args.seeds, overrides)
     tr = make_trainer(cfg, "vdn")
     state = tr.init_batch(cfg.seed_list)
     snaps, tests = [], []

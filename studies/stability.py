@@ -30,6 +30,13 @@ from coadapt.experiment.config import (
 )
 
 
+def before_phase_config(preset: str, episodes: int, seeds: int, overrides: list[str]):
+    """``preset`` with no malfunction and the trigger off: the before-phase alone (the studies'
+    one config; ``studies/diagnose.py`` and ``studies/adam_scale.py`` import it)."""
+    settings = [f"episodes={episodes}", f"seeds={seeds}", "malfunctions=[]", "trigger.mode='off'"]
+    return load_config(preset=preset, overrides=[*settings, *overrides])
+
+
 def q_total_start(tr, params, obs0):
     """Q_total(start, greedy joint action): the mixer over each agent's best value (QMIX's
     monotonic mixer makes the per-agent argmax the greedy joint action); IQL's sum."""
@@ -52,16 +59,7 @@ def main() -> None:
         "--train-returns", default=None, help="save per-episode training returns (E, S, n) here"
     )
     args = ap.parse_args()
-    cfg = load_config(
-        preset=args.preset,
-        overrides=[
-            f"episodes={args.episodes}",
-            f"seeds={args.seeds}",
-            "malfunctions=[]",
-            "trigger.mode='off'",
-            *args.overrides,
-        ],
-    )
+    cfg = before_phase_config(args.preset, args.episodes, args.seeds, args.overrides)
     tr = make_trainer(cfg, args.algorithm)
     state = tr.init_batch(cfg.seed_list)
     obs0, _ = core.reset(jax.random.PRNGKey(0), tr.env_params)
