@@ -271,15 +271,18 @@ class Trainer:
 
         def one_update(carry: tuple, k: jax.Array) -> tuple:
             params, opt_state = carry
-            if isinstance(state.replay, EpisodeReplay):
-                batch = episode_replay_sample(state.replay, k, s.batch_size)
-            else:
-                batch = replay_sample(state.replay, k, s.batch_size)
-            loss, grads = jax.value_and_grad(self.td_loss)(
-                params, state.target_params, batch, state.weights
-            )
-            updates, opt_state = self.optimizer.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), loss
+            with jax.named_scope("replay_sample"):
+                if isinstance(state.replay, EpisodeReplay):
+                    batch = episode_replay_sample(state.replay, k, s.batch_size)
+                else:
+                    batch = replay_sample(state.replay, k, s.batch_size)
+            with jax.named_scope("td_loss"):
+                loss, grads = jax.value_and_grad(self.td_loss)(
+                    params, state.target_params, batch, state.weights
+                )
+            with jax.named_scope("adam"):
+                updates, opt_state = self.optimizer.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), loss
 
         carry, losses_out = jax.lax.scan(  # type: ignore[var-annotated]
             one_update, (state.params, state.opt_state), jax.random.split(key, s.updates)
@@ -298,33 +301,42 @@ class Trainer:
         )
         decayed = self.decay_fraction(state, episode) >= 1.0
         eps = self.epsilon(state, episode)
-        transitions, valid, returns = self.rollout(state.params, env_params, k_roll, eps)
+        # The named scopes label each part of Algorithm 1 in a profile (XLA's op metadata;
+        # benchmarks/profile_episode.py --ops sums the time per scope).
+        with jax.named_scope("acting"):
+            transitions, valid, returns = self.rollout(state.params, env_params, k_roll, eps)
         replay: Replay | EpisodeReplay
-        if isinstance(state.replay, EpisodeReplay):
-            replay = episode_replay_add(state.replay, transitions, valid)
-        else:
-            replay = replay_add(state.replay, transitions, valid)
+        with jax.named_scope("replay_add"):
+            if isinstance(state.replay, EpisodeReplay):
+                replay = episode_replay_add(state.replay, transitions, valid)
+            else:
+                replay = replay_add(state.replay, transitions, valid)
         state = dataclasses.replace(state, replay=replay)
-        state, loss = self.update(state, k_update)
+        with jax.named_scope("update"):
+            state, loss = self.update(state, k_update)
 
-        if s.target_tau > 0.0:
-            # Polyak averaging after every episode, in place of the paper's hard copy.
-            target = optax.incremental_update(state.params, state.target_params, s.target_tau)
-        else:
-            sync = (episode + 1) % s.target_every == 0
-            target = jax.tree_util.tree_map(
-                lambda p, t: jnp.where(sync, p, t), state.params, state.target_params
-            )
+        with jax.named_scope("target_sync"):
+            if s.target_tau > 0.0:
+                # Polyak averaging after every episode, in place of the paper's hard copy.
+                target = optax.incremental_update(
+                    state.params, state.target_params, s.target_tau
+                )
+            else:
+                # ``episode`` is not batched over seeds: a real branch, so the other episodes
+                # neither read nor write the parameters here.
+                sync = (episode + 1) % s.target_every == 0
+                target = jax.lax.cond(sync, lambda: state.params, lambda: state.target_params)
         state = dataclasses.replace(state, target_params=target)
 
         # The greedy test every ``test_every`` episodes; ``episode`` is not batched over seeds,
         # so this stays a real branch under vmap and costs nothing on other episodes.
         is_test = episode % s.test_every == 0
-        test_returns = jax.lax.cond(
-            is_test,
-            lambda: self.rollout(state.params, env_params, k_test, jnp.float32(0.0))[2],
-            lambda: jnp.full((s.n_agents,), jnp.nan, jnp.float32),
-        )
+        with jax.named_scope("greedy_test"):
+            test_returns = jax.lax.cond(
+                is_test,
+                lambda: self.rollout(state.params, env_params, k_test, jnp.float32(0.0))[2],
+                lambda: jnp.full((s.n_agents,), jnp.nan, jnp.float32),
+            )
 
         # The malfunction trigger watches only the agents' training rewards.
         # Armed once exploration has decayed and the team has had time to settle (the paper's
@@ -402,6 +414,14 @@ class Trainer:
         if len(parts) == 1:
             return state, parts[0]
         return state, jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+
+
+    def chunk_hlo(self, state: TrainState) -> str:
+        """The optimised HLO of the compiled chunk program for ``state``'s batch of seeds:
+        what a profile's op names refer to (``benchmarks/profile_ops.py``)."""
+        program = _chunk_program(_program_spec(self.spec), self.chunk_length)
+        lowered = program.lower(state, jnp.int32(0), jnp.int32(1), self.scenario())
+        return str(lowered.compile().as_text())
 
 
 def _program_spec(spec: TrainerSpec) -> TrainerSpec:
