@@ -26,3 +26,38 @@ def test_gpu_script_runs_on_a_cpu_and_prints_rates_projection_and_memory(cli_env
     projected = re.search(r"one process\): ([\d.]+) min; with the shared prefix ([\d.]+) min", out)
     assert projected and float(projected.group(2)) < float(projected.group(1)), out
     assert re.search(r"peak memory \(host RSS\): [1-9]\d* MiB", out), out
+
+
+def _benchmark(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_op_profile_names_each_part_of_algorithm_one():
+    profile_ops = _benchmark("profile_ops")
+    assert profile_ops.scope_of("jit(chunk)/while/body/vmap(acting)/while/body/add") == "acting"
+    assert (
+        profile_ops.scope_of("jit(chunk)/vmap(update)/while/transpose(jvp(td_loss))/QNetwork/dot")
+        == "update/td_loss/backward"
+    )
+    assert profile_ops.scope_of("jit(chunk)/vmap(update)/while/adam/add") == "update/adam"
+    assert profile_ops.scope_of("jit(chunk)/while/body/select_n") == "other"
+
+    # One seed: the tiny run's shard shape, so the session's compile is reused.
+    from coadapt.experiment.config import load_config
+
+    updates = load_config(preset="tiny").learning.updates_per_episode
+    result = profile_ops.profile_ops("tiny", "ca-vdn", seeds=1, episodes=3)
+    scopes = result["by_scope"]
+    for part in ("acting", "update/td_loss/forward", "update/td_loss/backward", "update/adam"):
+        assert scopes.get(part, 0.0) > 0.0, scopes
+    # The TD loss's ops run at most once per update (XLA hoists some out of the loop), and
+    # the trace holds every call of those that run in it.
+    calls = [n for *_, op_name, n in result["by_op"] if "td_loss" in op_name]
+    assert max(calls) == updates, calls
+    assert result["wall_ms"] > 0.0
