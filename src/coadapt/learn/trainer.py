@@ -5,6 +5,10 @@ reward of eq. 2), ``episode`` (one pass of Algorithm 1's outer loop plus the gre
 malfunction schedule and the trigger), and ``run_chunk`` (a ``lax.scan`` over episodes,
 ``vmap``-ed over seeds). Algorithms differ only by mixer and relational network.
 
+Each part of an episode runs in a named scope (``acting``, ``replay_add``, ``update`` with
+``replay_sample``, ``td_loss`` and ``adam``, ``target_sync``, ``greedy_test``): XLA's op
+metadata carries them, so a profile (``benchmarks/profile_ops.py``) attributes every op.
+
 Everything is a pure function of ``(config, seed)``: the key of episode ``e`` is
 ``fold_in(seed_key, e)``, so splitting the scan into chunks never changes a result.
 
