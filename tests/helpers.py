@@ -62,3 +62,11 @@ def ended_within(pids: list[int], seconds: float) -> bool:
             return False
         time.sleep(0.01)
     return True
+
+
+def exit_at_once(*_: object) -> None:
+    """A process initializer that ends its process before it serves anything (a manager
+    killed as it starts)."""
+    import os
+
+    os._exit(1)

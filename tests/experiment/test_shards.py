@@ -150,7 +150,7 @@ def test_a_killed_worker_is_named_even_before_it_reported_its_shard(monkeypatch,
 _DRIVER = """
 import multiprocessing as mp, os, sys, time
 from concurrent.futures import ProcessPoolExecutor
-from coadapt.experiment.engines import exit_with_parent
+from coadapt.experiment.worker_events import exit_with_parent
 if __name__ == "__main__":
     pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"),
                                initializer=exit_with_parent, initargs=(os.getpid(),))
@@ -179,3 +179,27 @@ def test_a_driver_killed_with_sigkill_leaves_no_worker_behind(tmp_path):
     driver.send_signal(signal.SIGKILL)
     driver.wait()
     assert ended_within([worker], 30.0), "the worker outlived its killed driver"
+
+
+@pytest.mark.parametrize("death", ["as it starts", "before the queue"])
+def test_a_manager_that_dies_leaves_the_run_without_progress(monkeypatch, death):
+    """A progress manager that dies (here for real: its process ends in its initializer, as
+    if killed while starting) costs the run its events, not the run itself."""
+    from multiprocessing.managers import SyncManager
+
+    from coadapt.experiment import worker_events
+    from tests.helpers import exit_at_once
+
+    if death == "as it starts":
+        monkeypatch.setattr(worker_events, "exit_with_parent", exit_at_once)
+    else:
+
+        def dead_queue(self):
+            raise EOFError
+
+        monkeypatch.setattr(SyncManager, "Queue", dead_queue, raising=False)
+    heard: list[dict] = []
+    with worker_events.progress_queue(heard.append) as events:
+        assert events is None
+        worker_events.reporter(events)({"started": "vdn/seeds-0", "pid": 1})  # no error
+    assert heard == []

@@ -24,19 +24,16 @@ import dataclasses
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
 import os
-import queue as queue_module
 import signal
 import socket
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
-from multiprocessing.managers import SyncManager
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -45,6 +42,7 @@ import numpy as np
 from coadapt.errors import CoadaptError, ShardFailed
 from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 from coadapt.experiment.shards import SINGLE_THREAD_XLA, Progress, worker_count
+from coadapt.experiment.worker_events import exit_with_parent, progress_queue, reporter
 
 ENGINES = ("local", "ray")
 
@@ -184,14 +182,8 @@ def execute_shard(
 def _execute_reporting(job: ShardJob, events: Any) -> ShardOutcome:
     """:func:`execute_shard` in a local worker, its chunk events put on a manager queue (first
     a ``started`` event with the worker's PID, so that the driver can name a dead worker's
-    shard). A dead queue (its manager killed) stops the events, never the shard."""
-
-    def put(event: dict[str, Any]) -> None:
-        try:
-            events.put(event)
-        except (OSError, EOFError):
-            pass
-
+    shard)."""
+    put = reporter(events)
     put({"started": job.shard_id, "pid": os.getpid()})
     return execute_shard(job, report=put)
 
@@ -264,7 +256,7 @@ class LocalEngine:
         for attempt in range(self.retries + 1):
             tracker = _Tracker(progress)
             n = worker_count(self.workers, len(pending))
-            with _child_env(single), _progress_queue(tracker) as events:
+            with _child_env(single), progress_queue(tracker) as events:
                 lost = self._run_pool(pending, on_result, n, events, tracker)
             if not lost:
                 return
@@ -325,18 +317,6 @@ class LocalEngine:
         if not broken:
             return []
         return tracker.lost(broken)
-
-
-def exit_with_parent(parent: int) -> None:
-    """A worker's (or the manager's) initializer: exit once the driver ``parent`` is gone, so
-    that a driver killed with SIGKILL leaves nothing training or waiting on its pipes."""
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
 
 
 def _stop_workers(pool: ProcessPoolExecutor) -> None:
@@ -432,45 +412,6 @@ def _exit_text(code: int) -> str:
 
 def _failed(job: ShardJob, error: str, exc: BaseException | None = None) -> ShardOutcome:
     return ShardOutcome(job.shard_id, None, 0.0, socket.gethostname(), 0, error, exception=exc)
-
-
-@contextmanager
-def _progress_queue(progress: Progress | None) -> Iterator[Any]:
-    """A manager queue that worker processes put chunk events on, pumped into ``progress``
-    by a driver thread (None without ``progress``). A dead manager stops progress, never the
-    run."""
-    if progress is None:
-        yield None
-        return
-    manager = SyncManager(ctx=mp.get_context("spawn"))
-    manager.start(exit_with_parent, (os.getpid(),))
-    with manager:
-        events = manager.Queue()
-        stop = threading.Event()
-
-        def deliver(block: bool) -> bool:
-            try:
-                event = events.get(timeout=0.2) if block else events.get_nowait()
-            except queue_module.Empty:
-                return block  # keep pumping; nothing left when draining
-            except (EOFError, BrokenPipeError, ConnectionError):
-                return False  # the manager is gone: progress stops, results still arrive
-            progress(event)
-            return True
-
-        def pump() -> None:
-            while not stop.is_set() and deliver(block=True):
-                pass
-
-        thread = threading.Thread(target=pump, daemon=True)
-        thread.start()
-        try:
-            yield events
-        finally:
-            stop.set()
-            thread.join()
-            while deliver(block=False):  # what arrived after the pump stopped
-                pass
 
 
 def make_engine(
