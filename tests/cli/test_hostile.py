@@ -295,7 +295,10 @@ def test_the_solver_budget_marks_the_optimum_unknown(monkeypatch: pytest.MonkeyP
 
 # ----- faults: a second writer, every worker killed, a killed worker, a damaged checkpoint ----
 def _workers(pid: int) -> set[int]:
-    """The worker processes of a run: its children that have loaded XLA (not the manager)."""
+    """The worker processes of a run: its spawned children that have loaded XLA (not the
+    manager). A child between its fork and its exec still maps the driver's own XLA: the
+    spawn command line tells it apart (killing one such, the next manager, once made the run
+    abort as it retried)."""
     found = set()
     children = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
@@ -305,7 +308,8 @@ def _workers(pid: int) -> set[int]:
             pass
     for child in children:
         try:
-            if "jaxlib" in Path(f"/proc/{child}/maps").read_text():
+            spawned = b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes()
+            if spawned and "jaxlib" in Path(f"/proc/{child}/maps").read_text():
                 found.add(int(child))
         except OSError:
             pass
