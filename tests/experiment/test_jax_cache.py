@@ -63,7 +63,8 @@ from coadapt.experiment import jax_cache
 jax_cache.enable()
 import jax
 import jax.numpy as jnp
-jax.jit(lambda x: x * 3 + 1)(jnp.arange(4.0)).block_until_ready()
+factor = float(sys.argv[2]) if len(sys.argv) > 2 else 3.0
+jax.jit(lambda x: x * factor + 1)(jnp.arange(4.0)).block_until_ready()
 print(jax.config.jax_compilation_cache_max_size)
 """
 
@@ -88,3 +89,43 @@ def test_the_cache_is_bounded_and_locked_and_jax_variables_win(jax_imported, cac
     entries = [n for n in names if n.endswith("-cache")]
     assert entries and all(n.removesuffix("-cache") + "-atime" in names for n in entries)
     assert compile_one({**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}) == -1
+
+
+def test_entries_written_without_a_bound_do_not_stop_bounded_writes(cache_env, tmp_path):
+    """coadapt 0.1 (and JAX unbounded) wrote entries without an -atime file; bounded, JAX reads
+    every entry's -atime before each write, so one such entry made every later write fail
+    (seen in this machine's own cache: 83 of 221 entries). enable() adopts them."""
+    import subprocess
+    import sys
+
+    folder = tmp_path / "cache"
+
+    def compile_one(env: dict, factor: str) -> subprocess.CompletedProcess:
+        command = [sys.executable, "-c", _COMPILE_ONE, "before", factor]
+        run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        return run
+
+    compile_one({**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}, "3")
+    legacy = {p.name for p in folder.glob("*-cache")}
+    assert legacy and not list(folder.glob("*-atime"))
+    bounded = compile_one(cache_env, "5")  # another program: a new entry to write
+    assert "Error writing persistent compilation cache" not in bounded.stderr
+    entries = {p.name for p in folder.glob("*-cache")}
+    assert entries > legacy  # the new program was written
+    assert all((folder / (n.removesuffix("-cache") + "-atime")).is_file() for n in entries)
+
+
+def test_adopting_entries_keeps_their_age_and_touches_nothing_else(tmp_path):
+    import os
+
+    (tmp_path / "old-cache").write_bytes(b"x")
+    os.utime(tmp_path / "old-cache", ns=(10**18, 10**18))
+    (tmp_path / "new-cache").write_bytes(b"y")
+    (tmp_path / "new-atime").write_bytes((7).to_bytes(8, "little"))
+    (tmp_path / "notes.txt").write_text("the user's")
+    assert jax_cache.adopt_unbounded_entries(tmp_path) == 1
+    assert int.from_bytes((tmp_path / "old-atime").read_bytes(), "little") == 10**18
+    assert int.from_bytes((tmp_path / "new-atime").read_bytes(), "little") == 7
+    assert (tmp_path / "notes.txt").read_text() == "the user's"
+    assert jax_cache.adopt_unbounded_entries(tmp_path) == 0

@@ -15,6 +15,7 @@ the program, the JAX/XLA version, the device and the XLA flags, so a stale entry
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -66,6 +67,8 @@ def enable() -> Path | None:
         "JAX_COMPILATION_CACHE_MAX_SIZE": MAX_BYTES,
     }
     unset = {name: value for name, value in defaults.items() if name not in os.environ}
+    if _is_bounded():
+        adopt_unbounded_entries(folder)
     if "jax" not in sys.modules:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
         os.environ.update({name: str(value) for name, value in unset.items()})
@@ -80,6 +83,42 @@ def enable() -> Path | None:
 
 #: The file names of JAX's cache entries (``<key>-cache`` and its ``<key>-atime``).
 _SUFFIXES = ("-cache", "-atime")
+
+
+def _is_bounded() -> bool:
+    try:
+        return int(os.environ.get("JAX_COMPILATION_CACHE_MAX_SIZE", str(MAX_BYTES))) >= 0
+    except ValueError:
+        return False  # JAX itself refuses such a value
+
+
+def adopt_unbounded_entries(folder: Path) -> int:
+    """Give each entry written without a bound (no ``-atime`` file: by coadapt 0.1, or under
+    ``JAX_COMPILATION_CACHE_MAX_SIZE=-1``) an access time, its file's modification time.
+
+    Bounded, JAX reads every entry's ``-atime`` before each write, and one missing file makes
+    every write fail (a warning, and the program is compiled again on every run). Under JAX's
+    own lock; returns how many entries were adopted."""
+
+    def unadopted() -> list[tuple[Path, Path]]:
+        pairs = [(e, e.with_name(e.name.removesuffix("-cache") + "-atime")) for e in entries]
+        return [(entry, atime) for entry, atime in pairs if not atime.exists()]
+
+    try:
+        entries = list(folder.glob("*-cache"))
+        if not unadopted():  # the usual case: no lock taken, no lock file made
+            return 0
+        import filelock
+
+        adopted = 0
+        with filelock.FileLock(str(folder / ".lockfile"), timeout=10):
+            for entry, atime in unadopted():
+                with contextlib.suppress(FileNotFoundError):  # evicted meanwhile
+                    atime.write_bytes(entry.stat().st_mtime_ns.to_bytes(8, "little"))
+                    adopted += 1
+        return adopted
+    except OSError:  # filelock.Timeout included: JAX will warn about what it cannot write
+        return 0
 
 
 def _entries(folder: Path) -> list[Path]:
