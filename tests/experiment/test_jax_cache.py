@@ -72,48 +72,33 @@ print(jax.config.jax_compilation_cache_max_size)
 @pytest.mark.parametrize("jax_imported", ["before", "after"])
 def test_the_cache_is_bounded_and_locked_and_jax_variables_win(jax_imported, cache_env, tmp_path):
     # Bounded, JAX evicts the least recently used entries past MAX_BYTES and locks each read
-    # and write (its .lockfile, and an -atime file beside each entry); unbounded it does neither.
-    # enable() runs before JAX is imported (the CLI) or after (a shard in a worker).
+    # and write (its .lockfile, and an -atime file beside each entry); unbounded (the user's
+    # -1 wins) it does neither. enable() runs before JAX is imported (the CLI) or after (a
+    # shard in a worker).
     import subprocess
     import sys
 
-    def compile_one(env: dict) -> int:
-        command = [sys.executable, "-c", _COMPILE_ONE, jax_imported]
-        run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
-        assert run.returncode == 0, run.stderr
-        return int(run.stdout.split()[-1])
-
-    assert compile_one(cache_env) == jax_cache.MAX_BYTES
-    names = [p.name for p in (tmp_path / "cache").iterdir()]
-    assert ".lockfile" in names
-    entries = [n for n in names if n.endswith("-cache")]
-    assert entries and all(n.removesuffix("-cache") + "-atime" in names for n in entries)
-    assert compile_one({**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}) == -1
-
-
-def test_entries_written_without_a_bound_do_not_stop_bounded_writes(cache_env, tmp_path):
-    """coadapt 0.1 (and JAX unbounded) wrote entries without an -atime file; bounded, JAX reads
-    every entry's -atime before each write, so one such entry made every later write fail
-    (seen in this machine's own cache: 83 of 221 entries). enable() adopts them."""
-    import subprocess
-    import sys
-
+    # First, unbounded, an entry without an -atime (as coadapt 0.1 wrote them): bounded, JAX
+    # reads every entry's -atime before each write, so one such entry made every later write
+    # fail (seen in this machine's own cache: 83 of 221 entries). enable() adopts it.
     folder = tmp_path / "cache"
 
-    def compile_one(env: dict, factor: str) -> subprocess.CompletedProcess:
-        command = [sys.executable, "-c", _COMPILE_ONE, "before", factor]
+    def compile_one(env: dict, factor: str) -> int:
+        command = [sys.executable, "-c", _COMPILE_ONE, jax_imported, factor]
         run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stderr
-        return run
+        assert "Error writing persistent compilation cache" not in run.stderr
+        return int(run.stdout.split()[-1])
 
-    compile_one({**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}, "3")
-    legacy = {p.name for p in folder.glob("*-cache")}
-    assert legacy and not list(folder.glob("*-atime"))
-    bounded = compile_one(cache_env, "5")  # another program: a new entry to write
-    assert "Error writing persistent compilation cache" not in bounded.stderr
-    entries = {p.name for p in folder.glob("*-cache")}
-    assert entries > legacy  # the new program was written
-    assert all((folder / (n.removesuffix("-cache") + "-atime")).is_file() for n in entries)
+    assert compile_one({**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}, "3") == -1
+    unbounded = {p.name for p in folder.glob("*-cache")}
+    assert unbounded and not list(folder.glob("*-atime")) and not (folder / ".lockfile").exists()
+    assert compile_one(cache_env, "5") == jax_cache.MAX_BYTES  # another program to write
+    names = {p.name for p in folder.iterdir()}
+    assert ".lockfile" in names
+    entries = {n for n in names if n.endswith("-cache")}
+    assert entries > unbounded  # the new program was written
+    assert all(n.removesuffix("-cache") + "-atime" in names for n in entries)
 
 
 def test_adopting_entries_keeps_their_age_and_touches_nothing_else(tmp_path):
