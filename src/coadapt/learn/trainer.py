@@ -322,9 +322,7 @@ class Trainer:
         with jax.named_scope("target_sync"):
             if s.target_tau > 0.0:
                 # Polyak averaging after every episode, in place of the paper's hard copy.
-                target = optax.incremental_update(
-                    state.params, state.target_params, s.target_tau
-                )
+                target = optax.incremental_update(state.params, state.target_params, s.target_tau)
             else:
                 # ``episode`` is not batched over seeds: a real branch, so the other episodes
                 # neither read nor write the parameters here.
@@ -418,7 +416,6 @@ class Trainer:
         if len(parts) == 1:
             return state, parts[0]
         return state, jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
-
 
     def chunk_hlo(self, state: TrainState) -> str:
         """The optimised HLO of the compiled chunk program for ``state``'s batch of seeds:
