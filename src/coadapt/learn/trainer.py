@@ -305,9 +305,7 @@ class Trainer:
         )
         decayed = self.decay_fraction(state, episode) >= 1.0
         eps = self.epsilon(state, episode)
-        # The named scopes label each part of Algorithm 1 in a profile (XLA's op metadata;
-        # benchmarks/profile_episode.py --ops sums the time per scope).
-        with jax.named_scope("acting"):
+        with jax.named_scope("acting"):  # the scopes: see the module docstring
             transitions, valid, returns = self.rollout(state.params, env_params, k_roll, eps)
         replay: Replay | EpisodeReplay
         with jax.named_scope("replay_add"):
