@@ -13,9 +13,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_gpu_script_runs_on_a_cpu_and_prints_rates_projection_and_memory(cli_env):
     env = dict(cli_env, PYTHON=sys.executable)
-    # 50 episodes: the tiny preset's own chunk length, so the session's compile is reused.
+    # 50 episodes of 1 seed: the tiny preset's own chunk length and the tiny run's shard
+    # shape, so the session compiles that program once for both.
     result = subprocess.run(
-        [str(ROOT / "benchmarks" / "gpu.sh"), "--preset", "tiny", "--episodes", "50", "--seeds", "2"],
+        [str(ROOT / "benchmarks" / "gpu.sh"), "--preset", "tiny", "--episodes", "50", "--seeds", "1"],
         env=env, capture_output=True, text=True, timeout=600, check=False,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
