@@ -111,10 +111,11 @@ def profile_ops(preset: str, algorithm: str, seeds: int, episodes: int) -> dict:
     state = trainer.init_batch(list(range(seeds)))
     ops = leaf_ops(trainer.chunk_hlo(state))
     state, _ = trainer.run_chunk(state, 0, episodes)
-    holder = {"state": state}
+    holder = {"state": state, "start": episodes}
 
-    def run():
-        holder["state"], metrics = trainer.run_chunk(holder["state"], episodes, episodes)
+    def run():  # the next ``episodes`` episodes of the same training
+        holder["state"], metrics = trainer.run_chunk(holder["state"], holder["start"], episodes)
+        holder["start"] += episodes
         return metrics
 
     start = time.perf_counter()
