@@ -134,22 +134,25 @@ def test_adam_eps_and_gradient_clipping_reach_the_optimizer():
     # Adam's first step is lr * sign(g) per weight; a huge eps turns it into lr * g / eps.
     assert adam == pytest.approx(1e-3, rel=1e-3)
     assert _moved("learning.adam_eps=1e6") < 1e-6
-    assert _moved() < adam  # the shipped default, 1.0, damps small gradients
+    loose = _moved()  # tiny_config's eps, 1.0, damps small gradients
+    assert loose < adam
+    assert _moved("learning.adam_eps=3.0") < loose  # the presets' eps damps them more
     # With a large eps the step follows the gradient's size, so clipping it shows.
-    loose = _moved("learning.adam_eps=1.0")
     clipped = _moved("learning.adam_eps=1.0", "learning.grad_clip_norm=1e-3")
     assert clipped < loose / 10
 
 
-#: Epsilon counted in environment steps, no trigger, a settle period: one run, two tests.
+#: Epsilon counted in environment steps, a settle period: one run, two tests. The detector's
+#: window (400 episodes by default) outlasts the 60-episode run, so it collects armed
+#: episodes and never fires.
 STEPS = (
     "exploration.unit='steps'",
     "exploration.decay_steps=200",
     "exploration.eps_end=0.1",
-    "trigger.mode='off'",
+    "trigger.mode='detect'",
     "trigger.settle_episodes=7",
 )
-EPISODES = ("exploration.decay_episodes=20", "trigger.mode='off'", "trigger.settle_episodes=7")
+EPISODES = ("exploration.decay_episodes=20", "trigger.mode='detect'", "trigger.settle_episodes=7")
 
 
 def test_epsilon_can_count_environment_steps(learn_run):
@@ -167,6 +170,9 @@ def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit, lear
     first_floor = int(np.flatnonzero(np.isclose(eps, eps.min()))[0])
     assert 0 < first_floor < 50
     assert int(state.episodes_at_floor[0]) == 60 - first_floor
+    # The detector collects one sample per armed episode: arming waits 7 episodes at the floor.
+    assert int(state.trigger.count[0]) == 60 - first_floor - 7
+    assert int(state.trigger.detections[0]) == 0
 
 
 @pytest.mark.parametrize("base", ["iql", "vdn", "qmix"])
