@@ -14,6 +14,7 @@ import pytest
 
 from coadapt import cli
 from coadapt.env import core
+from coadapt.relations import parse_relations
 
 TINY = "0.*/*.1"  # a 2x3 grid, rows separated by '/'
 _step = jax.jit(core.step)
@@ -76,9 +77,18 @@ def test_solve_weights_change_the_objective(
     status_w, out_w, err_w = run_cli(monkeypatch, capsys, *base, "--weights", "support:agent_3")
     assert status == status_w == 0, err_w
     supported = json.loads(out_w)
-    # The supported agent's return never drops; the plain team return may (it is not maximized).
-    assert supported["agent_returns"]["agent_3"] >= plain["agent_returns"]["agent_3"]
-    assert supported["team_return"] <= plain["team_return"]
+    # Here the plain optimum (team 20) leaves agent_3 at 10; the supported objective counts
+    # agent_3's reward once per agent, so the solver gives it both resources instead.
+    assert supported["plan"] != plain["plan"]
+    assert supported["agent_returns"]["agent_3"] > plain["agent_returns"]["agent_3"]
+    assert supported["team_return"] < plain["team_return"]
+    weights = parse_relations("support:agent_3", 4).weights
+
+    def objective(result: dict) -> float:
+        rewards = np.array([result["agent_returns"][f"agent_{j}"] for j in range(4)])
+        return float((weights @ rewards).sum())
+
+    assert objective(supported) > objective(plain)
 
 
 def test_solve_prints_frames_and_returns(
