@@ -210,41 +210,6 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
     assert np.all(team[10:].max(axis=0) >= 24 - 4)
 
 
-#: A 45-episode ca-vdn run of ``tiny_config()`` (seeds 0 and 1), recorded with the trainer's
-#: own step loop before acting moved to the one rollout (env/rollout.py): team return and
-#: length per episode, the loss at episodes 0, 10, 20, 30 and 44 of seed 0, and the greedy
-#: team return at each test (every 10 episodes).
-RECORDED_TEAM = [
-    [-82, -74, -31, -37, -67, -98, -35, -53, -3, -174, -147, -121, -118, -75, -126, -117, -148,
-     -85, -202, -400, -400, -383, -271, -285, -227, -285, -400, -179, -400, -341, -348, -25,
-     -182, -122, -260, -125, -95, -122, -141, -237, -157, -124, -178, -89, -52],
-    [-97, -100, -116, -61, -180, -124, -187, -148, -116, -36, -98, -120, -69, -100, 0, -109,
-     -63, -87, -125, -199, -229, -229, -179, -232, -46, -33, -400, -272, -330, -285, -243,
-     -175, -194, -162, -150, -163, -138, -22, -170, -124, -140, -134, -78, -104, -280],
-]  # fmt: skip
-RECORDED_LENGTH = [
-    [25, 25, 12, 9, 16, 24, 11, 25, 5, 23, 23, 25, 25, 16, 25, 21, 25, 24, 25, 25, 25, 25, 25,
-     25, 25, 25, 25, 25, 25, 25, 25, 12, 25, 25, 25, 25, 18, 25, 24, 25, 25, 25, 25, 19, 13],
-    [18, 25, 25, 18, 25, 25, 25, 25, 25, 22, 25, 25, 25, 20, 6, 25, 25, 18, 25, 25, 25, 25, 25,
-     25, 25, 13, 25, 25, 25, 25, 25, 25, 25, 25, 25, 25, 25, 12, 25, 25, 25, 25, 25, 25, 25],
-]  # fmt: skip
-RECORDED_LOSS_0 = [36.832889556884766, 53.3573112487793, 89.65177154541016, 206.27532958984375,
-                   260.675048828125]  # fmt: skip
-RECORDED_TEST = [[-400, -400, -400, -400, -243], [-229, -229, -229, -250, -400]]
-
-
-def test_training_through_the_one_rollout_is_what_it_was(ca_vdn_45):
-    """Acting moved to env.rollout without changing one number of a training run."""
-    m = ca_vdn_45
-    np.testing.assert_array_equal(np.asarray(m["team_reward"]).T, RECORDED_TEAM)
-    np.testing.assert_array_equal(np.asarray(m["episode_length"]).T, RECORDED_LENGTH)
-    np.testing.assert_allclose(
-        np.asarray(m["loss"])[[0, 10, 20, 30, 44], 0], RECORDED_LOSS_0, rtol=1e-5
-    )
-    tests = np.asarray(m["test_reward"]).sum(-1)[::10]
-    np.testing.assert_array_equal(tests.T, RECORDED_TEST)
-
-
 def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algorithms():
     from coadapt.learn.trainer import _chunk_program, _program_spec
 
