@@ -1,4 +1,5 @@
-"""The package's shape: the report layer never imports JAX, no source file is too long."""
+"""The package's shape: the layers' import rule, the report layer never imports JAX, no
+source file is too long, the README's map of the code."""
 
 from __future__ import annotations
 
@@ -38,21 +39,71 @@ def test_no_source_file_is_over_500_lines() -> None:
     assert not long, f"split these by concept: {long}"
 
 
-def test_the_core_layers_import_nothing_above_them() -> None:
-    """The dependency rule of docs/architecture.md: env, relations, adapt and learn never
-    import the experiment or report layers."""
-    import re
+#: The dependency rule of docs/architecture.md: what each top-level part of the package may
+#: import (besides itself). ``__init__`` and ``__main__`` are the entry points, above all.
+_BASE = {"errors", "io", "agents"}
+ALLOWED_IMPORTS = {
+    "errors": set(),
+    "io": _BASE,
+    "agents": _BASE,
+    "env": _BASE,
+    "relations": _BASE | {"env"},
+    "adapt": _BASE | {"env", "relations"},
+    "learn": _BASE | {"env", "relations", "adapt"},
+    "report": _BASE,
+    "experiment": _BASE | {"env", "relations", "adapt", "learn", "report"},
+    "cli": _BASE | {"env", "relations", "adapt", "learn", "report", "experiment"},
+}
 
+
+def _coadapt_imports(path: Path, source: str | None = None) -> set[str]:
+    """The top-level parts of coadapt that the module at ``path`` (its text: ``source``, or
+    the file's) imports, however spelled: absolute, ``from coadapt import x``, relative, or
+    inside a function."""
+    import ast
+
+    parts = list(path.relative_to(SRC.parent).with_suffix("").parts)
+    package = parts[:-1]  # a module's package; an __init__'s own package
+    found = set()
+    text = path.read_text() if source is None else source
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, ast.Import):
+            names = [alias.name.split(".") for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            start = package[: len(package) - node.level + 1] if node.level else []
+            base = start + (node.module.split(".") if node.module else [])
+            names = [base + [alias.name] for alias in node.names]
+        else:
+            continue
+        found |= {name[1] for name in names if name[0] == "coadapt" and len(name) > 1}
+    return found
+
+
+def test_each_layer_imports_only_the_layers_below_it() -> None:
     offenders = []
-    for folder in ("env", "adapt", "learn"):
-        for path in (SRC / folder).rglob("*.py"):
-            text = path.read_text()
-            if re.search(r"^\s*(from|import) coadapt\.(experiment|report|cli)", text, re.M):
-                offenders.append(str(path.relative_to(SRC)))
-    relations = (SRC / "relations.py").read_text()
-    if re.search(r"^\s*(from|import) coadapt\.(experiment|report|cli)", relations, re.M):
-        offenders.append("relations.py")
+    for path in sorted(SRC.rglob("*.py")):
+        rel = path.relative_to(SRC)
+        part = rel.parts[0].removesuffix(".py")
+        if part in ("__init__", "__main__"):
+            continue
+        bad = _coadapt_imports(path) - ALLOWED_IMPORTS[part] - {part}
+        if bad:
+            offenders.append(f"{rel} imports coadapt.{', coadapt.'.join(sorted(bad))}")
     assert not offenders, offenders
+
+
+def test_the_import_rule_sees_every_spelling() -> None:
+    module = SRC / "learn" / "replay.py"
+    spellings = {
+        "from coadapt import report": {"report"},
+        "def f():\n    from ..experiment import config": {"experiment"},
+        "from . import networks": {"learn"},
+        "import coadapt.cli.train_cmd as t": {"cli"},
+        "from .. import errors": {"errors"},
+        "import numpy": set(),
+    }
+    for code, expected in spellings.items():
+        assert _coadapt_imports(module, code) == expected, code
 
 
 def _readme_map() -> dict[str, str]:
