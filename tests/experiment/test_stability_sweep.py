@@ -3,6 +3,19 @@
 from coadapt.experiment.config import paper_departures
 from coadapt.experiment.sweep.spec import load_sweep
 
+#: Each literal-protocol variant and the keys it changes: one idea each (episode batches also
+#: set m = 1; epsilon in steps names its length, 50,000 steps, which is the default).
+LITERAL_VARIANTS = {
+    "literal-huber": {("learning", "loss")},
+    "literal-clip10": {("learning", "grad_clip_norm")},
+    "literal-double-q": {("learning", "double_q")},
+    "literal-polyak": {("learning", "target_tau")},
+    "literal-timeout-terminal": {("learning", "truncation")},
+    "literal-episode-batches": {("learning", "sample_unit"), ("learning", "updates_per_episode")},
+    "literal-eps-in-steps": {("exploration", "unit")},
+    "literal-lr1e-4": {("learning", "lr")},
+}
+
 
 def test_each_scenario_changes_one_thing_from_the_literal_protocol():
     sweep = load_sweep("stability")
@@ -20,17 +33,23 @@ def test_each_scenario_changes_one_thing_from_the_literal_protocol():
         assert same == literal, name
     base = literal.model_dump()
     for name, config in cells.items():
+        dump = config.model_dump()
+        # Top-level keys (episodes, seeds, malfunctions, ...) count as changes too.
         changed = {
+            (key,)
+            for key, value in dump.items()
+            if key != "name" and not isinstance(value, dict)
+            if base[key] != value
+        } | {
             (section, key)
-            for section, values in config.model_dump().items()
+            for section, values in dump.items()
             if isinstance(values, dict)
             for key, value in values.items()
             if base[section][key] != value
         }
-        assert changed, name
-        # episode batches also set m = 1, epsilon in steps also its length: one idea each
-        assert len(changed) <= 2, (name, changed)
-        assert config.learning.adam_eps == 1e-8 and config.algorithms == ("vdn",)
+        assert changed == LITERAL_VARIANTS[name], name
+        assert config.algorithms == ("vdn",)
+    assert set(cells) == set(LITERAL_VARIANTS)
 
 
 def test_the_qmix_sweep_changes_one_thing_from_the_presets():
