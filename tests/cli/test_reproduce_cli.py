@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.stats
 from PIL import Image, ImageSequence
 
 from coadapt.experiment import checkpoints
@@ -164,6 +165,25 @@ def test_evaluate_writes_per_agent_intervals(
     for _, part in frame.groupby("algorithm"):
         by_agent = part.set_index("agent")["mean"]
         assert by_agent["team"] == pytest.approx(by_agent[LABELS].sum())
+
+    # The intervals, recomputed from each seed's checkpoint evaluated alone: Student-t over
+    # the 2 seeds' means.
+    per_seed = []
+    for seed in range(TINY.seeds):
+        final = tiny_run / "checkpoints" / "vdn" / f"seeds-{seed}-{seed}.npz"
+        code, _, err = run_main(
+            monkeypatch, capsys, "evaluate", tiny_run, "--episodes", "3", "--checkpoint", final
+        )
+        assert code == 0, err
+        alone = pd.read_csv(tiny_run / "evaluation.csv").set_index("agent")
+        assert (alone["n"] == 1).all() and alone["ci95_low"].isna().all()
+        per_seed.append(alone["mean"])
+    both = frame[frame["algorithm"] == "vdn"].set_index("agent")
+    values = pd.concat(per_seed, axis=1).loc[both.index].to_numpy()
+    half = scipy.stats.t.ppf(0.975, df=1) * values.std(axis=1, ddof=1) / np.sqrt(2)
+    np.testing.assert_allclose(both["mean"], values.mean(axis=1))
+    np.testing.assert_allclose(both["ci95_low"], values.mean(axis=1) - half)
+    np.testing.assert_allclose(both["ci95_high"], values.mean(axis=1) + half)
 
     # The snapshot at the malfunction episode is evaluated in the healthy world.
     snap = checkpoints.snapshot_path(
