@@ -317,19 +317,30 @@ def test_gymma_style_use() -> None:
     obs, _ = env.reset()
     returns = np.zeros(n_agents)
     rng = np.random.default_rng(0)
-    steps = 0
-    while steps < 100:
+    played = []
+    while len(played) < 100:
         actions = [int(a) for a in rng.integers(0, 5, size=n_agents)]
         obs, reward, done, truncated, info = env.step(actions)
-        steps += 1
+        played.append(actions)
         returns += reward  # per-agent rewards (common_reward=False)
         state = np.concatenate(obs, axis=0)  # gymma's get_state
         assert state.shape == (n_agents * 12,)
         if done or truncated:
             break
-    assert steps <= time_limit
-    assert returns.shape == (4,)
     assert all(isinstance(v, (int, float, bool)) for v in info.values())
+    # The same actions through the core give the same per-agent returns and episode end (the
+    # paper layout starts from fixed positions, and nothing here is random).
+    params = env.unwrapped.params
+    _, core_state = core.reset(jax.random.PRNGKey(0), params)
+    replayed = np.zeros(n_agents)
+    for t, actions in enumerate(played):
+        step = core.step(jax.random.PRNGKey(0), core_state, jnp.asarray(actions), params)
+        _, core_state, reward_t, terminated, truncated_t, _ = step
+        replayed += np.asarray(reward_t)
+        ended = bool(terminated) or bool(truncated_t) or t + 1 == time_limit
+        assert ended == (t + 1 == len(played)), t
+    np.testing.assert_allclose(returns, replayed)
+    assert len(played) <= time_limit
 
 
 def test_gym_seed_reproduces_erratic_runs() -> None:
