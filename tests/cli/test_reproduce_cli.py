@@ -359,7 +359,12 @@ def test_bad_input_is_refused_in_one_line(
 
 def test_a_refusal_from_the_console_script_has_no_traceback(cli_env: dict, tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("not a run")
-    result = coadapt("reproduce", "--preset", "tiny", "--out", tmp_path, env=cli_env, timeout=120)
+    # The installed entry point ([project.scripts]), not ``python -m coadapt``.
+    script = Path(sys.executable).parent / "coadapt"
+    result = subprocess.run(
+        [script, "reproduce", "--preset", "tiny", "--out", tmp_path],
+        env=cli_env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
     assert_refused(result.returncode, result.stderr, "not empty")
     assert (tmp_path / "notes.txt").read_text() == "not a run"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

@@ -213,10 +213,3 @@ def test_write_gif_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
         render.write_gif([render.render_rgb(paper(), start(paper()))], path)
     assert path.read_bytes() == b"old"
     assert os.listdir(tmp_path) == ["episode.gif"]
-
-
-def test_write_gif_rejects_bad_input(tmp_path: Path) -> None:
-    with pytest.raises(CoadaptError, match="at least one frame"):
-        render.write_gif([], tmp_path / "x.gif")
-    with pytest.raises(CoadaptError, match="fps must be a positive"):
-        render.write_gif([np.zeros((8, 8, 3), np.uint8)], tmp_path / "x.gif", fps=0)

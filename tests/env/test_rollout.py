@@ -67,7 +67,7 @@ def test_a_plan_replay_ends_with_the_episode_and_idles_past_the_plan() -> None:
     assert (np.asarray(traj.actions)[2:] == rules.IDLE).all()
     assert np.asarray(traj.truncated).tolist() == [False] * 4 + [True]
     assert np.asarray(traj.on_resource)[1].tolist() == [True, True, False, False]
-    # Two corners eaten at step 2, +10 each; every other step costs the agents off a resource.
+    # The two corners are eaten by the second step (the rewards are test_rules.py's business).
     assert np.asarray(traj.states.consumed)[2].sum() == 2
 
 
