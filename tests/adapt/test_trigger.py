@@ -368,3 +368,18 @@ def test_detects_an_immobile_agent_in_the_paper_grid_world() -> None:
     times = firings(fired)
     assert len(times) == 1 and 450 <= times[0] < 450 + DEFAULT.window
     assert firings(agents[times[0]]) == [3]
+
+
+def test_the_trigger_defaults_are_the_configs() -> None:
+    import dataclasses
+
+    from coadapt.experiment.config import TriggerConfig
+
+    fields = {f.name: f for f in dataclasses.fields(MalfunctionTrigger)}
+    config = TriggerConfig()
+    for name in ("window", "reference_window", "threshold"):
+        assert fields[name].default is dataclasses.MISSING, name
+    defaulted = {n for n, f in fields.items() if f.default is not dataclasses.MISSING}
+    assert defaulted == {"z", "name_fraction", "mode"}
+    for name in defaulted:
+        assert fields[name].default == getattr(config, name), name

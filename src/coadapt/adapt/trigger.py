@@ -83,7 +83,8 @@ class MalfunctionTrigger:
     ``coadapt.experiment.config.TriggerConfig``'s (``make_trainer`` builds this from it).
     """
 
-    # No numeric defaults here: the config model (``TriggerConfig``) is their one home.
+    # The config model (``TriggerConfig``) is the home of the defaults: the sizes and the
+    # threshold have none here, and the other defaults equal the config's (a test checks).
     window: int
     reference_window: int
     threshold: float
