@@ -38,7 +38,8 @@ def _progress(event: dict[str, Any]) -> None:
 
 def sweep_command(
     file: str = typer.Argument(
-        ..., help="A sweep TOML file, or the name of a shipped sweep (smoke, study)."
+        ...,
+        help="A sweep TOML file, or a shipped sweep: smoke, study, stability, qmix-stability.",
     ),
     out: Path | None = typer.Option(
         None, "--out", "-o", help="Output folder (default: runs/sweeps/<name>)."

@@ -78,7 +78,7 @@ class MixerConfig(_Section):
 
 class LearningConfig(_Section):
     lr: float = Field(default=1e-3, gt=0.0)
-    # Not in the paper, which names Adam and its lr only. 1.0, not Adam's customary 1e-8, keeps
+    # Not in the paper, which names Adam and its lr only. 3.0, not Adam's customary 1e-8, keeps
     # the learners from forgetting the optimum (docs/stability.md); `paper-literal` uses 1e-8.
     adam_eps: float = Field(default=3.0, gt=0.0)
     gamma: float = Field(default=0.99, ge=0.0, le=1.0)

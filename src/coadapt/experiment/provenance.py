@@ -52,7 +52,7 @@ def config_text(config: ExperimentConfig) -> str:
         parts.append(f"git {revision}")
     parts.append(f"python {sys.version.split()[0]}")
     header = [
-        "# coadapt experiment config, fully resolved (every key, defaults included).",
+        "# coadapt experiment config, fully resolved (every key with a value, defaults included).",
         "# Run it again with `coadapt train --config <this file>`; # lines are comments.",
         f"# provenance: {'; '.join(parts)}",
         f"# fingerprint: {config_fingerprint(config)} (what --resume checks; name and [run] "
