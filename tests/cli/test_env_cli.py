@@ -15,6 +15,7 @@ import pytest
 from coadapt import cli
 from coadapt.env import core
 from coadapt.relations import parse_relations
+from tests.helpers import assert_refused
 
 TINY = "0.*/*.1"  # a 2x3 grid, rows separated by '/'
 _step = jax.jit(core.step)
@@ -166,3 +167,33 @@ def test_bad_input_through_the_real_entry_point() -> None:
     assert result.stdout == ""
     assert len(result.stderr.strip().splitlines()) == 1
     assert "erratic" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        (("reproduce", "--seeds", "two"), ("'--seeds'", "'coadapt reproduce --help'")),
+        (("reproduce", "--seedz", "3"), ("--seedz", "--seeds")),
+        (("nosuch",), ("'nosuch'", "'coadapt --help'")),
+        (("evaluate",), ("Missing argument", "'coadapt evaluate --help'")),
+        (("env", "demo", "--seed"), ("'--seed' requires an argument",)),
+    ],
+)
+def test_usage_errors_are_one_line_naming_the_help(
+    args: tuple[str, ...],
+    needles: tuple[str, ...],
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    status, out, err = run_cli(monkeypatch, capsys, *args)
+    assert_refused(status, err, *needles)
+    assert out == ""
+
+
+def test_help_and_a_bare_command_still_print_the_help(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, out, _ = run_cli(monkeypatch, capsys, "env", "--help")
+    assert status == 0 and "demo" in out and "solve" in out
+    status, out, err = run_cli(monkeypatch, capsys)
+    assert status == 2 and "reproduce" in out + err

@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 
 import typer
+from typer import _click as typer_click
 
 from coadapt.errors import CoadaptError, os_error_message
 
@@ -40,9 +41,20 @@ def fail(message: str) -> None:
 def main() -> None:
     from coadapt.experiment import jax_cache
 
-    jax_cache.enable()  # before JAX is imported: this process and its workers use the cache
     try:
-        app()
+        jax_cache.enable()  # before JAX is imported: this process and its workers use it
+        # Not typer's standalone mode, so that its usage errors get this module's one line,
+        # not a boxed panel; ``Exit`` (``--help``, a command's own status) comes back as a code.
+        status = app(prog_name="coadapt", standalone_mode=False)
+    except typer_click.exceptions.NoArgsIsHelpError as exc:
+        sys.exit(exc.exit_code)  # the help is already printed (as in typer's standalone mode)
+    except typer_click.exceptions.UsageError as exc:
+        fail(usage_message(exc))
+    except typer_click.exceptions.ClickException as exc:
+        fail(exc.format_message())
+    except typer.Abort:
+        # typer turns an EOFError (an input or a pipe that closed early) into Abort.
+        fail("unexpected end of file (EOFError); rerun, and report it if it repeats")
     except CoadaptError as exc:
         fail(str(exc))
     except (OSError, UnicodeError) as exc:
@@ -52,6 +64,14 @@ def main() -> None:
     except KeyboardInterrupt:
         typer.echo("coadapt: interrupted", err=True)
         sys.exit(130)
+    sys.exit(status if isinstance(status, int) else 0)
+
+
+def usage_message(exc: typer_click.exceptions.UsageError) -> str:
+    """A usage error as one line: click's message (its lines joined), then where the usage is."""
+    message = "; ".join(line.strip() for line in exc.format_message().splitlines() if line.strip())
+    command = exc.ctx.command_path if exc.ctx is not None else "coadapt"
+    return f"{message.rstrip('.')}; see '{command} --help'"
 
 
 if __name__ == "__main__":
