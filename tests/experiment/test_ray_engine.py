@@ -111,20 +111,26 @@ def test_the_cli_reports_an_unreachable_cluster_in_one_line(
 ):
     from coadapt.cli import main
 
-    out = tmp_path / "out"
     address = f"127.0.0.1:{closed_port()}"
     what = [str(tiny_sweep_file)] if command == "sweep" else ["--preset", "tiny"]
-    monkeypatch.setattr(
-        sys, "argv",
-        ["coadapt", command, *what, "--out", str(out), "--engine", "ray",
-         "--address", address, "--connect-timeout", "1"],
-    )  # fmt: skip
-    with pytest.raises(SystemExit) as info:
-        main()
-    err = capsys.readouterr().err
-    assert info.value.code == 2
-    assert err.startswith("coadapt: error: cannot reach the Ray cluster") and err.count("\n") == 1
-    assert not out.exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    # A new folder below new parents, and an existing empty folder: the refusal leaves neither
+    # a folder nor a lock file behind.
+    for out in (tmp_path / "new" / "parents" / "out", empty):
+        monkeypatch.setattr(
+            sys, "argv",
+            ["coadapt", command, *what, "--out", str(out), "--engine", "ray",
+             "--address", address, "--connect-timeout", "1"],
+        )  # fmt: skip
+        with pytest.raises(SystemExit) as info:
+            main()
+        err = capsys.readouterr().err
+        assert info.value.code == 2
+        assert err.startswith("coadapt: error: cannot reach the Ray cluster")
+        assert err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+    assert list(empty.iterdir()) == []
 
 
 def test_a_silent_host_times_out_within_the_connect_timeout(monkeypatch):

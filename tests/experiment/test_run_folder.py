@@ -58,6 +58,31 @@ def _fake_run(folder: Path) -> list[Path]:
     return files
 
 
+def test_the_lock_never_writes_through_a_link_and_a_refusal_leaves_what_it_found(
+    tmp_path: Path,
+) -> None:
+    precious = tmp_path / "precious.txt"
+    precious.write_text("mine")
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / manifest.LOCK).symlink_to(precious)
+    with pytest.raises(CoadaptError, match="symbolic link; remove it"):
+        run.run_experiment(TINY, linked, show_progress=False)
+    assert precious.read_text() == "mine"
+    assert sorted(p.name for p in linked.iterdir()) == [manifest.LOCK]
+    # What the lock made is undone: the lock file in an existing folder, new folders entirely.
+    lock, created = manifest.lock_run_folder(tmp_path / "a" / "b")
+    lock.release()
+    manifest.undo_created(tmp_path / "a" / "b", created)
+    assert not (tmp_path / "a").exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    lock, created = manifest.lock_run_folder(kept)
+    lock.release()
+    manifest.undo_created(kept, created)
+    assert list(kept.iterdir()) == []
+
+
 def test_force_removes_only_what_the_manifest_lists(tmp_path: Path) -> None:
     files = _fake_run(tmp_path)
     # A write cut short by kill -9 leaves a temp file beside a listed file: the run's own too.

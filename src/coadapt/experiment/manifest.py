@@ -18,7 +18,9 @@ import fcntl
 import json
 import os
 import re
+import stat
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
@@ -117,11 +119,29 @@ def clear_run(out: Path, dry: bool = False) -> None:
             folder.rmdir()
 
 
-def lock_run_folder(out: Path) -> tuple[RunLock, bool]:
-    """Create ``out`` if needed and take its lock; returns (the lock, whether ``out`` was
-    created). Refused with the holder's PID while another process holds it."""
-    created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
+@dataclass(frozen=True)
+class CreatedPaths:
+    """What :func:`lock_run_folder` made: the folders (deepest first) and the lock file."""
+
+    folders: tuple[Path, ...]
+    lock_file: bool
+
+
+def lock_run_folder(out: Path) -> tuple[RunLock, CreatedPaths]:
+    """Create ``out`` (and its missing parents) if needed and take its lock; returns the lock
+    and what was created, for :func:`undo_created`. Refused with the holder's PID while
+    another process holds it."""
+    missing = []
+    folder = out
+    while not os.path.lexists(folder) and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except BaseException:
+        undo_created(out, CreatedPaths(tuple(missing), False))  # the parents it did make
+        raise
+    created = CreatedPaths(tuple(missing), not os.path.lexists(out / LOCK))
     lock = RunLock(out)
     try:
         lock.acquire()
@@ -131,14 +151,18 @@ def lock_run_folder(out: Path) -> tuple[RunLock, bool]:
     return lock, created
 
 
-def undo_created(out: Path, created: bool) -> None:
-    """Remove a folder this process created for a run that was refused before writing."""
-    if created:
+def undo_created(out: Path, created: CreatedPaths) -> None:
+    """Remove what :func:`lock_run_folder` created, for a run refused before writing: the lock
+    file, then each folder it made, deepest first, while it is empty."""
+    if created.lock_file:
         (out / LOCK).unlink(missing_ok=True)
+    for folder in created.folders:
         try:
-            out.rmdir()
+            folder.rmdir()
+        except FileNotFoundError:
+            continue  # never made (a mkdir that failed part-way)
         except OSError:
-            pass  # something else landed in it meanwhile: keep it
+            return  # something else landed in it meanwhile: keep it, and its parents
 
 
 class RunLock:
@@ -150,7 +174,23 @@ class RunLock:
         self.handle: IO[str] | None = None
 
     def acquire(self) -> RunLock:
-        handle = open(self.path, "a+", encoding="utf-8")  # noqa: SIM115 - held for the run
+        try:
+            # Never through a symbolic link: the PID written below would land in its target.
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise RunFolderError(
+                    f"{str(self.path)!r} is a symbolic link; remove it (coadapt keeps its lock "
+                    "in that file) or choose another --out"
+                ) from None
+            raise
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise RunFolderError(
+                f"{str(self.path)!r} is not a regular file; remove it (coadapt keeps its lock "
+                "in that file) or choose another --out"
+            )
+        handle = os.fdopen(fd, "r+", encoding="utf-8")  # noqa: SIM115 - held for the run
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
