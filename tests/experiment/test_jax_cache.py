@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from coadapt.experiment import jax_cache
-from tests.helpers import coadapt
+from tests.helpers import assert_refused, coadapt
 
 
 def test_the_cache_folder_follows_jax_then_coadapt_then_xdg(monkeypatch, tmp_path):
@@ -35,9 +35,13 @@ def cache_env(cli_env: dict, tmp_path: Path) -> dict:
 def test_cache_info_and_clear_remove_only_jax_entries(cache_env, tmp_path):
     folder = tmp_path / "cache"
     folder.mkdir()
-    (folder / "jit_chunk-abc-cache").write_bytes(b"x" * 2048)
-    (folder / "jit_chunk-abc-atime").write_bytes(b"t")
-    (folder / "notes.txt").write_text("the user's own file")
+    key = "jit_chunk-" + "ab" * 32  # JAX's names: the program, then a sha256
+    (folder / f"{key}-cache").write_bytes(b"x" * 2048)
+    (folder / f"{key}-atime").write_bytes(b"t")
+    # The user's own files, even with JAX-like suffixes, are never counted, adopted or removed.
+    mine = {"notes.txt", "browser-cache", "last-atime", "jit_x-abc-cache"}
+    for name in mine:
+        (folder / name).write_text("the user's own file")
     info = coadapt("cache", "info", env=cache_env)
     assert info.returncode == 0, info.stderr
     assert f"{folder}: 1 compiled programs" in info.stdout
@@ -47,7 +51,14 @@ def test_cache_info_and_clear_remove_only_jax_entries(cache_env, tmp_path):
     cleared = coadapt("cache", "clear", env=cache_env)
     assert cleared.returncode == 0, cleared.stderr
     assert "removed 1 compiled programs" in cleared.stdout
-    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]
+    assert {p.name for p in folder.iterdir()} == mine
+    for bad, needle in (("   ", "blank"), ("~nosuchuser_coadapt/x", "cannot be found")):
+        refused = coadapt("cache", "clear", env={**cache_env, jax_cache.ENV: bad})
+        assert_refused(refused.returncode, refused.stderr, needle, jax_cache.ENV)
+    below_a_file = coadapt(
+        "cache", "info", env={**cache_env, jax_cache.ENV: str(folder / "notes.txt")}
+    )
+    assert below_a_file.returncode == 0 and "is not a folder" in below_a_file.stdout
 
 
 def test_cache_off_says_so(cache_env):
@@ -104,13 +115,16 @@ def test_the_cache_is_bounded_and_locked_and_jax_variables_win(jax_imported, cac
 def test_adopting_entries_keeps_their_age_and_touches_nothing_else(tmp_path):
     import os
 
-    (tmp_path / "old-cache").write_bytes(b"x")
-    os.utime(tmp_path / "old-cache", ns=(10**18, 10**18))
-    (tmp_path / "new-cache").write_bytes(b"y")
-    (tmp_path / "new-atime").write_bytes((7).to_bytes(8, "little"))
+    old, new = "jit_old-" + "0" * 64, "jit_new-" + "1" * 64
+    (tmp_path / f"{old}-cache").write_bytes(b"x")
+    os.utime(tmp_path / f"{old}-cache", ns=(10**18, 10**18))
+    (tmp_path / f"{new}-cache").write_bytes(b"y")
+    (tmp_path / f"{new}-atime").write_bytes((7).to_bytes(8, "little"))
     (tmp_path / "notes.txt").write_text("the user's")
+    (tmp_path / "browser-cache").write_text("the user's")
     assert jax_cache.adopt_unbounded_entries(tmp_path) == 1
-    assert int.from_bytes((tmp_path / "old-atime").read_bytes(), "little") == 10**18
-    assert int.from_bytes((tmp_path / "new-atime").read_bytes(), "little") == 7
+    assert int.from_bytes((tmp_path / f"{old}-atime").read_bytes(), "little") == 10**18
+    assert int.from_bytes((tmp_path / f"{new}-atime").read_bytes(), "little") == 7
     assert (tmp_path / "notes.txt").read_text() == "the user's"
+    assert not (tmp_path / "browser-atime").exists()
     assert jax_cache.adopt_unbounded_entries(tmp_path) == 0

@@ -19,6 +19,13 @@ def info() -> None:
     if folder is None:
         typer.echo(f"compile cache: off ({jax_cache.ENV}=off)")
         return
+    if not folder.is_dir():
+        # enable() could not make it (a path below a file, no permission): runs go without.
+        typer.echo(
+            f"compile cache: {folder} is not a folder this process can use, so runs compile "
+            f"every time; set {jax_cache.ENV} to a writable folder (or to off)"
+        )
+        return
     entries, size = jax_cache.usage(folder)
     typer.echo(
         f"compile cache: {folder}: {entries} compiled programs, {size / 2**20:.1f} MiB "

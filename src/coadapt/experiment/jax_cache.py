@@ -6,7 +6,7 @@ from disk instead. The folder is, in order:
 
 * ``JAX_COMPILATION_CACHE_DIR`` when it is set (JAX's own variable; the test suite uses it);
 * ``COADAPT_COMPILE_CACHE``: a folder, or ``off`` (also ``0``, ``none``, ``false``) to disable
-  the cache;
+  the cache (set but blank, it is refused);
 * otherwise ``$XDG_CACHE_HOME/coadapt/jax`` (``~/.cache/coadapt/jax``).
 
 ``coadapt cache info`` shows it, ``coadapt cache clear`` empties it. Entries are keyed by JAX on
@@ -17,8 +17,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import sys
 from pathlib import Path
+
+from coadapt.errors import CoadaptError
 
 #: Environment variable: a cache folder, or one of OFF to disable the cache.
 ENV = "COADAPT_COMPILE_CACHE"
@@ -40,12 +43,21 @@ def cache_dir() -> Path | None:
     jax_own = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     if jax_own:
         return Path(jax_own)
-    chosen = os.environ.get(ENV, "").strip()
+    raw = os.environ.get(ENV)
+    chosen = (raw or "").strip()
     if chosen.lower() in OFF:
         return None
-    if chosen:
-        return Path(chosen).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    if raw is not None and not chosen:
+        # Read as unset, a blank value would point `cache clear` at the default folder.
+        raise CoadaptError(f"{ENV} is set but blank; set it to a folder or to off, or unset it")
+    try:
+        if chosen:
+            return Path(chosen).expanduser()
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    except RuntimeError as exc:  # "~nosuchuser/...", or no home directory at all
+        raise CoadaptError(
+            f"the compile cache folder cannot be found ({exc}); set {ENV} to a folder or to off"
+        ) from None
     return Path(base) / "coadapt" / "jax"
 
 
@@ -81,8 +93,9 @@ def enable() -> Path | None:
     return folder
 
 
-#: The file names of JAX's cache entries (``<key>-cache`` and its ``<key>-atime``).
-_SUFFIXES = ("-cache", "-atime")
+#: The file names of JAX's cache entries: ``<program>-<sha256>-cache`` and its ``-atime``.
+#: Nothing else in the folder is touched (it may be one the user named).
+_ENTRY = re.compile(r"^.+-[0-9a-f]{64}-(cache|atime)$")
 
 
 def _is_bounded() -> bool:
@@ -105,7 +118,7 @@ def adopt_unbounded_entries(folder: Path) -> int:
         return [(entry, atime) for entry, atime in pairs if not atime.exists()]
 
     try:
-        entries = list(folder.glob("*-cache"))
+        entries = [e for e in folder.glob("*-cache") if _ENTRY.match(e.name)]
         if not unadopted():  # the usual case: no lock taken, no lock file made
             return 0
         import filelock
@@ -124,7 +137,7 @@ def adopt_unbounded_entries(folder: Path) -> int:
 def _entries(folder: Path) -> list[Path]:
     if not folder.is_dir():
         return []
-    return [p for p in folder.iterdir() if p.is_file() and p.name.endswith(_SUFFIXES)]
+    return [p for p in folder.iterdir() if _ENTRY.match(p.name) and p.is_file()]
 
 
 def bound() -> str:
