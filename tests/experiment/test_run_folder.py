@@ -95,6 +95,38 @@ def test_force_removes_only_what_the_manifest_lists(tmp_path: Path) -> None:
     with pytest.raises(CoadaptError, match=r"holds 'figures/my-plot.png', which no coadapt run"):
         rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
     assert all(p.read_text() == "old" for p in files)
+    (tmp_path / "figures" / "my-plot.png").unlink()
+    # A folder of the user's, even an empty one, is theirs too.
+    (tmp_path / "figures" / "drafts").mkdir()
+    with pytest.raises(CoadaptError, match=r"holds 'figures/drafts/', which no coadapt run"):
+        rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    (tmp_path / "figures" / "drafts").rmdir()
+    assert all(p.read_text() == "old" for p in files)
+
+
+def test_force_refuses_a_folder_it_cannot_read_before_deleting_anything(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    files = _fake_run(tmp_path)
+    private = tmp_path / "private"
+    private.mkdir()
+    (private / "mine.txt").write_text("secret")
+    # chmod 000 does not stop root (as CI may run): the refusal of the listing is simulated.
+    real_scandir = os.scandir
+
+    def scandir(path=None):  # type: ignore[no-untyped-def]
+        if path is not None and Path(path) == private:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_scandir(path) if path is not None else real_scandir()
+
+    monkeypatch.setattr(os, "scandir", scandir)
+    with pytest.raises(CoadaptError, match=r"cannot read 'private'.*Permission denied"):
+        rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    monkeypatch.undo()
+    assert all(p.read_text() == "old" for p in files)
+    assert (private / "mine.txt").read_text() == "secret"
 
 
 def test_resume_refuses_a_folder_of_another_config(tmp_path: Path) -> None:

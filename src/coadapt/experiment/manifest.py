@@ -65,19 +65,44 @@ def record(out: Path, paths: Iterable[Path]) -> None:
 
 
 def foreign_file(out: Path, listed: set[str]) -> str | None:
-    """The first file under ``out`` (sorted) that is not the run's own, or None."""
+    """The first entry under ``out`` (sorted) that is not the run's own, or None: a file (or
+    link) the manifest does not list, or a folder that holds none of the run's files (a
+    folder of the user's, even an empty one). A folder that cannot be read is refused: what
+    it holds cannot be checked."""
     own = listed | {MANIFEST, LOCK}
-    for path in sorted(out.rglob("*")):
-        if path.is_dir() and not path.is_symlink():
-            continue
-        rel = path.relative_to(out).as_posix()
-        if _owned(out, path, own):
-            continue
-        temp = _TEMP.match(path.name)
-        if temp and _owned(out, path.parent / temp.group("name"), own):
-            continue  # a write of coadapt's own cut short (kill -9)
-        return rel
-    return None
+    folders = _run_folders(listed)
+    found: list[str] = []
+
+    def unreadable(exc: OSError) -> None:
+        name = Path(exc.filename).relative_to(out).as_posix() if exc.filename else str(out)
+        raise RunFolderError(
+            f"--force: cannot read {name!r} in {str(out)!r} ({exc.strerror or exc}), so what it "
+            "holds cannot be checked; --force deletes only a run's own files: fix its "
+            "permissions, move it away or choose another --out"
+        )
+
+    for root, dirs, files in os.walk(out, onerror=unreadable):
+        here = Path(root)
+        links = [d for d in dirs if (here / d).is_symlink()]  # not followed: checked as files
+        dirs[:] = [d for d in dirs if d not in links]
+        for name in dirs:
+            rel = (here / name).relative_to(out).as_posix()
+            if rel not in folders:
+                found.append(rel + "/")
+        for name in [*files, *links]:
+            path = here / name
+            if _owned(out, path, own):
+                continue
+            temp = _TEMP.match(name)
+            if temp and _owned(out, path.parent / temp.group("name"), own):
+                continue  # a write of coadapt's own cut short (kill -9)
+            found.append(path.relative_to(out).as_posix())
+    return min(found) if found else None
+
+
+def _run_folders(listed: set[str]) -> set[str]:
+    """The folders that hold the listed files (``figures``, ``checkpoints/vdn``, ...)."""
+    return {p.as_posix() for name in listed for p in Path(name).parents if p != Path(".")}
 
 
 def _owned(out: Path, path: Path, own: set[str]) -> bool:
@@ -108,14 +133,14 @@ def clear_run(out: Path, dry: bool = False) -> None:
         )
     if dry:
         return
-    folders: set[Path] = set()
+    folders = {out / name for name in _run_folders(listed)}
     for path in sorted(out.rglob("*"), reverse=True):
         if path.is_dir() and not path.is_symlink():
-            folders.add(path)
-        elif path.name != LOCK:
+            continue
+        if path.name != LOCK:
             path.unlink(missing_ok=True)
     for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
-        if not any(folder.iterdir()):  # only files of the run were in it
+        if folder.is_dir() and not any(folder.iterdir()):  # only files of the run were in it
             folder.rmdir()
 
 
