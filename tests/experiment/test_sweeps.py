@@ -22,6 +22,7 @@ from coadapt.experiment.manifest import LOCK, RunLock
 from coadapt.experiment.ray_engine import import_ray
 from coadapt.experiment.sweep import load_sweep, parse_sweep, read_index, run_sweep
 from coadapt.experiment.sweep.store import INDEX_COLUMNS
+from tests.helpers import assert_refused
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -438,3 +439,27 @@ def test_resume_refuses_a_shard_result_of_another_config(local_run, tmp_path, ti
     save_shard_result(path, {**meta, "algorithm": "qmix"}, metrics)
     with pytest.raises(CoadaptError, match="belongs to another config"):
         run_sweep(sweep, copy, LocalEngine(1), resume=True)
+
+
+def test_report_never_overwrites_a_file_of_the_users_and_checks_the_index(
+    local_run, tmp_path, monkeypatch, capsys
+):
+    mine = tmp_path / "notes.txt"
+    mine.write_text("my notes")
+    code, _, err = run_cli(monkeypatch, capsys, "report", str(local_run), "--out", str(mine))
+    assert_refused(code, err, "exists", "--force")
+    assert mine.read_text() == "my notes"
+    code, out, err = run_cli(
+        monkeypatch, capsys, "report", str(local_run), "--out", str(mine), "--force"
+    )
+    assert code == 0, err
+    assert mine.read_text().startswith("<!DOCTYPE html>")
+    for text in ("[]", "5", '{"cells": 5}', '{"cells": [{"status": "done"}]}'):
+        fake = tmp_path / "fake"
+        fake.mkdir(exist_ok=True)
+        (fake / "index.json").write_text(text)
+        code, _, err = run_cli(monkeypatch, capsys, "report", str(fake))
+        assert_refused(code, err, "is not a coadapt sweep index")
+    (fake / "index.json").write_bytes(b"\xff\xfe\x00")
+    code, _, err = run_cli(monkeypatch, capsys, "report", str(fake))
+    assert_refused(code, err, "index.json", "not UTF-8")

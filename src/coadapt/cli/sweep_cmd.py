@@ -141,12 +141,22 @@ def report_command(
     out: Path | None = typer.Option(
         None, "--out", "-o", help="Report file (default DIR/report.html)."
     ),
+    force: bool = typer.Option(
+        False, "--force", help="Overwrite an existing --out file (DIR/report.html always is)."
+    ),
 ) -> None:
     """Build report.html for a sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum."""
     from coadapt.experiment.sweep import sweep_report
 
     if not directory.is_dir():
         raise CoadaptError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
+    if out is not None and out.is_dir():
+        raise CoadaptError(f"--out {str(out)!r} is a folder; give the report's file name")
+    own = directory / "report.html"
+    if out is not None and out.exists() and not force and out.resolve() != own.resolve():
+        raise CoadaptError(
+            f"--out {str(out)!r} exists; add --force to overwrite it, or choose another --out"
+        )
     typer.echo(str(sweep_report(directory, out)))
 
 

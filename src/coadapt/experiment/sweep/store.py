@@ -164,12 +164,26 @@ def read_index(root: str | Path) -> dict[str, Any]:
             "--out DIR` first"
         )
     try:
-        data: dict[str, Any] = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise CoadaptError(
+            f"{str(path)!r} is not UTF-8 text, so not a sweep index; rerun the sweep with --resume"
+        ) from None
     except json.JSONDecodeError as exc:
         raise CoadaptError(
             f"{str(path)!r} is not valid JSON ({exc}); rerun with --resume"
         ) from None
-    return data
+    entries_ok = isinstance(data, dict) and all(
+        isinstance(data.get(key, []), list)
+        and all(isinstance(entry, dict) for entry in data.get(key, []))
+        for key in ("cells", "shards")
+    )
+    if not entries_ok or not all(isinstance(c.get("cell"), str) for c in data.get("cells", [])):
+        raise CoadaptError(
+            f"{str(path)!r} is not a coadapt sweep index (it needs lists of cells and shards); "
+            "rerun the sweep with --resume"
+        )
+    return dict(data)
 
 
 def cell_results(root: Path, sweep: Sweep, cell: Cell) -> Results:
