@@ -178,3 +178,32 @@ def test_a_run_folder_on_ray_equals_the_local_run(ray_instance, small_config, tm
         assert snapshot_path(path, 30).is_file()
     assert "ray" in (ray / "report.html").read_text()
     assert not list(ray.rglob("*.tmp"))
+
+
+@pytest.mark.parametrize(
+    ("options", "needle"),
+    [
+        ({"num_gpus": float("nan")}, "--gpus-per-shard"),
+        ({"num_gpus": float("inf")}, "--gpus-per-shard"),
+        ({"num_gpus": 1.5}, "whole number"),
+        ({"num_gpus": -1.0}, "--gpus-per-shard"),
+        ({"connect_timeout": float("nan")}, "--connect-timeout"),
+        ({"connect_timeout": -1.0}, "--connect-timeout"),
+        ({"connect_timeout": float("inf")}, "--connect-timeout"),
+    ],
+)
+def test_engine_options_out_of_range_are_refused_before_anything_starts(options, needle):
+    with pytest.raises(CoadaptError, match=needle):
+        RayEngine("127.0.0.1:1", **options)
+
+
+def test_more_gpus_per_shard_than_the_cluster_has_is_refused_not_queued_forever(ray_instance):
+    from coadapt.experiment.engines import make_engine
+
+    gpus = ray_instance.cluster_resources().get("GPU", 0.0)
+    engine = RayEngine(num_gpus=1.0 if gpus < 1 else gpus + 1)
+    with pytest.raises(CoadaptError, match="more GPUs than the Ray cluster has"):
+        engine.start()
+    assert ray_instance.is_initialized()  # the test's own instance is left running
+    with pytest.raises(CoadaptError, match="--gpus-per-shard needs --engine ray"):
+        make_engine("local", num_gpus=1.0)

@@ -427,6 +427,8 @@ def make_engine(
     if engine == "local":
         if address is not None:
             raise CoadaptError("--address needs --engine ray")
+        if num_gpus != 0:
+            raise CoadaptError("--gpus-per-shard needs --engine ray (local workers use the CPUs)")
         return LocalEngine(workers)
     if engine == "ray":
         from coadapt.experiment.ray_engine import RayEngine

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import socket
 import traceback
@@ -135,8 +136,17 @@ class RayEngine:
         connect_timeout: float = CONNECT_TIMEOUT,
         task: Callable[[ShardJob], ShardOutcome] | None = None,
     ):
-        if num_gpus < 0:
-            raise CoadaptError(f"--gpus-per-shard must be >= 0, got {num_gpus}")
+        if not (math.isfinite(num_gpus) and num_gpus >= 0) or (
+            num_gpus > 1 and not float(num_gpus).is_integer()
+        ):
+            raise CoadaptError(
+                f"--gpus-per-shard must be a fraction in [0, 1] or a whole number of GPUs (as "
+                f"Ray requires), got {num_gpus}"
+            )
+        if not (math.isfinite(connect_timeout) and connect_timeout > 0):
+            raise CoadaptError(
+                f"--connect-timeout must be a positive number of seconds, got {connect_timeout}"
+            )
         if max_retries < 0:
             raise CoadaptError(f"--max-retries must be >= 0, got {max_retries}")
         if workers is not None and workers < 0:
@@ -157,8 +167,18 @@ class RayEngine:
         if self.address is not None:
             # Before anything else: a dead address must fail in seconds, not in minutes.
             check_reachable(self.address, self.connect_timeout)
-        if ray.is_initialized():
-            return
+        if not ray.is_initialized():
+            self._init(ray)
+        gpus = float(ray.cluster_resources().get("GPU", 0.0))
+        if self.num_gpus > gpus:
+            # Ray would queue every task forever, silently.
+            self.close()
+            raise CoadaptError(
+                f"--gpus-per-shard {self.num_gpus:g} asks each shard for more GPUs than the Ray "
+                f"cluster has ({gpus:g}); lower it (0 runs on CPUs) or add GPU nodes"
+            )
+
+    def _init(self, ray: Any) -> None:
         options: dict[str, Any] = {"log_to_driver": False}
         if self.address is None:
             options.update(include_dashboard=False, num_cpus=self.workers)
