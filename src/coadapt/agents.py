@@ -35,6 +35,8 @@ def agent_color(k: int) -> str:
 
 def agent_index(agent: str | int, n_agents: int) -> int:
     """``agent_k`` (or ``k``) to ``k``, with a clear error for a wrong id."""
+    if isinstance(agent, bool):  # an int to Python, but never an agent id
+        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
     if isinstance(agent, int) or (isinstance(agent, str) and agent.isdigit()):
         k = int(agent)
     elif isinstance(agent, str) and agent.startswith("agent_") and agent[6:].isdigit():

@@ -197,3 +197,11 @@ def test_help_and_a_bare_command_still_print_the_help(
     assert status == 0 and "demo" in out and "solve" in out
     status, out, err = run_cli(monkeypatch, capsys)
     assert status == 2 and "reproduce" in out + err
+
+
+@pytest.mark.parametrize("seed", ["-1", str(2**32), "99999999999999999999"])
+def test_demo_refuses_a_seed_out_of_range(
+    seed: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, _, err = run_cli(monkeypatch, capsys, "env", "demo", "--seed", seed)
+    assert_refused(status, err, "--seed must be between 0 and 4294967295")

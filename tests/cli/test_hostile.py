@@ -85,6 +85,8 @@ TWO_AT_ONCE = (
         ("name='../../x'", ("name", "would leave the output folder")),
         ("name='/etc/x'", ("name", "would leave the output folder")),
         ("name='" + "n" * 300 + "'", ("name", "too long")),
+        ("relations.before=[[true, false, 1]]", ("relations.before", "unknown agent id True")),
+        ("seeds=" + "[" * 600 + "]" * 600, ("--set value", "nested too deeply")),
     ],
 )
 def test_validate_and_train_refuse_the_same_configs(
@@ -127,7 +129,11 @@ def test_file_system_errors_are_one_line(
     folder.mkdir()
     a_file = tmp_path / "a-file"
     a_file.write_text("x")
+    deep = tmp_path / "deep.toml"  # 1.2 KB; Python's TOML parser recurses per level
+    deep.write_text("relations.before = " + "[" * 600 + "]" * 600 + "\n")
     cases = [
+        (("config", "validate", deep), ("deep.toml", "too deeply")),
+        (("train", "--config", deep), ("deep.toml", "too deeply")),
         (("config", "validate", binary), ("not UTF-8",)),
         (("train", "--config", binary), ("not UTF-8",)),
         (("config", "validate", folder), ("is a folder",)),
@@ -143,7 +149,12 @@ def test_file_system_errors_are_one_line(
     for args, needles in cases:
         code, _, err = run_main(monkeypatch, capsys, *args)
         assert_refused(code, err, *needles)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "binary.toml", "folder"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "a-file",
+        "binary.toml",
+        "deep.toml",
+        "folder",
+    ]
 
 
 def test_refusals_through_the_real_entry_point(cli_env: dict, tmp_path: Path) -> None:

@@ -185,6 +185,14 @@ def test_evaluate_writes_per_agent_intervals(
     np.testing.assert_allclose(both["ci95_low"], values.mean(axis=1) - half)
     np.testing.assert_allclose(both["ci95_high"], values.mean(axis=1) + half)
 
+    # Episodes outside 1..MAX_EVALUATION_EPISODES (one batch in memory) are refused, and the
+    # last evaluation stays as it was.
+    before = (tiny_run / "evaluation.csv").read_bytes()
+    for bad in ("0", "10001", "99999999999999999999"):
+        code, _, err = run_main(monkeypatch, capsys, "evaluate", tiny_run, "--episodes", bad)
+        assert_refused(code, err, "--episodes must be between 1 and 10,000")
+    assert (tiny_run / "evaluation.csv").read_bytes() == before
+
     # The snapshot at the malfunction episode is evaluated in the healthy world.
     snap = checkpoints.snapshot_path(
         tiny_run / "checkpoints" / "vdn" / "seeds-0-0.npz", MALFUNCTION

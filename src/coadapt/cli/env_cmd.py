@@ -257,6 +257,9 @@ def demo(
     from coadapt.env import core, render, rules, solver
     from coadapt.env.rollout import episode_states, random_episode
 
+    if not 0 <= seed < 2**32:
+        # jax.random.PRNGKey takes at most 64 bits; one range for every seed on the CLI.
+        raise CoadaptError(f"--seed must be between 0 and {2**32 - 1}, got {seed}")
     params = make_instance(layout, None, [])
     n = params.n_agents
     _, state = core.reset(jax.random.PRNGKey(seed), params)

@@ -212,7 +212,6 @@ def evaluate(
     from coadapt.report.format import format_interval
     from coadapt.report.names import agent_name, algorithm_name
 
-    _positive(episodes, "--episodes")
     frame = evaluate_run(run_dir, episodes=episodes, checkpoint=checkpoint)
     console = _console()
     wide: dict[str, list[str]] = {}

@@ -232,6 +232,8 @@ def _parse_value(raw: str) -> Any:
         return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         return raw
+    except RecursionError:  # Python's TOML parser recurses once per nesting level
+        raise ConfigError(f"--set value {raw[:40]!r}... is nested too deeply; flatten it") from None
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[str, Any]:
@@ -286,6 +288,10 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {str(p)!r} is not UTF-8 text; give a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+    except RecursionError:  # Python's TOML parser recurses once per nesting level
+        raise ConfigError(
+            f"config file {str(p)!r} nests its values too deeply; flatten it"
+        ) from None
     except OSError as exc:
         raise ConfigError(f"config file: {os_error_message(exc, str(p))}") from None
 

@@ -7,7 +7,10 @@ The config's own defaults live in :mod:`coadapt.experiment.config`, the model it
 CONNECT_TIMEOUT = 5.0
 #: Ray retries of a shard whose worker died.
 MAX_RETRIES = 3
-#: Greedy episodes per seed of ``coadapt evaluate``.
+#: Greedy episodes per seed of ``coadapt evaluate``, and the most it runs: they are one batch
+#: in memory (a few GB at the bound for 10 seeds; greedy episodes of a deterministic world
+#: are all the same anyway).
 EVALUATION_EPISODES = 100
+MAX_EVALUATION_EPISODES = 10_000
 #: Frames per second of ``coadapt render``'s GIF.
 GIF_FPS = 3

@@ -18,7 +18,7 @@ from coadapt.agents import agent_index, agent_label
 from coadapt.errors import CoadaptError
 from coadapt.experiment.checkpoints import config_fingerprint
 from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
+from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS, MAX_EVALUATION_EPISODES
 from coadapt.experiment.policies import Policy, load_policies, read_policy_file
 from coadapt.experiment.provenance import read_run_config
 from coadapt.experiment.schedule import host_schedule
@@ -95,8 +95,11 @@ def evaluate_policies(
     malfunctions in force at each policy's last trained episode. The key of episode ``i`` of
     ``seed`` is ``fold_in(fold_in(K, seed), i)``: the same for every algorithm."""
 
-    if episodes < 1:
-        raise CoadaptError(f"--episodes must be at least 1, got {episodes}")
+    if not 1 <= episodes <= MAX_EVALUATION_EPISODES:
+        raise CoadaptError(
+            f"--episodes must be between 1 and {MAX_EVALUATION_EPISODES:,} (one batch in "
+            f"memory), got {episodes}"
+        )
     out: dict[tuple[str, int], np.ndarray] = {}
     for policy in policies:
         _, env_params = _evaluation_env(config, policy.algorithm, policy.episodes_done)

@@ -165,6 +165,8 @@ def parse_sweep(
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CoadaptError(f"{label} is not valid TOML: {exc}") from None
+    except RecursionError:  # Python's TOML parser recurses once per nesting level
+        raise CoadaptError(f"{label} nests its values too deeply; flatten it") from None
     unknown = [k for k in raw if k not in SWEEP_TABLES]
     if unknown:
         raise CoadaptError(f"{label}: unknown table {unknown[0]!r}; use {', '.join(SWEEP_TABLES)}")
