@@ -312,6 +312,20 @@ def test_a_corrupt_checkpoint_is_refused(
     assert_refused(code, err, "seeds-1-1.npz", "corrupt")
 
 
+def test_a_checkpoint_copied_over_another_seeds_is_refused_by_evaluate(
+    tiny_run: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = _resumable_copy(tiny_run, tmp_path / "run")
+    folder = out / "checkpoints" / "vdn"
+    shutil.copy(folder / "seeds-1-1.npz", folder / "seeds-0-0.npz")
+    code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")
+    assert_refused(code, err, "seeds-0-0.npz", "holds seeds 1", "copied or renamed")
+    assert not (out / "evaluation.csv").exists()
+
+
 def test_a_checkpoint_of_another_config_is_refused(
     tiny_run: Path,
     tmp_path: Path,
