@@ -310,9 +310,18 @@ def test_a_corrupt_checkpoint_is_refused(
         monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
     )
     assert_refused(code, err, "seeds-1-1.npz", "corrupt")
+    # A torn metrics chunk is named itself, not its (sound) checkpoint.
+    out = _resumable_copy(tiny_run, tmp_path / "run-chunk")
+    chunk = out / "checkpoints" / "vdn" / "seeds-0-0.metrics-0.npz"
+    chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
+    code, _, err = run_main(
+        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
+    )
+    assert_refused(code, err, "metrics chunk of seeds-0-0.npz", "seeds-0-0.metrics-0.npz")
+    assert "delete it" not in err
 
 
-def test_a_checkpoint_copied_over_another_seeds_is_refused_by_evaluate(
+def test_a_checkpoint_copied_over_another_seeds_is_refused_by_evaluate_and_resume(
     tiny_run: Path,
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
@@ -324,6 +333,12 @@ def test_a_checkpoint_copied_over_another_seeds_is_refused_by_evaluate(
     code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")
     assert_refused(code, err, "seeds-0-0.npz", "holds seeds 1", "copied or renamed")
     assert not (out / "evaluation.csv").exists()
+    before = sorted(p.name for p in out.rglob("*"))
+    code, _, err = run_main(
+        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
+    )
+    assert_refused(code, err, "seeds-0-0.npz", "copied or renamed")  # before anything starts
+    assert sorted(p.name for p in out.rglob("*")) == before
 
 
 def test_a_checkpoint_of_another_config_is_refused(

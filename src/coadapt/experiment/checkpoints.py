@@ -157,14 +157,27 @@ def load_checkpoint(
             parts = [{k[8:]: data[k] for k in data.files if k.startswith("metrics/")}]
         done = int(meta["episodes_done"]) if with_metrics else 0
         start = len(next(iter(parts[0].values()))) if parts[0] else 0
-        while start < done:
-            with np.load(metrics_chunk_path(path, start), allow_pickle=False) as data:
+    except Exception as exc:
+        raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None
+    while start < done:
+        chunk = metrics_chunk_path(path, start)
+        try:
+            with np.load(chunk, allow_pickle=False) as data:
                 end = int(json.loads(str(data["meta"]))["end"])
                 if not start < end <= done:
                     raise ValueError(f"metrics chunk {start}-{end} does not fit {done}")
                 parts.append({k[8:]: data[k] for k in data.files if k.startswith("metrics/")})
-            start = end
-        parts = [p for p in parts if p]
+        except Exception as exc:
+            # The checkpoint itself is sound: name the chunk, and do not advise deleting it.
+            raise _unreadable(
+                chunk,
+                exc,
+                f"metrics chunk of {path.name}",
+                "the run's metrics so far are incomplete: rerun with --force to train again",
+            ) from None
+        start = end
+    parts = [p for p in parts if p]
+    try:
         metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
     except Exception as exc:
         raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None

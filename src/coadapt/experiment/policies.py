@@ -123,6 +123,7 @@ def load_policies(
         )
     split = host_schedule(config).first_malfunction()
     policies = []
+
     def named_seeds(policy: Policy, path: Path, first: int, last: int) -> Policy:
         # A file copied over another would count its seeds twice in every statistic.
         if list(policy.seeds) != list(range(first, last + 1)):

@@ -120,9 +120,16 @@ def resume_point(
     fingerprint = config_fingerprint(config)
     done: dict[tuple[str, tuple[int, ...]], int] = {}
     for algorithm, shards in found.items():
-        for path in shards.values():
-            meta, _, _ = load_checkpoint(path, with_metrics=False)  # refuses a corrupt file clearly
+        for (first, last), path in shards.items():
+            # All of it, metrics chunks included, before anything starts: a corrupt file or
+            # chunk is refused here, not by a worker after the run has begun.
+            meta, _, _ = load_checkpoint(path)
             check_fingerprint(meta, fingerprint, path)
+            if [int(s) for s in meta["seeds"]] != list(range(first, last + 1)):
+                raise CoadaptError(
+                    f"checkpoint {str(path)!r} holds seeds {meta['seeds']}, not the seeds its "
+                    "name says: it was copied or renamed; restore it, or use --force to start over"
+                )
             done[(algorithm, tuple(meta["seeds"]))] = int(meta["episodes_done"])
     return workers, done
 
