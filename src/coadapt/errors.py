@@ -45,7 +45,11 @@ def os_error_message(exc: OSError | UnicodeError, what: str | None = None) -> st
     path = repr(os.fsdecode(name)) if name is not None else "a path"
     code = exc.errno
     if isinstance(exc, PermissionError) or code in (errno.EACCES, errno.EPERM, errno.EROFS):
-        fix = "permission denied (or a read-only file system); choose a place you can write to"
+        # Raised for reads and writes alike, so the fix covers both.
+        fix = (
+            "permission denied (or a read-only file system); fix its permissions or choose a "
+            "path you can read and write"
+        )
     elif isinstance(exc, IsADirectoryError):
         fix = "is a folder; give a file"
     elif isinstance(exc, NotADirectoryError):

@@ -137,6 +137,7 @@ def test_file_system_errors_are_one_line(
         (("config", "validate", binary), ("not UTF-8",)),
         (("train", "--config", binary), ("not UTF-8",)),
         (("config", "validate", folder), ("is a folder",)),
+        (("config", "validate", "/dev/null"), ("not a regular file",)),
         (("train", "--config", folder), ("is a folder",)),
         (("env", "show", "--layout", folder), ("is a folder",)),
         (("env", "show", "--layout", binary), ("not UTF-8",)),

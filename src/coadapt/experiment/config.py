@@ -280,8 +280,10 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"config file {str(p)!r} is a folder; give a TOML file")
-    if not p.is_file():
+    if not p.exists():
         raise ConfigError(f"config file {str(p)!r} does not exist; check the path")
+    if not p.is_file():  # /dev/null, a FIFO, a socket
+        raise ConfigError(f"config file {str(p)!r} is not a regular file; give a TOML file")
     try:
         return tomllib.loads(p.read_bytes().decode("utf-8"))
     except UnicodeDecodeError:

@@ -57,8 +57,13 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
     """A shard checkpoint (``seeds-*.npz``) or a parameter snapshot (``*.params-ep*.npz``)."""
     import jax
 
-    if not path.is_file():
+    if not path.exists():
         raise CoadaptError(f"checkpoint {str(path)!r} does not exist; check the path")
+    if not path.is_file():
+        raise CoadaptError(
+            f"checkpoint {str(path)!r} is not a file; give a checkpoint (.npz) in the run's "
+            "checkpoints/ folder"
+        )
     is_snapshot = is_params_snapshot(path)
     if is_snapshot:
         meta, leaves = load_params_snapshot(path)
