@@ -312,9 +312,12 @@ def test_termination_on_the_last_step_is_not_truncation() -> None:
     assert bool(terminated) and not bool(truncated)
 
 
-def test_max_steps_must_be_positive() -> None:
+def test_max_steps_must_be_positive_and_fit_the_step_counter() -> None:
     with pytest.raises(CoadaptError, match="max_steps must be at least 1"):
         core.make_params("paper", max_steps=0)
+    with pytest.raises(CoadaptError, match="max_steps must be at most 2,147,483,647"):
+        core.make_params("paper", max_steps=2**31)
+    assert core.make_params("paper", max_steps=2**31 - 1).max_steps == 2**31 - 1
 
 
 # --- Observation ----------------------------------------------------------------------------

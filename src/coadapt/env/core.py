@@ -69,6 +69,10 @@ class EnvState:
     time: jax.Array  # () int32, steps taken
 
 
+#: The longest episode: the step counter is an int32.
+MAX_STEPS = 2**31 - 1
+
+
 def make_params(
     layout: str | Layout = "paper",
     max_steps: int | None = None,
@@ -81,6 +85,8 @@ def make_params(
     steps = default_max_steps(lay) if max_steps is None else int(max_steps)
     if steps < 1:
         raise CoadaptError(f"max_steps must be at least 1, got {steps}")
+    if steps > MAX_STEPS:
+        raise CoadaptError(f"max_steps must be at most {MAX_STEPS:,} (an int32 count), got {steps}")
     return EnvParams(
         height=lay.height,
         width=lay.width,
