@@ -86,6 +86,7 @@ TWO_AT_ONCE = (
         ("name='/etc/x'", ("name", "would leave the output folder")),
         ("name='" + "n" * 300 + "'", ("name", "too long")),
         ("relations.before=[[true, false, 1]]", ("relations.before", "unknown agent id True")),
+        ("learning=1", ("learning", "expected a table of keys", "--set learning.KEY=VALUE")),
         ("seeds=" + "[" * 600 + "]" * 600, ("--set value", "nested too deeply")),
     ],
 )

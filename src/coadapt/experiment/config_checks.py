@@ -118,6 +118,12 @@ def format_error(exc: ValidationError) -> str:
         msg = f"expected a finite number, got {_shown(err.get('input'))}"
     elif err["type"] == "string_type":
         msg = f"expected a string, got {_shown(err.get('input'))}"
+    elif err["type"] in ("model_type", "model_attributes_type", "dict_type"):
+        got = _shown(err.get("input"))
+        if len(err["loc"]) == 1:  # a section: [learning], or --set learning.lr=...
+            msg = f"expected a table of keys ([{key}] in TOML, or --set {key}.KEY=VALUE), got {got}"
+        else:  # an entry of a list of tables, e.g. one malfunction
+            msg = f"expected a table of keys, e.g. {{agent='agent_3', ...}}, got {got}"
     # A check across sections names its own key (e.g. "malfunctions.0.episode: ...").
     return f"config: {key}: {msg}" if key else f"config: {msg}"
 
