@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -197,6 +198,12 @@ def test_help_and_a_bare_command_still_print_the_help(
     assert status == 0 and "demo" in out and "solve" in out
     status, out, err = run_cli(monkeypatch, capsys)
     assert status == 2 and "reproduce" in out + err
+    # Without rich (TYPER_USE_RICH=0), too: click's plain help.
+    plain = subprocess.run(
+        [sys.executable, "-m", "coadapt"],
+        env={**os.environ, "TYPER_USE_RICH": "0"}, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert plain.returncode == 2 and "reproduce" in plain.stdout + plain.stderr
 
 
 @pytest.mark.parametrize("seed", ["-1", str(2**32), "99999999999999999999"])

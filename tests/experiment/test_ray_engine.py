@@ -131,6 +131,24 @@ def test_the_cli_reports_an_unreachable_cluster_in_one_line(
         assert err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
     assert list(empty.iterdir()) == []
+    if command == "sweep":
+        return  # sweeps have no --force
+    # --force with a bad address: refused before the old run is deleted.
+    from coadapt.experiment import manifest
+
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "config.toml").write_text("old run")
+    manifest.record(old, [old / "config.toml"])
+    monkeypatch.setattr(
+        sys, "argv",
+        ["coadapt", command, *what, "--out", str(old), "--force", "--engine", "ray",
+         "--address", address, "--connect-timeout", "1"],
+    )  # fmt: skip
+    with pytest.raises(SystemExit) as info:
+        main()
+    assert info.value.code == 2 and "cannot reach" in capsys.readouterr().err
+    assert (old / "config.toml").read_text() == "old run"
 
 
 def test_a_silent_host_times_out_within_the_connect_timeout(monkeypatch):
@@ -202,8 +220,22 @@ def test_more_gpus_per_shard_than_the_cluster_has_is_refused_not_queued_forever(
 
     gpus = ray_instance.cluster_resources().get("GPU", 0.0)
     engine = RayEngine(num_gpus=1.0 if gpus < 1 else gpus + 1)
-    with pytest.raises(CoadaptError, match="more GPUs than the Ray cluster has"):
+    with pytest.raises(CoadaptError, match="more GPUs than this machine has"):
         engine.start()
     assert ray_instance.is_initialized()  # the test's own instance is left running
     with pytest.raises(CoadaptError, match="--gpus-per-shard needs --engine ray"):
         make_engine("local", num_gpus=1.0)
+
+
+def test_gpus_per_shard_on_the_local_engine_is_refused_by_every_command(
+    tmp_path, monkeypatch, capsys
+):
+    from tests.helpers import assert_refused, run_main
+
+    for command in ("train", "reproduce"):
+        out = tmp_path / command
+        code, _, err = run_main(
+            monkeypatch, capsys, command, "--preset", "tiny", "--out", out, "--gpus-per-shard", "1"
+        )
+        assert_refused(code, err, "--gpus-per-shard needs --engine ray")
+        assert not out.exists()

@@ -83,6 +83,28 @@ def test_the_lock_never_writes_through_a_link_and_a_refusal_leaves_what_it_found
     assert list(kept.iterdir()) == []
 
 
+def test_a_refused_lock_never_removes_the_holders_lock_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+
+    out = tmp_path / "run"
+    out.mkdir()
+    first = manifest.RunLock(out).acquire()  # another run holds the folder
+    real_lexists = os.path.lexists
+    # The race: this process looked before the holder made its lock file.
+    monkeypatch.setattr(
+        os.path, "lexists", lambda p: False if Path(p).name == manifest.LOCK else real_lexists(p)
+    )
+    with pytest.raises(CoadaptError, match="in use by another coadapt process"):
+        manifest.lock_run_folder(out)
+    monkeypatch.undo()
+    assert (out / manifest.LOCK).is_file()
+    with pytest.raises(CoadaptError, match="in use by another coadapt process"):
+        manifest.RunLock(out).acquire()  # the holder's lock still holds
+    first.release()
+
+
 def test_force_removes_only_what_the_manifest_lists(tmp_path: Path) -> None:
     files = _fake_run(tmp_path)
     # A write cut short by kill -9 leaves a temp file beside a listed file: the run's own too.
@@ -316,7 +338,8 @@ def _fake_checkpoint(
         "n_leaves": 0,
     }
     path = checkpoints.shard_checkpoint_path(out / "checkpoints", algorithm, seeds)
-    checkpoints.save_checkpoint(path, meta, [], {})
+    # Its metrics inline, as a forked or resumed shard's first save holds them.
+    checkpoints.save_checkpoint(path, meta, [], {"loss": np.zeros((done, len(seeds)))})
 
 
 def test_resume_keeps_the_seed_sharding_of_the_checkpoints(tmp_path: Path) -> None:

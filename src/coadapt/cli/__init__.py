@@ -9,7 +9,11 @@ from __future__ import annotations
 import sys
 
 import typer
-from typer import _click as typer_click
+
+try:  # typer >= 0.2x runs on its own copy of click
+    from typer import _click as typer_click
+except ImportError:  # older typer runs on click itself
+    import click as typer_click  # type: ignore[no-redef]
 
 from coadapt.errors import CoadaptError, os_error_message
 
@@ -46,15 +50,17 @@ def main() -> None:
         # Not typer's standalone mode, so that its usage errors get this module's one line,
         # not a boxed panel; ``Exit`` (``--help``, a command's own status) comes back as a code.
         status = app(prog_name="coadapt", standalone_mode=False)
-    except typer_click.exceptions.NoArgsIsHelpError as exc:
-        sys.exit(exc.exit_code)  # the help is already printed (as in typer's standalone mode)
     except typer_click.exceptions.UsageError as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare command: its help, as typer
+            if exc.format_message().strip():  # rich has printed it already; plain text not
+                exc.show()
+            sys.exit(exc.exit_code)
         fail(usage_message(exc))
     except typer_click.exceptions.ClickException as exc:
         fail(exc.format_message())
     except typer.Abort:
         # typer turns an EOFError (an input or a pipe that closed early) into Abort.
-        fail("unexpected end of file (EOFError); rerun, and report it if it repeats")
+        fail("aborted (an input ended early or a prompt was interrupted); rerun the command")
     except CoadaptError as exc:
         fail(str(exc))
     except (OSError, UnicodeError) as exc:
@@ -64,7 +70,8 @@ def main() -> None:
     except KeyboardInterrupt:
         typer.echo("coadapt: interrupted", err=True)
         sys.exit(130)
-    sys.exit(status if isinstance(status, int) else 0)
+    # ``Exit(code)`` comes back as its code; a command returns None.
+    sys.exit(status if isinstance(status, int) and not isinstance(status, bool) else 0)
 
 
 def usage_message(exc: typer_click.exceptions.UsageError) -> str:

@@ -138,7 +138,7 @@ def run_and_report(
     _positive(workers, "--workers")
     _positive(retries, "--retries", 0)
     runner = None
-    if engine != "local" or address is not None:
+    if engine != "local" or address is not None or gpus_per_shard != 0:
         runner = make_engine(
             engine,
             workers=workers,

@@ -13,6 +13,7 @@ when the holder exits, however it exits (``kill -9`` included), so a stale lock 
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import fcntl
 import json
@@ -71,7 +72,8 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
     it holds cannot be checked."""
     own = listed | {MANIFEST, LOCK}
     folders = _run_folders(listed)
-    found: list[str] = []
+    foreign: list[str] = []
+    folders_found: list[str] = []
 
     def unreadable(exc: OSError) -> None:
         name = Path(exc.filename).relative_to(out).as_posix() if exc.filename else str(out)
@@ -88,7 +90,7 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
         for name in dirs:
             rel = (here / name).relative_to(out).as_posix()
             if rel not in folders:
-                found.append(rel + "/")
+                folders_found.append(rel + "/")
         for name in [*files, *links]:
             path = here / name
             if _owned(out, path, own):
@@ -96,8 +98,9 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
             temp = _TEMP.match(name)
             if temp and _owned(out, path.parent / temp.group("name"), own):
                 continue  # a write of coadapt's own cut short (kill -9)
-            found.append(path.relative_to(out).as_posix())
-    return min(found) if found else None
+            foreign.append(path.relative_to(out).as_posix())
+    # A file of the user's is the more useful name; a folder only when it holds none.
+    return min(foreign) if foreign else (min(folders_found) if folders_found else None)
 
 
 def _run_folders(listed: set[str]) -> set[str]:
@@ -171,14 +174,15 @@ def lock_run_folder(out: Path) -> tuple[RunLock, CreatedPaths]:
     try:
         lock.acquire()
     except BaseException:
-        undo_created(out, created)
+        # Never the lock file: unheld, it may be another process's, created since the check.
+        undo_created(out, dataclasses.replace(created, lock_file=False))
         raise
     return lock, created
 
 
 def undo_created(out: Path, created: CreatedPaths) -> None:
-    """Remove what :func:`lock_run_folder` created, for a run refused before writing: the lock
-    file, then each folder it made, deepest first, while it is empty."""
+    """Remove what :func:`lock_run_folder` created, for a run refused before writing (its lock
+    still held): the lock file, then each folder it made, deepest first, while it is empty."""
     if created.lock_file:
         (out / LOCK).unlink(missing_ok=True)
     for folder in created.folders:
@@ -199,9 +203,25 @@ class RunLock:
         self.handle: IO[str] | None = None
 
     def acquire(self) -> RunLock:
+        # A lock file unlinked (a refused run's undo) between our open and our flock is no lock:
+        # whoever opens the path next gets a new file. So check that the locked file is still
+        # the one at the path, and start over if not.
+        for _ in range(100):
+            handle = self._lock_once()
+            if handle is None:
+                continue
+            self.handle = handle
+            return self
+        raise RunFolderError(
+            f"{str(self.path)!r} keeps being replaced by another process; stop it, or choose "
+            "another --out"
+        )
+
+    def _lock_once(self) -> IO[str] | None:
         try:
             # Never through a symbolic link: the PID written below would land in its target.
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            # 0o666 less the umask, as every other file of the run.
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
         except OSError as exc:
             if exc.errno == errno.ELOOP:
                 raise RunFolderError(
@@ -228,12 +248,18 @@ class RunLock:
                     f"{holder}); wait for it to finish or stop it, or choose another --out"
                 ) from None
             raise
+        try:
+            current = os.lstat(self.path).st_ino
+        except FileNotFoundError:
+            current = None
+        if current != os.fstat(handle.fileno()).st_ino:
+            handle.close()  # the lock of an unlinked file: try the path again
+            return None
         handle.seek(0)
         handle.truncate()
         handle.write(f"{os.getpid()}\n")
         handle.flush()
-        self.handle = handle
-        return self
+        return handle
 
     def release(self) -> None:
         if self.handle is not None:

@@ -129,21 +129,22 @@ def load_policies(
     split = host_schedule(config).first_malfunction()
     policies = []
 
-    def named_seeds(policy: Policy, path: Path, first: int, last: int) -> Policy:
+    def named_seeds(seeds: list[int], path: Path, first: int, last: int) -> list[int]:
         # A file copied over another would count its seeds twice in every statistic.
-        if list(policy.seeds) != list(range(first, last + 1)):
+        if list(seeds) != list(range(first, last + 1)):
             raise CoadaptError(
-                f"{str(path)!r} holds seeds {shard_name(list(policy.seeds))}, but its name says "
+                f"{str(path)!r} holds seeds {shard_name(list(seeds))}, but its name says "
                 f"seeds {shard_name(list(range(first, last + 1)))}: it was copied or renamed; "
                 "restore the run's own file (or train again)"
             )
-        return policy
+        return seeds
 
     for (first, last), path in shards.items():
         if seed is not None and not first <= seed <= last:
             continue
         if when == "after":
-            policy = named_seeds(read_policy_file(path, config, algorithm), path, first, last)
+            policy = read_policy_file(path, config, algorithm)
+            named_seeds(list(policy.seeds), path, first, last)
             if policy.episodes_done < config.episodes:
                 raise CoadaptError(
                     f"{algorithm} seeds {shard_name(policy.seeds)} trained only "
@@ -160,10 +161,11 @@ def load_policies(
         snapshot = snapshot_path(path, split)
         if snapshot.is_file():
             policy = read_policy_file(snapshot, config, algorithm)
-            policies.append(named_seeds(policy, snapshot, first, last))
+            named_seeds(list(policy.seeds), snapshot, first, last)
+            policies.append(policy)
             continue
         meta, _, _ = load_checkpoint(path, with_metrics=False)
-        seeds = [int(s) for s in meta["seeds"]]
+        seeds = named_seeds([int(s) for s in meta["seeds"]], path, first, last)
         if log is not None:
             log(
                 f"no parameter snapshot at episode {split} for {algorithm} seeds "

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import os
 import socket
+import sys
 import traceback
 import warnings
 from collections.abc import Callable, Sequence
@@ -171,11 +172,20 @@ class RayEngine:
             self._init(ray)
         gpus = float(ray.cluster_resources().get("GPU", 0.0))
         if self.num_gpus > gpus:
-            # Ray would queue every task forever, silently.
+            asked = f"--gpus-per-shard {self.num_gpus:g} asks each shard for more GPUs than"
+            if self.address is not None:
+                # A cluster's autoscaler may still add GPU nodes for the queued tasks.
+                print(
+                    f"coadapt: warning: {asked} the Ray cluster has now ({gpus:g}); its shards "
+                    "wait until GPU nodes join",
+                    file=sys.stderr,
+                )
+                return
+            # A local instance never grows: Ray would queue every task forever, silently.
             self.close()
             raise CoadaptError(
-                f"--gpus-per-shard {self.num_gpus:g} asks each shard for more GPUs than the Ray "
-                f"cluster has ({gpus:g}); lower it (0 runs on CPUs) or add GPU nodes"
+                f"{asked} this machine has ({gpus:g}); lower it (0 runs on CPUs), or give "
+                "--address of a cluster with GPU nodes"
             )
 
     def _init(self, ray: Any) -> None:

@@ -55,7 +55,12 @@ def run_experiment(
     n_workers = effective_workers(config, workers)
     lock, created = lock_run_folder(out)
     wrote = False
+    started = False
     try:
+        if force and engine is not None:
+            # Before --force deletes the old run: a bad --address must leave it as it was.
+            engine.start()
+            started = True
         # Under the lock: a second writer is refused before it can clear or mix the folder.
         check_out_dir(out, config, resume, force)
         # Known before training: whether the exact optimum can be solved (never hours later).
@@ -93,8 +98,9 @@ def run_experiment(
         ]
         jobs = fork_order(jobs, n_workers)  # a CA- shard resumes from its base's shared prefix
         began = time.perf_counter()
-        if not finished:
+        if not finished and not started:
             engine.start()  # before anything is written: a bad address leaves no trace
+            started = True
         try:
             # The manifest first: whatever lands next is known to be the run's own (--force).
             record(out, run_files(out, config, all_jobs))
@@ -117,8 +123,9 @@ def run_experiment(
                 with display:
                     _run_jobs(engine, jobs, root, config.episodes, display)
         finally:
-            if not finished:
+            if started:
                 engine.close()
+                started = False
         results = results_from_checkpoints(out, config)
         if not finished:
             results.wall_seconds = time.perf_counter() - began
@@ -138,6 +145,8 @@ def run_experiment(
             undo_created(out, created)
         raise
     finally:
+        if started and engine is not None:  # started for --force, then refused
+            engine.close()
         lock.release()
     return out
 

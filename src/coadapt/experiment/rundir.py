@@ -13,6 +13,7 @@ from coadapt.experiment.checkpoints import (
     config_fingerprint,
     existing_shards,
     load_checkpoint,
+    read_meta,
 )
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.manifest import LOCK, clear_run, read_manifest
@@ -121,15 +122,16 @@ def resume_point(
     done: dict[tuple[str, tuple[int, ...]], int] = {}
     for algorithm, shards in found.items():
         for (first, last), path in shards.items():
-            # All of it, metrics chunks included, before anything starts: a corrupt file or
-            # chunk is refused here, not by a worker after the run has begun.
-            meta, _, _ = load_checkpoint(path)
+            meta = read_meta(path)  # refuses a corrupt file clearly
             check_fingerprint(meta, fingerprint, path)
             if [int(s) for s in meta["seeds"]] != list(range(first, last + 1)):
                 raise CoadaptError(
                     f"checkpoint {str(path)!r} holds seeds {meta['seeds']}, not the seeds its "
                     "name says: it was copied or renamed; restore it, or use --force to start over"
                 )
+            # Then all of it, metrics chunks included: a torn chunk is refused before anything
+            # starts, not by a worker after the run has begun.
+            load_checkpoint(path)
             done[(algorithm, tuple(meta["seeds"]))] = int(meta["episodes_done"])
     return workers, done
 
