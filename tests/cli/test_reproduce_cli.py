@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -297,73 +298,60 @@ def _resumable_copy(tiny_run: Path, target: Path) -> Path:
     return target
 
 
-def test_a_corrupt_checkpoint_is_refused(
-    tiny_run: Path,
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
-) -> None:
-    out = _resumable_copy(tiny_run, tmp_path / "run")
-    ckpt = out / "checkpoints" / "ca-vdn" / "seeds-1-1.npz"
-    ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])  # a torn write
-    code, _, err = run_main(
-        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
-    )
-    assert_refused(code, err, "seeds-1-1.npz", "corrupt")
-    # A torn metrics chunk is named itself, not its (sound) checkpoint.
-    out = _resumable_copy(tiny_run, tmp_path / "run-chunk")
-    chunk = out / "checkpoints" / "vdn" / "seeds-0-0.metrics-0.npz"
-    chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
-    code, _, err = run_main(
-        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
-    )
-    assert_refused(code, err, "metrics chunk of seeds-0-0.npz", "seeds-0-0.metrics-0.npz")
-    assert "delete it" not in err
+def _torn(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # a write cut short
 
 
-def test_a_checkpoint_copied_over_another_seeds_is_refused_by_evaluate_and_resume(
-    tiny_run: Path,
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
-) -> None:
-    out = _resumable_copy(tiny_run, tmp_path / "run")
+def _torn_checkpoint(out: Path) -> tuple[str, ...]:
+    _torn(out / "checkpoints" / "ca-vdn" / "seeds-1-1.npz")
+    return ("seeds-1-1.npz", "corrupt")
+
+
+def _torn_chunk(out: Path) -> tuple[str, ...]:
+    # Named itself, not its sound checkpoint (and nobody is told to delete that).
+    _torn(out / "checkpoints" / "vdn" / "seeds-0-0.metrics-0.npz")
+    return ("metrics chunk of seeds-0-0.npz", "seeds-0-0.metrics-0.npz", "--force")
+
+
+def _copied_over(out: Path) -> tuple[str, ...]:
     folder = out / "checkpoints" / "vdn"
     shutil.copy(folder / "seeds-1-1.npz", folder / "seeds-0-0.npz")
-    code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")
-    assert_refused(code, err, "seeds-0-0.npz", "holds seeds 1", "copied or renamed")
-    assert not (out / "evaluation.csv").exists()
-    before = sorted(p.name for p in out.rglob("*"))
-    code, _, err = run_main(
-        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
-    )
-    assert_refused(code, err, "seeds-0-0.npz", "copied or renamed")  # before anything starts
-    assert sorted(p.name for p in out.rglob("*")) == before
+    return ("seeds-0-0.npz", "holds seeds 1", "copied or renamed")
 
 
-def test_a_checkpoint_of_another_config_is_refused(
-    tiny_run: Path,
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
-) -> None:
-    out = _resumable_copy(tiny_run, tmp_path / "run")
+def _another_config(out: Path) -> tuple[str, ...]:
     ckpt = out / "checkpoints" / "vdn" / "seeds-0-0.npz"
     meta, leaves, metrics = checkpoints.load_checkpoint(ckpt)
     other = load_config(preset="tiny", overrides=["learning.lr=0.01"])
     meta["fingerprint"] = checkpoints.config_fingerprint(other)
     checkpoints.save_checkpoint(ckpt, meta, leaves, metrics)
-    code, _, err = run_main(
-        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume"
-    )
-    assert_refused(code, err, "seeds-0-0.npz", "another config")
+    return ("seeds-0-0.npz", "another config")
 
-    # Resuming with other options is refused from config.toml, naming what differs.
-    code, _, err = run_main(
-        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out, "--resume",
-        "--seeds", "3",
-    )  # fmt: skip
-    assert_refused(code, err, "another config", "seeds: 2 -> 3")
+
+@pytest.mark.parametrize("damage", [_torn_checkpoint, _torn_chunk, _copied_over, _another_config])
+def test_a_damaged_run_is_refused_on_resume_before_anything_starts(
+    damage: Any,
+    tiny_run: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = _resumable_copy(tiny_run, tmp_path / "run")
+    needles = damage(out)
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    resume = ("reproduce", "--preset", "tiny", "--out", out, "--resume")
+    code, _, err = run_main(monkeypatch, capsys, *resume)
+    assert_refused(code, err, *needles)
+    assert "delete it" not in err or damage is _torn_checkpoint
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    if damage is _copied_over:  # evaluate would count seed 1 twice
+        code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")
+        assert_refused(code, err, *needles)
+        assert not (out / "evaluation.csv").exists()
+    if damage is _another_config:
+        # Resuming with other options is refused from config.toml, naming what differs.
+        code, _, err = run_main(monkeypatch, capsys, *resume, "--seeds", "3")
+        assert_refused(code, err, "another config", "seeds: 2 -> 3")
 
 
 @pytest.mark.parametrize(

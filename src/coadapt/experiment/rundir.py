@@ -18,7 +18,7 @@ from coadapt.experiment.checkpoints import (
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.manifest import LOCK, clear_run, read_manifest
 from coadapt.experiment.provenance import config_differences, read_run_config
-from coadapt.experiment.shards import shard_seeds, worker_count
+from coadapt.experiment.shards import shard_name, shard_seeds, worker_count
 
 
 def _is_nonempty_dir(path: Path) -> bool:
@@ -126,8 +126,9 @@ def resume_point(
             check_fingerprint(meta, fingerprint, path)
             if [int(s) for s in meta["seeds"]] != list(range(first, last + 1)):
                 raise CoadaptError(
-                    f"checkpoint {str(path)!r} holds seeds {meta['seeds']}, not the seeds its "
-                    "name says: it was copied or renamed; restore it, or use --force to start over"
+                    f"checkpoint {str(path)!r} holds seeds {shard_name(meta['seeds'])}, not the "
+                    "seeds its name says: it was copied or renamed; restore it, or use --force "
+                    "to start over"
                 )
             # Then all of it, metrics chunks included: a torn chunk is refused before anything
             # starts, not by a worker after the run has begun.
