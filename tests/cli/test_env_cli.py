@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -212,3 +213,21 @@ def test_demo_refuses_a_seed_out_of_range(
 ) -> None:
     status, _, err = run_cli(monkeypatch, capsys, "env", "demo", "--seed", seed)
     assert_refused(status, err, "--seed must be between 0 and 4294967295")
+
+
+def test_ctrl_c_exits_130_with_one_line_saying_how_to_go_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from coadapt.experiment import run
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run, "run_experiment", interrupted)
+    status, _, err = run_cli(
+        monkeypatch, capsys, "train", "--preset", "tiny", "--out", str(tmp_path / "run")
+    )
+    assert status == 130
+    assert err.strip().splitlines() == [
+        "coadapt: interrupted; a run or sweep continues from its checkpoints with --resume"
+    ]

@@ -68,10 +68,16 @@ def main() -> None:
         # long, a binary file read as text): one line, never a traceback.
         fail(os_error_message(exc))
     except KeyboardInterrupt:
-        typer.echo("coadapt: interrupted", err=True)
-        sys.exit(130)
+        status = 130  # outside a command (typer turns one inside into Exit(130))
+    if status == 130:
+        typer.echo(f"coadapt: interrupted; {INTERRUPTED_FIX}", err=True)
     # ``Exit(code)`` comes back as its code; a command returns None.
     sys.exit(status if isinstance(status, int) and not isinstance(status, bool) else 0)
+
+
+#: What Ctrl-C leaves: every file whole (atomic writes), the run's checkpoints up to its last
+#: chunk.
+INTERRUPTED_FIX = "a run or sweep continues from its checkpoints with --resume"
 
 
 def usage_message(exc: typer_click.exceptions.UsageError) -> str:
