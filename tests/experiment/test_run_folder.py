@@ -149,6 +149,17 @@ def test_force_refuses_a_folder_it_cannot_read_before_deleting_anything(
     monkeypatch.undo()
     assert all(p.read_text() == "old" for p in files)
     assert (private / "mine.txt").read_text() == "secret"
+    # A run folder it may not delete in: refused before the first deletion, not half way.
+    (private / "mine.txt").unlink()
+    private.rmdir()
+    real_access = os.access
+    locked = tmp_path / "checkpoints" / "vdn"
+    monkeypatch.setattr(
+        os, "access", lambda p, mode: False if Path(p) == locked else real_access(p, mode)
+    )
+    with pytest.raises(CoadaptError, match=r"cannot delete files in .*vdn.*permission denied"):
+        rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert all(p.read_text() == "old" for p in files)
 
 
 def test_resume_refuses_a_folder_of_another_config(tmp_path: Path) -> None:

@@ -454,7 +454,8 @@ def test_report_never_overwrites_a_file_of_the_users_and_checks_the_index(
     )
     assert code == 0, err
     assert mine.read_text().startswith("<!DOCTYPE html>")
-    for text in ("[]", "5", '{"cells": 5}', '{"cells": [{"status": "done"}]}'):
+    bad_cells = ('{"cells": [{"status": "done"}]}', '{"cells": [{"cell": "../elsewhere"}]}')
+    for text in ("[]", "5", '{"cells": 5}', *bad_cells):
         fake = tmp_path / "fake"
         fake.mkdir(exist_ok=True)
         (fake / "index.json").write_text(text)
@@ -462,4 +463,12 @@ def test_report_never_overwrites_a_file_of_the_users_and_checks_the_index(
         assert_refused(code, err, "is not a coadapt sweep index")
     (fake / "index.json").write_bytes(b"\xff\xfe\x00")
     code, _, err = run_cli(monkeypatch, capsys, "report", str(fake))
-    assert_refused(code, err, "index.json", "not UTF-8")
+    assert_refused(code, err, "index.json", "not UTF-8", "another --out")
+    # A field of the wrong kind in a real sweep's index: one line too.
+    edited = tmp_path / "edited"
+    shutil.copytree(local_run, edited)
+    index = json.loads((edited / "index.json").read_text())
+    index["seed_episodes"] = "many"
+    (edited / "index.json").write_text(json.dumps(index))
+    code, _, err = run_cli(monkeypatch, capsys, "report", str(edited))
+    assert_refused(code, err, "index.json", "wrong kind", "another --out")

@@ -134,12 +134,22 @@ def clear_run(out: Path, dry: bool = False) -> None:
             f"--force: {str(out)!r} holds {foreign!r}, which no coadapt run wrote; --force "
             "deletes only a run's own files: move it away or choose another --out"
         )
+    folders = {out / name for name in _run_folders(listed)}
+    # Deleting needs write access to each folder: checked for all of them first, so that a
+    # refusal leaves the old run whole rather than half deleted.
+    stuck = sorted(f for f in [out, *folders] if f.is_dir() and not os.access(f, os.W_OK | os.X_OK))
+    if stuck:
+        raise RunFolderError(
+            f"--force: cannot delete files in {str(stuck[0])!r} (permission denied); fix its "
+            "permissions or choose another --out"
+        )
     if dry:
         return
-    folders = {out / name for name in _run_folders(listed)}
-    for path in sorted(out.rglob("*"), reverse=True):
-        if path.is_dir() and not path.is_symlink():
-            continue
+    files = [p for p in out.rglob("*") if not (p.is_dir() and not p.is_symlink())]
+    # What marks the folder as a run goes last: if a deletion still fails, the folder is
+    # still a run, and --force can be given again.
+    last = {out / MANIFEST, out / "config.toml", out / LOCK}
+    for path in sorted(files, key=lambda p: (p in last, str(p))):
         if path.name != LOCK:
             path.unlink(missing_ok=True)
     for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):

@@ -167,23 +167,30 @@ def read_index(root: str | Path) -> dict[str, Any]:
         data = json.loads(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
         raise CoadaptError(
-            f"{str(path)!r} is not UTF-8 text, so not a sweep index; rerun the sweep with --resume"
+            f"{str(path)!r} is not UTF-8 text, so not a sweep index; {_REBUILD}"
         ) from None
     except json.JSONDecodeError as exc:
-        raise CoadaptError(
-            f"{str(path)!r} is not valid JSON ({exc}); rerun with --resume"
-        ) from None
+        raise CoadaptError(f"{str(path)!r} is not valid JSON ({exc}); {_REBUILD}") from None
     entries_ok = isinstance(data, dict) and all(
         isinstance(data.get(key, []), list)
         and all(isinstance(entry, dict) for entry in data.get(key, []))
         for key in ("cells", "shards")
     )
-    if not entries_ok or not all(isinstance(c.get("cell"), str) for c in data.get("cells", [])):
+    if not entries_ok or not all(_is_cell_name(c.get("cell")) for c in data.get("cells", [])):
         raise CoadaptError(
-            f"{str(path)!r} is not a coadapt sweep index (it needs lists of cells and shards); "
-            "rerun the sweep with --resume"
+            f"{str(path)!r} is not a coadapt sweep index (it needs lists of cells and shards, "
+            f"each cell a folder name inside the sweep); {_REBUILD}"
         )
     return dict(data)
+
+
+#: An index that cannot be read cannot be resumed either (--resume reads it too).
+_REBUILD = "restore it, or run the sweep again into another --out"
+
+
+def _is_cell_name(name: Any) -> bool:
+    """A folder name inside the sweep's folder (never a path out of it)."""
+    return isinstance(name, str) and name not in ("", ".", "..") and "/" not in name
 
 
 def cell_results(root: Path, sweep: Sweep, cell: Cell) -> Results:
