@@ -192,6 +192,14 @@ def test_evaluate_writes_per_agent_intervals(
     for bad in ("0", "10001", "99999999999999999999"):
         code, _, err = run_main(monkeypatch, capsys, "evaluate", tiny_run, "--episodes", bad)
         assert_refused(code, err, "--episodes must be between 1 and 10,000")
+    # A file that is no policy is named as such; nobody is told to delete it.
+    for wrong, needle in (
+        (tiny_run / "config.toml", "is not a checkpoint"),
+        (tiny_run / "checkpoints" / "vdn" / "seeds-0-0.metrics-0.npz", "chunk of a shard's"),
+    ):
+        code, _, err = run_main(monkeypatch, capsys, "evaluate", tiny_run, "--checkpoint", wrong)
+        assert_refused(code, err, needle)
+        assert "delete" not in err
     assert (tiny_run / "evaluation.csv").read_bytes() == before
 
     # The snapshot at the malfunction episode is evaluated in the healthy world.

@@ -375,3 +375,14 @@ def test_resume_refuses_a_checkpoint_of_another_config(tmp_path: Path) -> None:
     _fake_checkpoint(tmp_path, other, "vdn", [0, 1], 100)
     with pytest.raises(CoadaptError, match=r"seeds-0-1\.npz.*another config"):
         rundir.resume_point(tmp_path, TINY, 1)
+
+
+def test_an_unreadable_checkpoint_is_never_advised_deleted(tmp_path: Path) -> None:
+    import errno
+
+    sound = tmp_path / "seeds-0-0.npz"
+    denied = PermissionError(errno.EACCES, "Permission denied", str(sound))
+    message = str(checkpoints._unreadable(sound, denied, "checkpoint", "delete it"))
+    assert "(permission denied); fix its permissions" in message and "delete" not in message
+    torn = str(checkpoints._unreadable(sound, ValueError("torn"), "checkpoint", "delete it"))
+    assert "corrupt or unreadable (ValueError); delete it" in torn

@@ -87,6 +87,10 @@ def existing_shards(checkpoints: Path, algorithm: str) -> dict[tuple[int, ...], 
 
 
 def _unreadable(path: Path, exc: BaseException, what: str, fix: str) -> CoadaptError:
+    if isinstance(exc, PermissionError):  # a sound file: never advise deleting it
+        return CoadaptError(
+            f"{what} {str(path)!r} cannot be read (permission denied); fix its permissions"
+        )
     return CoadaptError(
         f"{what} {str(path)!r} is corrupt or unreadable ({type(exc).__name__}); {fix}"
     )
@@ -208,7 +212,10 @@ def is_params_snapshot(path: Path) -> bool:
         with np.load(path, allow_pickle=False) as data:
             return "params/0" in data.files
     except Exception as exc:
-        raise _unreadable(path, exc, "checkpoint", "delete it or rerun with --force") from None
+        # Read for evaluate and render: a file given by hand may be anything.
+        raise _unreadable(
+            path, exc, "checkpoint", "give a checkpoint this run wrote, or train the run again"
+        ) from None
 
 
 def save_shard_result(

@@ -17,6 +17,7 @@ from coadapt.experiment.checkpoints import (
     is_params_snapshot,
     load_checkpoint,
     load_params_snapshot,
+    metrics_chunk_owner,
     snapshot_path,
 )
 from coadapt.experiment.config import ExperimentConfig
@@ -63,6 +64,16 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
         raise CoadaptError(
             f"checkpoint {str(path)!r} is not a file; give a checkpoint (.npz) in the run's "
             "checkpoints/ folder"
+        )
+    if path.suffix != ".npz":
+        raise CoadaptError(
+            f"{str(path)!r} is not a checkpoint; give a .npz file from the run's checkpoints/ "
+            "folder (seeds-<a>-<b>.npz, or seeds-<a>-<b>.params-ep<M>.npz)"
+        )
+    if metrics_chunk_owner(path) is not None:
+        raise CoadaptError(
+            f"{str(path)!r} holds a chunk of a shard's metrics, not a policy; give the shard's "
+            "checkpoint (seeds-<a>-<b>.npz) or a parameter snapshot (*.params-ep<M>.npz)"
         )
     is_snapshot = is_params_snapshot(path)
     if is_snapshot:
