@@ -87,3 +87,13 @@ def test_gif_refuses_bad_input_clearly(tmp_path: Path) -> None:
     with pytest.raises(CoadaptError, match="fps"):
         io.write_gif([np.zeros((2, 2, 3), np.uint8)], tmp_path / "a.gif", fps=0)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_write_onto_a_folder_names_the_folder_not_a_temp_file(tmp_path: Path) -> None:
+    from coadapt.io import atomic_write_text
+
+    (tmp_path / "evaluation.csv").mkdir()
+    with pytest.raises(IsADirectoryError) as info:
+        atomic_write_text(tmp_path / "evaluation.csv", "x")
+    assert info.value.filename == str(tmp_path / "evaluation.csv")
+    assert [p.name for p in tmp_path.iterdir()] == ["evaluation.csv"]

@@ -7,6 +7,7 @@ none) and no temp file behind, and the new file gets ``0666 & ~umask`` like ``op
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
@@ -39,6 +40,8 @@ def atomic_write(
     nothing is written): the file is linked into place, which fails on an existing name."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
+    if target.is_dir() and not target.is_symlink():  # named now, not as the temp file later
+        raise IsADirectoryError(errno.EISDIR, "Is a directory", str(target))
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     except OSError as exc:  # name the file the caller asked for, not the temp file

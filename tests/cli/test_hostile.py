@@ -88,6 +88,9 @@ TWO_AT_ONCE = (
         ("relations.before=[[true, false, 1]]", ("relations.before", "unknown agent id True")),
         ("learning=1", ("learning", "expected a table of keys", "--set learning.KEY=VALUE")),
         ("seeds=" + "[" * 600 + "]" * 600, ("--set value", "nested too deeply")),
+        ("relations.before=" + "[" * 300 + "]" * 300, ("nested too deeply",)),
+        ("seeds=3\nnosuchkey=1", ("holds a line break", "one key=value per --set")),
+        ("epi\nsodes=5", ("epi\\nsodes", "unknown key")),  # escaped: still one line
     ],
 )
 def test_validate_and_train_refuse_the_same_configs(

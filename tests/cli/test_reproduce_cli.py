@@ -243,6 +243,11 @@ def test_render_writes_gifs_and_never_overwrites(
         assert code == 0, err
     code, _, err = run_main(monkeypatch, capsys, "render", tiny_run, "--seed", "7")
     assert_refused(code, err, "seed 7")
+    dangling = tmp_path / "dangling.gif"  # a link to nowhere is the user's too
+    dangling.symlink_to(tmp_path / "nowhere" / "x.gif")
+    code, _, err = run_main(monkeypatch, capsys, "render", tiny_run, "--gif", dangling)
+    assert_refused(code, err, "exists", "--force")
+    assert dangling.is_symlink()
 
 
 # ----- resume after a real SIGKILL ---------------------------------------------------------

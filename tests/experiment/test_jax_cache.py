@@ -59,6 +59,8 @@ def test_cache_info_and_clear_remove_only_jax_entries(cache_env, tmp_path):
         "cache", "info", env={**cache_env, jax_cache.ENV: str(folder / "notes.txt")}
     )
     assert below_a_file.returncode == 0 and "is not a folder" in below_a_file.stdout
+    nothing = coadapt("cache", "clear", env={**cache_env, jax_cache.ENV: str(folder / "notes.txt")})
+    assert_refused(nothing.returncode, nothing.stderr, "nothing to clear", "is not a folder")
 
 
 def test_cache_off_says_so(cache_env):

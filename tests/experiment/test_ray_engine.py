@@ -238,4 +238,10 @@ def test_gpus_per_shard_on_the_local_engine_is_refused_by_every_command(
             monkeypatch, capsys, command, "--preset", "tiny", "--out", out, "--gpus-per-shard", "1"
         )
         assert_refused(code, err, "--gpus-per-shard needs --engine ray")
+        # Values no engine could take are named on the local engine too.
+        for option, value in (("--connect-timeout", "nan"), ("--max-retries", "-5")):
+            code, _, err = run_main(
+                monkeypatch, capsys, command, "--preset", "tiny", "--out", out, option, value
+            )
+            assert_refused(code, err, option)
         assert not out.exists()

@@ -386,3 +386,9 @@ def test_an_unreadable_checkpoint_is_never_advised_deleted(tmp_path: Path) -> No
     assert "(permission denied); fix its permissions" in message and "delete" not in message
     torn = str(checkpoints._unreadable(sound, ValueError("torn"), "checkpoint", "delete it"))
     assert "corrupt or unreadable (ValueError); delete it" in torn
+
+
+def test_a_lock_that_is_a_folder_is_named_so(tmp_path: Path) -> None:
+    (tmp_path / manifest.LOCK).mkdir()
+    with pytest.raises(CoadaptError, match="is a folder, not a file; remove it"):
+        manifest.RunLock(tmp_path).acquire()

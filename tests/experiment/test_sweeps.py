@@ -454,6 +454,10 @@ def test_report_never_overwrites_a_file_of_the_users_and_checks_the_index(
     )
     assert code == 0, err
     assert mine.read_text().startswith("<!DOCTYPE html>")
+    dangling = tmp_path / "dangling.html"  # a link to nowhere is the user's too
+    dangling.symlink_to(tmp_path / "nowhere" / "x.html")
+    code, _, err = run_cli(monkeypatch, capsys, "report", str(local_run), "--out", str(dangling))
+    assert_refused(code, err, "exists", "--force")
     bad_cells = ('{"cells": [{"status": "done"}]}', '{"cells": [{"cell": "../elsewhere"}]}')
     for text in ("[]", "5", '{"cells": 5}', *bad_cells):
         fake = tmp_path / "fake"

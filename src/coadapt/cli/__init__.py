@@ -37,8 +37,10 @@ _register()
 
 
 def fail(message: str) -> None:
-    """Print one line to stderr and exit 2."""
-    typer.echo(f"coadapt: error: {message}", err=True)
+    """Print one line to stderr and exit 2 (a line break in what the user gave, say a path or
+    an address, is shown escaped, so the message stays one line)."""
+    one_line = message.replace("\r", "\\r").replace("\n", "\\n")
+    typer.echo(f"coadapt: error: {one_line}", err=True)
     raise SystemExit(2)
 
 

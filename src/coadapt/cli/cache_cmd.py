@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import typer
 
+from coadapt.errors import CoadaptError
+
 cache_app = typer.Typer(
     help="The compiled-program cache that lets a repeated run skip its compiles.",
     no_args_is_help=True,
@@ -20,11 +22,7 @@ def info() -> None:
         typer.echo(f"compile cache: off ({jax_cache.ENV}=off)")
         return
     if not folder.is_dir():
-        # enable() could not make it (a path below a file, no permission): runs go without.
-        typer.echo(
-            f"compile cache: {folder} is not a folder this process can use, so runs compile "
-            f"every time; set {jax_cache.ENV} to a writable folder (or to off)"
-        )
+        typer.echo(f"compile cache: {_unusable(folder)}")
         return
     entries, size = jax_cache.usage(folder)
     typer.echo(
@@ -42,8 +40,20 @@ def clear() -> None:
     if folder is None:
         typer.echo(f"compile cache: off ({jax_cache.ENV}=off); nothing to clear")
         return
+    if not folder.is_dir():
+        raise CoadaptError(f"nothing to clear: {_unusable(folder)}")
     removed = jax_cache.clear(folder)
     typer.echo(f"compile cache: removed {removed} compiled programs from {folder}")
+
+
+def _unusable(folder: object) -> str:
+    # enable() could not make it (a path below a file, no permission): runs go without.
+    from coadapt.experiment import jax_cache
+
+    return (
+        f"{folder} is not a folder this process can use, so runs compile every time; set "
+        f"{jax_cache.ENV} to a writable folder (or to off)"
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -132,9 +132,10 @@ def run_and_report(
 ) -> None:
     """Run ``config`` into ``out`` on the engine named (default: local processes), then print
     the summary."""
-    from coadapt.experiment.engines import make_engine
+    from coadapt.experiment.engines import check_engine_options, make_engine
     from coadapt.experiment.run import run_experiment
 
+    check_engine_options(gpus_per_shard, max_retries, connect_timeout)
     _positive(workers, "--workers")
     _positive(retries, "--retries", 0)
     runner = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -153,7 +154,8 @@ def report_command(
     if out is not None and out.is_dir():
         raise CoadaptError(f"--out {str(out)!r} is a folder; give the report's file name")
     own = directory / "report.html"
-    if out is not None and out.exists() and not force and out.resolve() != own.resolve():
+    # lexists: a dangling link is the user's too.
+    if out is not None and os.path.lexists(out) and not force and out.resolve() != own.resolve():
         raise CoadaptError(
             f"--out {str(out)!r} exists; add --force to overwrite it, or choose another --out"
         )

@@ -177,7 +177,8 @@ def load_checkpoint(
                 chunk,
                 exc,
                 f"metrics chunk of {path.name}",
-                "the run's metrics so far are incomplete: rerun with --force to train again",
+                "the run's metrics so far are incomplete: train again with --force, or into "
+                "another --out",
             ) from None
         start = end
     parts = [p for p in parts if p]

@@ -220,14 +220,20 @@ def validate(data: dict[str, Any]) -> ExperimentConfig:
         text = json.dumps(data, default=str, allow_nan=True)
         return ExperimentConfig.model_validate_json(text)
     except ValidationError as exc:
+        if "recursion limit" in str(exc):  # pydantic's JSON parser, a few hundred levels deep
+            raise ConfigError("config: values nested too deeply; flatten them") from None
         raise ConfigError(format_error(exc)) from None
-    except (TypeError, ValueError, RecursionError) as exc:
+    except RecursionError:  # json.dumps of a value (or a --set key) thousands of levels deep
+        raise ConfigError("config: values nested too deeply; flatten them") from None
+    except (TypeError, ValueError) as exc:
         if isinstance(exc, CoadaptError):
             raise
         raise ConfigError(f"config: not a table of TOML values ({exc})") from None
 
 
 def _parse_value(raw: str) -> Any:
+    if "\n" in raw or "\r" in raw:  # TOML would read the rest as more keys, silently dropped
+        raise ConfigError(f"--set value {raw!r} holds a line break; give one key=value per --set")
     try:
         return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
 import os
@@ -414,6 +415,24 @@ def _failed(job: ShardJob, error: str, exc: BaseException | None = None) -> Shar
     return ShardOutcome(job.shard_id, None, 0.0, socket.gethostname(), 0, error, exception=exc)
 
 
+def check_engine_options(num_gpus: float, max_retries: int, connect_timeout: float) -> None:
+    """The Ray options' ranges, checked for every engine (the local one ignores them, but a
+    value no engine could take is still a mistake worth naming)."""
+    if not (math.isfinite(num_gpus) and num_gpus >= 0) or (
+        num_gpus > 1 and not float(num_gpus).is_integer()
+    ):
+        raise CoadaptError(
+            f"--gpus-per-shard must be a fraction in [0, 1] or a whole number of GPUs (as Ray "
+            f"requires), got {num_gpus}"
+        )
+    if not (math.isfinite(connect_timeout) and connect_timeout > 0):
+        raise CoadaptError(
+            f"--connect-timeout must be a positive number of seconds, got {connect_timeout}"
+        )
+    if max_retries < 0:
+        raise CoadaptError(f"--max-retries must be >= 0, got {max_retries}")
+
+
 def make_engine(
     engine: str,
     *,
@@ -424,6 +443,7 @@ def make_engine(
     connect_timeout: float = CONNECT_TIMEOUT,
 ) -> Engine:
     """The engine named on the command line."""
+    check_engine_options(num_gpus, max_retries, connect_timeout)
     if engine == "local":
         if address is not None:
             raise CoadaptError("--address needs --engine ray")

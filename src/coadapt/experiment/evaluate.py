@@ -218,7 +218,7 @@ def render_episode(
     target = Path(gif) if gif is not None else out / f"{algorithm}-seed{seed}-{when}.gif"
     if target.is_dir():
         raise CoadaptError(f"--gif {str(target)!r} is a folder; give a file name such as run.gif")
-    if target.exists() and not force:
+    if os.path.lexists(target) and not force:  # a dangling link is the user's too
         raise CoadaptError(f"{str(target)!r} exists; pass --force to overwrite it or another --gif")
     policies = load_policies(out, algorithm, when, config=config, log=log, seed=seed)
     policy = next((p for p in policies if seed in p.seeds), None)

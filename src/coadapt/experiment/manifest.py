@@ -233,6 +233,11 @@ class RunLock:
             # 0o666 less the umask, as every other file of the run.
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
         except OSError as exc:
+            if exc.errno == errno.EISDIR:
+                raise RunFolderError(
+                    f"{str(self.path)!r} is a folder, not a file; remove it (coadapt keeps its "
+                    "lock in that file) or choose another --out"
+                ) from None
             if exc.errno == errno.ELOOP:
                 raise RunFolderError(
                     f"{str(self.path)!r} is a symbolic link; remove it (coadapt keeps its lock "

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import os
 import socket
 import sys
@@ -23,6 +22,7 @@ from coadapt.experiment.engines import (
     OnResult,
     ShardJob,
     ShardOutcome,
+    check_engine_options,
     error_text,
     execute_shard,
 )
@@ -137,19 +137,7 @@ class RayEngine:
         connect_timeout: float = CONNECT_TIMEOUT,
         task: Callable[[ShardJob], ShardOutcome] | None = None,
     ):
-        if not (math.isfinite(num_gpus) and num_gpus >= 0) or (
-            num_gpus > 1 and not float(num_gpus).is_integer()
-        ):
-            raise CoadaptError(
-                f"--gpus-per-shard must be a fraction in [0, 1] or a whole number of GPUs (as "
-                f"Ray requires), got {num_gpus}"
-            )
-        if not (math.isfinite(connect_timeout) and connect_timeout > 0):
-            raise CoadaptError(
-                f"--connect-timeout must be a positive number of seconds, got {connect_timeout}"
-            )
-        if max_retries < 0:
-            raise CoadaptError(f"--max-retries must be >= 0, got {max_retries}")
+        check_engine_options(num_gpus, max_retries, connect_timeout)
         if workers is not None and workers < 0:
             raise CoadaptError(f"--workers must be 0 (all CPUs) or more, got {workers}")
         self.address = address or None
