@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import os
 import socket
 import sys
@@ -177,7 +178,8 @@ class RayEngine:
             )
 
     def _init(self, ray: Any) -> None:
-        options: dict[str, Any] = {"log_to_driver": False}
+        # Ray's own INFO lines ("Started a local Ray instance") would break one-line errors.
+        options: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
         if self.address is None:
             options.update(include_dashboard=False, num_cpus=self.workers)
         else:
