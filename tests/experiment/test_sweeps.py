@@ -475,4 +475,4 @@ def test_report_never_overwrites_a_file_of_the_users_and_checks_the_index(
     index["seed_episodes"] = "many"
     (edited / "index.json").write_text(json.dumps(index))
     code, _, err = run_cli(monkeypatch, capsys, "report", str(edited))
-    assert_refused(code, err, "index.json", "wrong kind", "another --out")
+    assert_refused(code, err, "index.json", "seed_episodes", "another --out")

@@ -304,11 +304,4 @@ def sweep_report(root: str | Path, out: str | Path | None = None) -> Path:
     from coadapt.report.sweep_report import write_sweep_report
 
     base = Path(root)
-    index = read_index(base)
-    try:
-        return write_sweep_report(base, index, out)
-    except (TypeError, ValueError, AttributeError, KeyError) as exc:  # a hand-edited index
-        raise CoadaptError(
-            f"{str(base / INDEX_JSON)!r} holds a value of the wrong kind ({type(exc).__name__}: "
-            f"{exc}); restore it, or run the sweep again into another --out"
-        ) from None
+    return write_sweep_report(base, read_index(base), out)

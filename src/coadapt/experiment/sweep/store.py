@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, ValidationError, field_validator
 
 from coadapt.errors import CoadaptError
 from coadapt.experiment.checkpoints import config_fingerprint, load_shard_result
@@ -171,16 +172,14 @@ def read_index(root: str | Path) -> dict[str, Any]:
         ) from None
     except json.JSONDecodeError as exc:
         raise CoadaptError(f"{str(path)!r} is not valid JSON ({exc}); {_REBUILD}") from None
-    entries_ok = isinstance(data, dict) and all(
-        isinstance(data.get(key, []), list)
-        and all(isinstance(entry, dict) for entry in data.get(key, []))
-        for key in ("cells", "shards")
-    )
-    if not entries_ok or not all(_is_cell_name(c.get("cell")) for c in data.get("cells", [])):
+    try:
+        _IndexShape.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"]) or "the file"
         raise CoadaptError(
-            f"{str(path)!r} is not a coadapt sweep index (it needs lists of cells and shards, "
-            f"each cell a folder name inside the sweep); {_REBUILD}"
-        )
+            f"{str(path)!r} is not a coadapt sweep index ({where}: {err['msg']}); {_REBUILD}"
+        ) from None
     return dict(data)
 
 
@@ -188,9 +187,39 @@ def read_index(root: str | Path) -> dict[str, Any]:
 _REBUILD = "restore it, or run the sweep again into another --out"
 
 
-def _is_cell_name(name: Any) -> bool:
-    """A folder name inside the sweep's folder (never a path out of it)."""
-    return isinstance(name, str) and name not in ("", ".", "..") and "/" not in name
+class _CellShape(BaseModel, extra="allow"):
+    """What the sweep's readers take from a cell entry (:class:`SweepIndex` writes more)."""
+
+    cell: str
+    status: str | None = None
+    scenario: str | None = None
+    overrides: dict[str, Any] = {}
+    algorithms: list[str] = []
+    report: str | None = None
+
+    @field_validator("cell")
+    @classmethod
+    def _inside_the_sweep(cls, name: str) -> str:
+        if name in ("", ".", "..") or "/" in name:
+            raise ValueError("a cell is a folder name inside the sweep's folder")
+        return name
+
+
+class _ShardShape(BaseModel, extra="allow"):
+    status: str | None = None
+    seconds: float | None = None
+    cpu_seconds: float | None = None
+
+
+class _IndexShape(BaseModel, extra="allow"):
+    """``index.json`` as the resume check and the sweep report read it."""
+
+    cells: list[_CellShape] = []
+    shards: list[_ShardShape] = []
+    sweep: str | None = None
+    description: str | None = None
+    engine: str | None = None
+    seed_episodes: int = 0
 
 
 def cell_results(root: Path, sweep: Sweep, cell: Cell) -> Results:
