@@ -135,10 +135,12 @@ def run_and_report(
     from coadapt.experiment.engines import check_engine_options, make_engine
     from coadapt.experiment.run import run_experiment
 
-    check_engine_options(gpus_per_shard, max_retries, connect_timeout)
     _positive(workers, "--workers")
     _positive(retries, "--retries", 0)
     runner = None
+    if engine == "local" and address is None:
+        # run_experiment builds this engine itself (in the driver's process for one shard).
+        check_engine_options(gpus_per_shard, max_retries, connect_timeout)
     if engine != "local" or address is not None or gpus_per_shard != 0:
         runner = make_engine(
             engine,

@@ -443,8 +443,8 @@ def make_engine(
     connect_timeout: float = CONNECT_TIMEOUT,
 ) -> Engine:
     """The engine named on the command line."""
-    check_engine_options(num_gpus, max_retries, connect_timeout)
     if engine == "local":
+        check_engine_options(num_gpus, max_retries, connect_timeout)  # RayEngine checks its own
         if address is not None:
             raise CoadaptError("--address needs --engine ray")
         if num_gpus != 0:

@@ -88,6 +88,14 @@ def _episode_keys(seeds: Sequence[int], episodes: int) -> Any:
     )
 
 
+def _check_episodes(episodes: int) -> None:
+    if not 1 <= episodes <= MAX_EVALUATION_EPISODES:
+        raise CoadaptError(
+            f"--episodes must be between 1 and {MAX_EVALUATION_EPISODES:,} (one batch in "
+            f"memory), got {episodes}"
+        )
+
+
 def evaluate_policies(
     config: ExperimentConfig, policies: Sequence[Policy], episodes: int
 ) -> dict[tuple[str, int], np.ndarray]:
@@ -95,11 +103,7 @@ def evaluate_policies(
     malfunctions in force at each policy's last trained episode. The key of episode ``i`` of
     ``seed`` is ``fold_in(fold_in(K, seed), i)``: the same for every algorithm."""
 
-    if not 1 <= episodes <= MAX_EVALUATION_EPISODES:
-        raise CoadaptError(
-            f"--episodes must be between 1 and {MAX_EVALUATION_EPISODES:,} (one batch in "
-            f"memory), got {episodes}"
-        )
+    _check_episodes(episodes)
     out: dict[tuple[str, int], np.ndarray] = {}
     for policy in policies:
         _, env_params = _evaluation_env(config, policy.algorithm, policy.episodes_done)
@@ -131,6 +135,7 @@ def evaluate_run(
     from coadapt.io import atomic_write_text
     from coadapt.report.stats import mean_ci
 
+    _check_episodes(episodes)  # before any checkpoint is read
     out = Path(out_dir)
     config = read_run_config(out)
     if checkpoint is not None:
