@@ -197,7 +197,9 @@ def reproduce(
 
 def evaluate(
     run_dir: Annotated[Path, typer.Argument(help="A run folder (the --out of reproduce/train).")],
-    episodes: Annotated[int, typer.Option(help="Greedy episodes per seed.")] = EVALUATION_EPISODES,
+    episodes: Annotated[
+        int, typer.Option(help="Greedy episodes per seed (1 to 10,000).")
+    ] = EVALUATION_EPISODES,
     checkpoint: Annotated[
         Path | None,
         typer.Option(help="Evaluate this checkpoint file instead of the final ones."),
