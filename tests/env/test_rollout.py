@@ -80,3 +80,47 @@ def test_batched_trajectories_give_per_episode_returns() -> None:
         one = random_episode(keys[i], params)
         np.testing.assert_array_equal(np.asarray(batch.returns()[i]), np.asarray(one.returns()))
     assert not np.array_equal(np.asarray(batch.actions[0]), np.asarray(batch.actions[1]))
+
+
+def _optimal_plan(params: core.EnvParams) -> jax.Array:
+    """The paper layout's optimum: every agent eats its nearest corner, ending in 2 steps."""
+    from coadapt.env import solver
+
+    return jnp.asarray(solver.solve(params).plan, jnp.int32)
+
+
+def test_rows_after_the_end_are_zero_and_the_states_stay_at_the_last() -> None:
+    params = core.make_params("paper", max_steps=6)
+    traj = jax.jit(lambda k, p, plan: rollout(k, p, plan_policy(plan)))(
+        jax.random.PRNGKey(0), params, _optimal_plan(params)
+    )
+    assert np.asarray(traj.valid).tolist() == [True] * 2 + [False] * 4
+    assert np.asarray(traj.terminated).tolist() == [False, True] + [False] * 4
+    for field in ("obs", "actions", "effective_actions", "rewards", "next_obs", "on_resource"):
+        assert not np.asarray(getattr(traj, field))[2:].any(), field
+    assert np.asarray(traj.states.consumed)[2].all()
+    for leaf in jax.tree_util.tree_leaves(traj.states):
+        leaf = np.asarray(leaf)
+        assert leaf.shape[0] == 7
+        np.testing.assert_array_equal(leaf[3:], np.broadcast_to(leaf[2], leaf[3:].shape))
+
+
+def test_a_batch_of_episodes_of_different_lengths_equals_each_run_alone() -> None:
+    # Under vmap the loop runs until the batch's longest episode ends; the shorter one must
+    # stay exactly as it ended, as when it runs alone.
+    params = core.make_params("paper", max_steps=5)
+    optimal = _optimal_plan(params)
+    plans = jnp.stack([optimal, jnp.full_like(optimal, rules.IDLE)])  # ends at 2, then at 5
+
+    def one(plan: jax.Array) -> object:
+        return rollout(jax.random.PRNGKey(3), params, plan_policy(plan))
+
+    batch = jax.jit(jax.vmap(one))(plans)
+    assert np.asarray(batch.length()).tolist() == [2, 5]
+    for i in range(2):
+        alone = jax.jit(one)(plans[i])
+        leaves = zip(
+            jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(batch), strict=True
+        )
+        for a, b in leaves:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[i])

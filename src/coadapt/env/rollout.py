@@ -6,14 +6,15 @@ evaluation episode 0 by construction), plan replays and ``coadapt env demo`` all
 
 Keys: step ``t`` uses ``split(key, steps)[t]``, split in three: the first two parts are the
 policy's (epsilon-greedy's coin and random action), the third the environment's (an
-``erratic`` malfunction's draws). The scan always runs ``steps`` steps, so it compiles once;
-steps after the episode ended are masked by ``valid``.
+``erratic`` malfunction's draws). The trajectory always has ``steps`` rows, so it compiles
+once; the loop stops when the episode ends (under ``vmap``, when every episode of the batch
+has ended), and the rows after the end are masked by ``valid``: their fields are zero and
+their states repeat the last state.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -55,21 +56,21 @@ class Trajectory:
 def rollout(
     key: jax.Array, env_params: core.EnvParams, policy: Policy, steps: int | None = None
 ) -> Trajectory:
-    """One episode of ``policy`` from the reset state, ``steps`` (default ``max_steps``) long.
+    """One episode of ``policy`` from the reset state, in ``steps`` (default ``max_steps``) rows.
 
     Pure and jit-able (``policy`` and ``steps`` are static); ``vmap`` it over keys or params.
     """
     steps = env_params.max_steps if steps is None else int(steps)
     obs, state = core.reset(key, env_params)
+    keys = jax.random.split(key, steps)
 
-    def act_and_step(carry: tuple, step_key: jax.Array) -> tuple:
-        obs, state, done = carry
+    def act_and_step(obs: jax.Array, state: core.EnvState, step_key: jax.Array) -> tuple:
         parts = jax.random.split(step_key, 3)
         actions = policy(parts[:2], obs, state).astype(jnp.int32)
         next_obs, next_state, reward, terminated, truncated, info = core.step(
             parts[2], state, actions, env_params
         )
-        out = {
+        row = {
             "state": next_state,
             "obs": obs,
             "actions": actions,
@@ -79,14 +80,36 @@ def rollout(
             "terminated": terminated,
             "truncated": truncated,
             "on_resource": info["on_resource"],
-            "valid": ~done,
+            "valid": jnp.bool_(True),
         }
-        return (next_obs, next_state, done | terminated | truncated), out
+        return next_obs, next_state, terminated | truncated, row
 
-    keys = jax.random.split(key, steps)
-    out: dict[str, Any] = jax.lax.scan(act_and_step, (obs, state, jnp.bool_(False)), keys)[1]
+    # Stopping at the episode's end, rather than scanning all ``steps``, makes acting cheap
+    # once a policy finishes early (README, "Performance"); the valid rows are the same.
+    template = jax.eval_shape(act_and_step, obs, state, key)[3]
+    empty = jax.tree_util.tree_map(lambda a: jnp.zeros((steps, *a.shape), a.dtype), template)
+
+    def running(carry: tuple) -> jax.Array:
+        t, _, _, done, _ = carry
+        return (t < steps) & ~done
+
+    def one_step(carry: tuple) -> tuple:
+        t, obs, state, _, rows = carry
+        next_obs, next_state, ended, row = act_and_step(obs, state, keys[t])
+        rows = jax.tree_util.tree_map(lambda buf, x: buf.at[t].set(x), rows, row)
+        return t + 1, next_obs, next_state, ended, rows
+
+    taken, _, last, _, out = jax.lax.while_loop(
+        running, one_step, (jnp.int32(0), obs, state, jnp.bool_(False), empty)
+    )
+    after = jnp.arange(steps) >= taken
+    stepped = jax.tree_util.tree_map(
+        lambda rows, final: jnp.where(after.reshape(-1, *([1] * final.ndim)), final[None], rows),
+        out.pop("state"),
+        last,
+    )
     states = jax.tree_util.tree_map(
-        lambda first, rest: jnp.concatenate([first[None], rest]), state, out.pop("state")
+        lambda first, rest: jnp.concatenate([first[None], rest]), state, stepped
     )
     return Trajectory(states=states, **out)
 

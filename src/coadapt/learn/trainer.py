@@ -207,8 +207,9 @@ class Trainer:
     ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array]:
         """One episode, epsilon-greedy per agent. Returns (transitions, valid mask, returns).
 
-        The one rollout (:func:`coadapt.env.rollout.rollout`): it always runs ``max_steps``
-        steps; steps after the episode ended are masked.
+        The one rollout (:func:`coadapt.env.rollout.rollout`): ``max_steps`` rows, the steps
+        after the episode ended masked (under ``vmap`` over seeds, acting stops when every
+        seed's episode has ended).
         """
         s = self.spec
         policy = self.networks.epsilon_greedy(params["agents"], eps)
