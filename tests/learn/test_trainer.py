@@ -186,6 +186,33 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
     assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
+def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, trainer):
+    """On a CPU the chunk acts seed by seed, each stopping at its own episode's end; the
+    batched acting of other platforms (vmap, until every episode has ended) gives the same
+    rows, including where the seeds' episodes end at different steps."""
+    from coadapt.learn.trainer import act_batch
+
+    state, _ = learn_run("ca-vdn", (0, 1), 45)
+    tr = trainer("ca-vdn")
+    on_cpu = jax.jit(lambda st, e: act_batch(tr, st, e))
+    eps = jax.vmap(tr.epsilon, in_axes=(0, None))
+    batched = jax.jit(
+        lambda st, e: jax.vmap(tr.act, in_axes=(0, 0, 0, None))(st.params, st.key, eps(st, e), e)
+    )
+    lengths = []
+    for e in range(45, 60):
+        seed_by_seed, together = on_cpu(state, jnp.int32(e)), batched(state, jnp.int32(e))
+        pairs = zip(
+            jax.tree_util.tree_leaves(seed_by_seed),
+            jax.tree_util.tree_leaves(together),
+            strict=True,
+        )
+        for a, b in pairs:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        lengths.append(np.asarray(seed_by_seed[1]).sum(-1).tolist())
+    assert any(first != second for first, second in lengths), lengths
+
+
 def test_vdn_learns_the_paper_world_to_near_the_optimum():
     """No malfunction: greedy team return climbs from the untrained level (about -100 per
     agent) to within 4 of the exact optimum (+24 for the team)."""

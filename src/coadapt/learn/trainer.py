@@ -298,16 +298,30 @@ class Trainer:
         return dataclasses.replace(state, params=params, opt_state=opt_state), mean_loss
 
     # ----- one episode of Algorithm 1 ----------------------------------------------------
-    def episode(self, state: TrainState, episode: jax.Array) -> tuple[TrainState, dict]:
-        s = self.spec
-        k_roll, k_update, k_test = jax.random.split(jax.random.fold_in(state.key, episode), 3)
+    def _episode_setup(self, key: jax.Array, episode: jax.Array) -> tuple:
+        k_roll, k_update, k_test = jax.random.split(jax.random.fold_in(key, episode), 3)
         env_params = self.env_params.with_malfunctions(
-            self.schedule.malfunctions_at(episode, s.n_agents)
+            self.schedule.malfunctions_at(episode, self.spec.n_agents)
         )
+        return (k_roll, k_update, k_test), env_params
+
+    def act(self, params: Any, key: jax.Array, eps: jax.Array, episode: jax.Array) -> tuple:
+        """Episode ``episode``'s epsilon-greedy rollout of one seed (``key``: its base key),
+        the first step of :meth:`episode`."""
+        (k_roll, _, _), env_params = self._episode_setup(key, episode)
+        with jax.named_scope("acting"):  # the scopes: see the module docstring
+            return self.rollout(params, env_params, k_roll, eps)
+
+    def episode(
+        self, state: TrainState, episode: jax.Array, acted: tuple | None = None
+    ) -> tuple[TrainState, dict]:
+        s = self.spec
+        (_, k_update, k_test), env_params = self._episode_setup(state.key, episode)
         decayed = self.decay_fraction(state, episode) >= 1.0
         eps = self.epsilon(state, episode)
-        with jax.named_scope("acting"):  # the scopes: see the module docstring
-            transitions, valid, returns = self.rollout(state.params, env_params, k_roll, eps)
+        if acted is None:
+            acted = self.act(state.params, state.key, eps, episode)
+        transitions, valid, returns = acted
         replay: Replay | EpisodeReplay
         with jax.named_scope("replay_add"):
             if isinstance(state.replay, EpisodeReplay):
@@ -430,6 +444,27 @@ def _program_spec(spec: TrainerSpec) -> TrainerSpec:
     return dataclasses.replace(spec, algorithm="", ca=False)
 
 
+def act_batch(trainer: Trainer, batch_state: TrainState, episode: jax.Array) -> tuple:
+    """Every seed's :meth:`Trainer.act` for ``episode`` (leading axis: seed).
+
+    On a CPU the seeds act one after another, each stopping at its own episode's end with
+    its networks in cache (README, "Performance"); elsewhere (a GPU) they act as one batch,
+    until every seed's episode has ended. Both give the same rows (tested).
+    """
+    eps = jax.vmap(trainer.epsilon, in_axes=(0, None))(batch_state, episode)
+    # Only what acting reads goes into the per-seed loop (not the replay memory).
+    seeds = (batch_state.params, batch_state.key, eps)
+
+    def seed_by_seed(seeds: tuple, e: jax.Array) -> tuple:
+        return jax.lax.map(lambda one: trainer.act(one[0], one[1], one[2], e), seeds)
+
+    def batched(seeds: tuple, e: jax.Array) -> tuple:
+        params, keys, eps = seeds
+        return jax.vmap(trainer.act, in_axes=(0, 0, 0, None))(params, keys, eps, e)
+
+    return jax.lax.platform_dependent(seeds, episode, cpu=seed_by_seed, default=batched)
+
+
 @functools.cache
 def _chunk_program(spec: TrainerSpec, length: int) -> Any:
     """The jitted chunk for one program spec and chunk length, shared by every trainer."""
@@ -441,7 +476,10 @@ def _chunk_program(spec: TrainerSpec, length: int) -> Any:
             spec, scenario.env_params, scenario.base_weights, scenario.schedule, length
         )
         trainer.ca = scenario.ca
-        run_episode = jax.vmap(trainer.episode, in_axes=(0, None))
+        learn = jax.vmap(trainer.episode, in_axes=(0, None, 0))
+
+        def run_episode(batch_state: TrainState, episode: jax.Array) -> tuple:
+            return learn(batch_state, episode, act_batch(trainer, batch_state, episode))
 
         def body(batch_state: TrainState, i: jax.Array) -> tuple:
             episode = start + i
