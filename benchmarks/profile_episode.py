@@ -10,11 +10,18 @@ inputs (so that nothing is hoisted out of the loop), timed after a warm-up:
 - ``Adam``: the optimizer's update and ``apply_updates`` on given gradients;
 - ``one update``: gradient and Adam, the floor's unit (``bench_trainer.py``);
 - ``replay sample``: one batch drawn from a full replay memory;
-- ``acting``: one epsilon-greedy training rollout (``max_steps`` environment steps);
+- ``acting``: every seed's epsilon-greedy training rollout, in the two orders of
+  ``coadapt.learn.trainer.act_batch``: seed by seed (the CPU chunk's: each seed stops at its
+  own episode's end) and as one batch (other platforms': until every seed's episode ended);
 - ``episode``: one whole trainer episode (the chunk program; the greedy test every
   ``test_every`` episodes amortised).
 
     python benchmarks/profile_episode.py [--seeds 10] [--reps 200] [--algorithm ca-vdn]
+    python benchmarks/profile_episode.py --checkpoint runs/paper-v5/checkpoints/vdn/seeds-0-4.npz
+
+With ``--checkpoint`` (a shard checkpoint of a finished run) acting and the trainer's episodes
+continue that shard's trained state, so that episodes are as long as that run's late ones;
+without it the networks are untrained and nearly every episode runs ``max_steps`` steps.
 
 Prints milliseconds per episode for each part (the per-update parts times m).
 """
@@ -22,8 +29,10 @@ Prints milliseconds per episode for each part (the per-update parts times m).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
+from pathlib import Path
 
 os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -33,8 +42,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
+from coadapt.experiment.checkpoints import load_checkpoint  # noqa: E402
 from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
 from coadapt.learn.replay import replay_sample  # noqa: E402
+from coadapt.learn.trainer import act_batch  # noqa: E402
 
 
 def _timed(fn, *args) -> float:
@@ -44,12 +55,28 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - start
 
 
-def profile(algorithm: str, seeds: int, reps: int) -> dict[str, float]:
+def trained_state(checkpoint: Path) -> tuple:
+    """``(trainer, state, episodes done)`` of a finished run's shard checkpoint."""
+    meta, leaves, _ = load_checkpoint(checkpoint, with_metrics=False)
+    config = load_config(checkpoint.parents[2] / "config.toml")
+    trainer = make_trainer(config, str(meta["algorithm"]))
+    structure = jax.eval_shape(lambda: trainer.init_batch([int(x) for x in meta["seeds"]]))
+    treedef = jax.tree_util.tree_structure(structure)
+    state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    return trainer, state, int(meta["episodes_done"])
+
+
+def profile(
+    algorithm: str, seeds: int, reps: int, checkpoint: Path | None = None
+) -> dict[str, float]:
     """Seconds per episode of each part (all seeds together)."""
-    config = load_config(preset="paper")
-    trainer = make_trainer(config, algorithm)
+    if checkpoint is None:
+        trainer = make_trainer(load_config(preset="paper"), algorithm)
+        state, first = trainer.init_batch(list(range(seeds))), 0
+    else:
+        trainer, state, first = trained_state(checkpoint)
+        seeds = int(state.key.shape[0])
     s = trainer.spec
-    state = trainer.init_batch(list(range(seeds)))
     key = jax.random.PRNGKey(0)
     k1, k2, k3, k4 = jax.random.split(key, 4)
     shape = (seeds, reps, s.batch_size)
@@ -132,24 +159,29 @@ def profile(algorithm: str, seeds: int, reps: int) -> dict[str, float]:
     t = _timed(jax.jit(jax.vmap(sample_scan)), replay, keys)
     out["replay sample"] = t / reps * s.updates
 
-    def act_scan(params, keys):
-        def one(acc, k):
-            _, valid, returns = trainer.rollout(params, trainer.env_params, k, jnp.float32(0.1))
-            return acc + returns.sum() + valid.sum(), None
+    def act_scan(batch_state, order):
+        def one(acc, e):
+            _, valid, returns = act_batch(trainer, batch_state, e, order)
+            return acc + returns.sum() + valid.sum(), valid.sum(axis=-1)
 
-        return jax.lax.scan(one, 0.0, keys)[0]
+        return jax.lax.scan(one, 0.0, first + jnp.arange(reps, dtype=jnp.int32))
 
-    t = _timed(jax.jit(jax.vmap(act_scan)), params, keys)
-    out["acting (one rollout)"] = t / reps
+    for order, name in (("seed_by_seed", "seed by seed, CPU"), ("batched", "one batch")):
+        act = jax.jit(functools.partial(act_scan, order=order))
+        t = _timed(act, state)
+        out[f"acting ({name})"] = t / reps
+    lengths = act(state)[1]  # (reps, seeds)
+    print(
+        f"acting: {float(lengths.mean()):.1f} steps per episode on average, the longest of "
+        f"the {seeds} seeds' {float(lengths.max(axis=-1).mean()):.1f} (of {s.max_steps})"
+    )
 
-    episodes = reps
-    batch_state = trainer.init_batch(list(range(seeds)))
-    batch_state, m = trainer.run_chunk(batch_state, 0, episodes)
+    state, m = trainer.run_chunk(state, first, reps)
     jax.block_until_ready(m)
     start = time.perf_counter()
-    batch_state, m = trainer.run_chunk(batch_state, episodes, episodes)
+    state, m = trainer.run_chunk(state, first + reps, reps)
     jax.block_until_ready(m)
-    out["episode (trainer)"] = (time.perf_counter() - start) / episodes
+    out["episode (trainer)"] = (time.perf_counter() - start) / reps
     return out
 
 
@@ -158,10 +190,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--reps", type=int, default=200)
     ap.add_argument("--algorithm", default="ca-vdn")
+    ap.add_argument("--checkpoint", type=Path, help="a finished run's shard checkpoint")
     args = ap.parse_args()
-    parts = profile(args.algorithm, args.seeds, args.reps)
+    parts = profile(args.algorithm, args.seeds, args.reps, args.checkpoint)
     episode = parts["episode (trainer)"]
-    print(f"{args.algorithm}, {args.seeds} seeds, single-threaded XLA; ms per episode:")
+    what = str(args.checkpoint) if args.checkpoint else f"{args.algorithm}, {args.seeds} seeds"
+    print(f"{what}, single-threaded XLA; ms per episode:")
     for name, seconds in parts.items():
         print(f"  {name:34s} {seconds * 1e3:8.2f} ms  ({seconds / episode:6.1%} of an episode)")
 

@@ -195,10 +195,7 @@ def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, tra
     state, _ = learn_run("ca-vdn", (0, 1), 45)
     tr = trainer("ca-vdn")
     on_cpu = jax.jit(lambda st, e: act_batch(tr, st, e))
-    eps = jax.vmap(tr.epsilon, in_axes=(0, None))
-    batched = jax.jit(
-        lambda st, e: jax.vmap(tr.act, in_axes=(0, 0, 0, None))(st.params, st.key, eps(st, e), e)
-    )
+    batched = jax.jit(lambda st, e: act_batch(tr, st, e, "batched"))
     lengths = []
     for e in range(45, 60):
         seed_by_seed, together = on_cpu(state, jnp.int32(e)), batched(state, jnp.int32(e))
@@ -211,6 +208,8 @@ def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, tra
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         lengths.append(np.asarray(seed_by_seed[1]).sum(-1).tolist())
     assert any(first != second for first, second in lengths), lengths
+    with pytest.raises(ValueError, match="unknown acting order"):
+        act_batch(tr, state, jnp.int32(0), "sideways")
 
 
 def test_vdn_learns_the_paper_world_to_near_the_optimum():

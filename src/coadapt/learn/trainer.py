@@ -1,9 +1,10 @@
 """The one trainer: Algorithm 1 of the paper for IQL, VDN, QMIX and their CA- variants.
 
 Read top to bottom: ``rollout`` (acting, epsilon-greedy), ``td_loss`` (eq. 1 with the team
-reward of eq. 2), ``episode`` (one pass of Algorithm 1's outer loop plus the greedy test, the
-malfunction schedule and the trigger), and ``run_chunk`` (a ``lax.scan`` over episodes,
-``vmap``-ed over seeds). Algorithms differ only by mixer and relational network.
+reward of eq. 2), ``act`` and ``episode`` (one pass of Algorithm 1's outer loop plus the greedy
+test, the malfunction schedule and the trigger), and ``run_chunk`` (a ``lax.scan`` over
+episodes, ``vmap``-ed over seeds; on a CPU the seeds act one after another, see
+``act_batch``). Algorithms differ only by mixer and relational network.
 
 Each part of an episode runs in a named scope (``acting``, ``replay_add``, ``update`` with
 ``replay_sample``, ``td_loss`` and ``adam``, ``target_sync``, ``greedy_test``): XLA's op
@@ -444,13 +445,22 @@ def _program_spec(spec: TrainerSpec) -> TrainerSpec:
     return dataclasses.replace(spec, algorithm="", ca=False)
 
 
-def act_batch(trainer: Trainer, batch_state: TrainState, episode: jax.Array) -> tuple:
+#: How :func:`act_batch` orders the seeds' rollouts.
+ACTING_ORDERS = ("platform", "seed_by_seed", "batched")
+
+
+def act_batch(
+    trainer: Trainer, batch_state: TrainState, episode: jax.Array, order: str = "platform"
+) -> tuple:
     """Every seed's :meth:`Trainer.act` for ``episode`` (leading axis: seed).
 
-    On a CPU the seeds act one after another, each stopping at its own episode's end with
-    its networks in cache (README, "Performance"); elsewhere (a GPU) they act as one batch,
-    until every seed's episode has ended. Both give the same rows (tested).
+    ``seed_by_seed``: one after another, each stopping at its own episode's end with its
+    networks in cache; ``batched``: as one batch, until every seed's episode has ended;
+    ``platform`` (the chunk's): seed by seed on a CPU, batched elsewhere (a GPU), where
+    batching is what pays (README, "Performance"). All give the same rows (tested).
     """
+    if order not in ACTING_ORDERS:
+        raise ValueError(f"unknown acting order {order!r}; use one of {ACTING_ORDERS}")
     eps = jax.vmap(trainer.epsilon, in_axes=(0, None))(batch_state, episode)
     # Only what acting reads goes into the per-seed loop (not the replay memory).
     seeds = (batch_state.params, batch_state.key, eps)
@@ -462,6 +472,10 @@ def act_batch(trainer: Trainer, batch_state: TrainState, episode: jax.Array) -> 
         params, keys, eps = seeds
         return jax.vmap(trainer.act, in_axes=(0, 0, 0, None))(params, keys, eps, e)
 
+    if order == "seed_by_seed":
+        return seed_by_seed(seeds, episode)
+    if order == "batched":
+        return batched(seeds, episode)
     return jax.lax.platform_dependent(seeds, episode, cpu=seed_by_seed, default=batched)
 
 
