@@ -11,7 +11,7 @@ inputs (so that nothing is hoisted out of the loop), timed after a warm-up:
 - ``one update``: gradient and Adam, the floor's unit (``bench_trainer.py``);
 - ``replay sample``: one batch drawn from a full replay memory;
 - ``acting``: every seed's epsilon-greedy training rollout, in the two orders of
-  ``coadapt.learn.trainer.act_batch``: seed by seed (the CPU chunk's: each seed stops at its
+  ``coadapt.learn.chunk.act_batch``: seed by seed (the CPU chunk's: each seed stops at its
   own episode's end) and as one batch (other platforms': until every seed's episode ended);
 - ``episode``: one whole trainer episode (the chunk program; the greedy test every
   ``test_every`` episodes amortised).
@@ -44,8 +44,8 @@ import optax  # noqa: E402
 
 from coadapt.experiment.checkpoints import load_checkpoint  # noqa: E402
 from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
+from coadapt.learn.chunk import act_batch  # noqa: E402
 from coadapt.learn.replay import replay_sample  # noqa: E402
-from coadapt.learn.trainer import act_batch  # noqa: E402
 
 
 def _timed(fn, *args) -> float:

@@ -190,7 +190,7 @@ def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, tra
     """On a CPU the chunk acts seed by seed, each stopping at its own episode's end; the
     batched acting of other platforms (vmap, until every episode has ended) gives the same
     rows, including where the seeds' episodes end at different steps."""
-    from coadapt.learn.trainer import act_batch
+    from coadapt.learn.chunk import act_batch
 
     state, _ = learn_run("ca-vdn", (0, 1), 45)
     tr = trainer("ca-vdn")
@@ -237,13 +237,13 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
 
 
 def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algorithms():
-    from coadapt.learn.trainer import _chunk_program, _program_spec
+    from coadapt.learn.chunk import chunk_program
 
     vdn = make_trainer(tiny_config(), "vdn")
     moved = "malfunctions=[{agent='agent_1', type='one-way:up', episode=10}]"
     others = [make_trainer(tiny_config(), "ca-vdn"), make_trainer(tiny_config(moved), "vdn")]
-    program = _chunk_program(_program_spec(vdn.spec), vdn.chunk_length)
-    assert all(_chunk_program(_program_spec(t.spec), t.chunk_length) is program for t in others)
+    program = chunk_program(vdn.spec, vdn.chunk_length)
+    assert all(chunk_program(t.spec, t.chunk_length) is program for t in others)
     state, a = vdn.run_chunk(vdn.init_batch([0, 1]), 0, 7)
     # The program is shared by the whole session; count only what this test adds to it.
     compiled = program._cache_size()

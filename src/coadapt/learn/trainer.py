@@ -4,7 +4,7 @@ Read top to bottom: ``rollout`` (acting, epsilon-greedy), ``td_loss`` (eq. 1 wit
 reward of eq. 2), ``act`` and ``episode`` (one pass of Algorithm 1's outer loop plus the greedy
 test, the malfunction schedule and the trigger), and ``run_chunk`` (a ``lax.scan`` over
 episodes, ``vmap``-ed over seeds; on a CPU the seeds act one after another, see
-``act_batch``). Algorithms differ only by mixer and relational network.
+:func:`coadapt.learn.chunk.act_batch`). Algorithms differ only by mixer and relational network.
 
 Each part of an episode runs in a named scope (``acting``, ``replay_add``, ``update`` with
 ``replay_sample``, ``td_loss`` and ``adam``, ``target_sync``, ``greedy_test``): XLA's op
@@ -13,17 +13,12 @@ metadata carries them, so a profile (``benchmarks/profile_ops.py``) attributes e
 Everything is a pure function of ``(config, seed)``: the key of episode ``e`` is
 ``fold_in(seed_key, e)``, so splitting the scan into chunks never changes a result.
 
-Compiled once: the chunk program has one fixed length (``chunk_length``) and takes the number
-of episodes to run as data (the tail is skipped by ``lax.cond``), and it takes the scenario
-(environment, base relational network, malfunction schedule, CA on or off) as arguments, so
-every chunk of every run of one shape (and a base algorithm and its CA- variant) shares one
-compiled program per process (and, with JAX's persistent cache, across processes).
+The compiled chunk program that ``run_chunk`` runs is built in :mod:`coadapt.learn.chunk`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -417,7 +412,9 @@ class Trainer:
         Runs the one compiled chunk program (``chunk_length`` episodes, the tail skipped) as
         often as ``length`` needs. ``state`` is donated: do not reuse the argument after it.
         """
-        program = _chunk_program(_program_spec(self.spec), self.chunk_length)
+        from coadapt.learn.chunk import chunk_program  # it builds on this module
+
+        program = chunk_program(self.spec, self.chunk_length)
         scenario = self.scenario()
         parts: list[dict] = []
         done = 0
@@ -434,77 +431,8 @@ class Trainer:
     def chunk_hlo(self, state: TrainState) -> str:
         """The optimised HLO of the compiled chunk program for ``state``'s batch of seeds:
         what a profile's op names refer to (``benchmarks/profile_ops.py``)."""
-        program = _chunk_program(_program_spec(self.spec), self.chunk_length)
+        from coadapt.learn.chunk import chunk_program
+
+        program = chunk_program(self.spec, self.chunk_length)
         lowered = program.lower(state, jnp.int32(0), jnp.int32(1), self.scenario())
         return str(lowered.compile().as_text())
-
-
-def _program_spec(spec: TrainerSpec) -> TrainerSpec:
-    """What the compiled program depends on: the spec without the algorithm's name and CA
-    switch (those are data, see :class:`Scenario`)."""
-    return dataclasses.replace(spec, algorithm="", ca=False)
-
-
-#: How :func:`act_batch` orders the seeds' rollouts.
-ACTING_ORDERS = ("platform", "seed_by_seed", "batched")
-
-
-def act_batch(
-    trainer: Trainer, batch_state: TrainState, episode: jax.Array, order: str = "platform"
-) -> tuple:
-    """Every seed's :meth:`Trainer.act` for ``episode`` (leading axis: seed).
-
-    ``seed_by_seed``: one after another, each stopping at its own episode's end with its
-    networks in cache; ``batched``: as one batch, until every seed's episode has ended;
-    ``platform`` (the chunk's): seed by seed on a CPU, batched elsewhere (a GPU), where
-    batching is what pays (README, "Performance"). All give the same rows (tested).
-    """
-    if order not in ACTING_ORDERS:
-        raise ValueError(f"unknown acting order {order!r}; use one of {ACTING_ORDERS}")
-    eps = jax.vmap(trainer.epsilon, in_axes=(0, None))(batch_state, episode)
-    # Only what acting reads goes into the per-seed loop (not the replay memory).
-    seeds = (batch_state.params, batch_state.key, eps)
-
-    def seed_by_seed(seeds: tuple, e: jax.Array) -> tuple:
-        return jax.lax.map(lambda one: trainer.act(one[0], one[1], one[2], e), seeds)
-
-    def batched(seeds: tuple, e: jax.Array) -> tuple:
-        params, keys, eps = seeds
-        return jax.vmap(trainer.act, in_axes=(0, 0, 0, None))(params, keys, eps, e)
-
-    if order == "seed_by_seed":
-        return seed_by_seed(seeds, episode)
-    if order == "batched":
-        return batched(seeds, episode)
-    return jax.lax.platform_dependent(seeds, episode, cpu=seed_by_seed, default=batched)
-
-
-@functools.cache
-def _chunk_program(spec: TrainerSpec, length: int) -> Any:
-    """The jitted chunk for one program spec and chunk length, shared by every trainer."""
-
-    def chunk(
-        state: TrainState, start: jax.Array, count: jax.Array, scenario: Scenario
-    ) -> tuple[TrainState, dict]:
-        trainer = Trainer(
-            spec, scenario.env_params, scenario.base_weights, scenario.schedule, length
-        )
-        trainer.ca = scenario.ca
-        learn = jax.vmap(trainer.episode, in_axes=(0, None, 0))
-
-        def run_episode(batch_state: TrainState, episode: jax.Array) -> tuple:
-            return learn(batch_state, episode, act_batch(trainer, batch_state, episode))
-
-        def body(batch_state: TrainState, i: jax.Array) -> tuple:
-            episode = start + i
-            shapes = jax.eval_shape(run_episode, batch_state, episode)[1]
-
-            def skip(st: TrainState, _: jax.Array) -> tuple:
-                # Past ``count``: nothing runs (a real branch: ``i`` is not batched).
-                return st, jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
-
-            return jax.lax.cond(i < count, run_episode, skip, batch_state, episode)
-
-        return jax.lax.scan(body, state, jnp.arange(length, dtype=jnp.int32))
-
-    return jax.jit(chunk, donate_argnums=(0,))
