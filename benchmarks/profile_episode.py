@@ -19,7 +19,8 @@ inputs (so that nothing is hoisted out of the loop), timed after a warm-up:
     python benchmarks/profile_episode.py [--seeds 10] [--reps 200] [--algorithm ca-vdn]
     python benchmarks/profile_episode.py --checkpoint runs/paper-v5/checkpoints/vdn/seeds-0-4.npz
 
-With ``--checkpoint`` (a shard checkpoint of a finished run) acting and the trainer's episodes
+With ``--checkpoint`` (a shard checkpoint of a finished run, ``runs/<run>/checkpoints/<alg>/``;
+checked against that run's ``config.toml``) acting and the trainer's episodes
 continue that shard's trained state, so that episodes are as long as that run's late ones;
 without it the networks are untrained and nearly every episode runs ``max_steps`` steps.
 
@@ -42,8 +43,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from coadapt.experiment.checkpoints import load_checkpoint  # noqa: E402
+from coadapt.experiment.checkpoints import check_fingerprint, load_checkpoint  # noqa: E402
 from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
+from coadapt.experiment.provenance import read_run_config  # noqa: E402
 from coadapt.learn.chunk import act_batch  # noqa: E402
 from coadapt.learn.replay import replay_sample  # noqa: E402
 
@@ -56,11 +58,17 @@ def _timed(fn, *args) -> float:
 
 
 def trained_state(checkpoint: Path) -> tuple:
-    """``(trainer, state, episodes done)`` of a finished run's shard checkpoint."""
+    """``(trainer, state, episodes done)`` of a shard checkpoint in a run folder's
+    ``checkpoints/<algorithm>/``, checked against that run's config as ``--resume`` checks."""
     meta, leaves, _ = load_checkpoint(checkpoint, with_metrics=False)
-    config = load_config(checkpoint.parents[2] / "config.toml")
+    run = checkpoint.resolve().parents[2]
+    config = read_run_config(run)
+    check_fingerprint(meta, config, checkpoint, fix=f"give a shard checkpoint of {str(run)!r}")
     trainer = make_trainer(config, str(meta["algorithm"]))
     structure = jax.eval_shape(lambda: trainer.init_batch([int(x) for x in meta["seeds"]]))
+    shapes = [x.shape for x in jax.tree_util.tree_leaves(structure)]
+    if [x.shape for x in leaves] != shapes:
+        raise SystemExit(f"{checkpoint}: does not match the trainer of {run}/config.toml")
     treedef = jax.tree_util.tree_structure(structure)
     state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
     return trainer, state, int(meta["episodes_done"])

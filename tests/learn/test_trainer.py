@@ -187,18 +187,21 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
 
 
 def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, trainer):
-    """On a CPU the chunk acts seed by seed, each stopping at its own episode's end; the
-    batched acting of other platforms (vmap, until every episode has ended) gives the same
-    rows, including where the seeds' episodes end at different steps."""
+    """Seed by seed, each stopping at its own episode's end, and as one batch (vmap, until
+    every episode has ended), acting gives the same rows, including where the seeds' episodes
+    end at different steps; on a CPU the chunk's ``platform`` order is the seed-by-seed one."""
     from coadapt.learn.chunk import act_batch
 
     state, _ = learn_run("ca-vdn", (0, 1), 45)
     tr = trainer("ca-vdn")
-    on_cpu = jax.jit(lambda st, e: act_batch(tr, st, e))
-    batched = jax.jit(lambda st, e: act_batch(tr, st, e, "batched"))
+    orders = {
+        order: jax.jit(lambda st, e, order=order: act_batch(tr, st, e, order))
+        for order in ("platform", "seed_by_seed", "batched")
+    }
     lengths = []
     for e in range(45, 60):
-        seed_by_seed, together = on_cpu(state, jnp.int32(e)), batched(state, jnp.int32(e))
+        seed_by_seed = orders["seed_by_seed"](state, jnp.int32(e))
+        together = orders["batched"](state, jnp.int32(e))
         pairs = zip(
             jax.tree_util.tree_leaves(seed_by_seed),
             jax.tree_util.tree_leaves(together),
@@ -208,8 +211,32 @@ def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, tra
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         lengths.append(np.asarray(seed_by_seed[1]).sum(-1).tolist())
     assert any(first != second for first, second in lengths), lengths
+    # The seed loop is one more while loop around the rollout's: count them in each program.
+    loops = {
+        order: fn.lower(state, jnp.int32(45)).as_text().count("stablehlo.while")
+        for order, fn in orders.items()
+    }
+    assert loops["seed_by_seed"] == loops["batched"] + 1, loops
+    assert jax.default_backend() != "cpu" or loops["platform"] == loops["seed_by_seed"], loops
     with pytest.raises(ValueError, match="unknown acting order"):
         act_batch(tr, state, jnp.int32(0), "sideways")
+
+
+def test_an_episode_that_acts_itself_equals_the_chunks(learn_run, trainer):
+    """``Trainer.episode(state, e)`` acts itself; the chunk passes in its acting (seed by seed
+    on a CPU). Both vmapped over the same seeds (an unbatched episode's dots round in another
+    order), episode 45 gives the same state and metrics."""
+    tr = trainer("ca-vdn")
+    state, _ = learn_run("ca-vdn", (0, 1), 45)
+    alone_state, alone = jax.jit(jax.vmap(tr.episode, in_axes=(0, None)))(state, jnp.int32(45))
+    chunk_state, chunk = tr.run_chunk(jax.tree_util.tree_map(jnp.copy, state), 45, 1)
+    for key, value in alone.items():
+        np.testing.assert_array_equal(np.asarray(value), np.asarray(chunk[key])[0], key)
+    leaves = zip(
+        jax.tree_util.tree_leaves(alone_state), jax.tree_util.tree_leaves(chunk_state), strict=True
+    )
+    for a, b in leaves:
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_vdn_learns_the_paper_world_to_near_the_optimum():

@@ -1,7 +1,8 @@
 """The compiled chunk: episodes ``start .. start + count - 1`` of a batch of seeds, one program.
 
 A ``lax.scan`` over episodes of :meth:`coadapt.learn.trainer.Trainer.episode`, ``vmap``-ed
-over seeds, but for acting (:func:`act_batch`: on a CPU the seeds act one after another).
+over seeds, but for training's acting (:func:`act_batch`: on a CPU the seeds act one after
+another; the greedy test, inside the episode, acts as one batch).
 
 Compiled once: the chunk program has one fixed length (``chunk_length``) and takes the number
 of episodes to run as data (the tail is skipped by ``lax.cond``), and it takes the scenario

@@ -205,7 +205,8 @@ class Trainer:
 
         The one rollout (:func:`coadapt.env.rollout.rollout`): ``max_steps`` rows, the steps
         after the episode ended masked (under ``vmap`` over seeds, acting stops when every
-        seed's episode has ended).
+        seed's episode has ended). The chunk's training rollouts go through
+        :func:`coadapt.learn.chunk.act_batch`, seed by seed on a CPU.
         """
         s = self.spec
         policy = self.networks.epsilon_greedy(params["agents"], eps)
