@@ -96,7 +96,12 @@ def rollout(
     def one_step(carry: tuple) -> tuple:
         t, obs, state, _, rows = carry
         next_obs, next_state, ended, row = act_and_step(obs, state, keys[t])
-        rows = jax.tree_util.tree_map(lambda buf, x: buf.at[t].set(x), rows, row)
+        # A masked write, not ``buf.at[t].set``: under ``vmap`` ``t`` differs by episode,
+        # and XLA's CPU scatter costs more than rewriting these few-kilobyte rows.
+        here = jnp.arange(steps) == t
+        rows = jax.tree_util.tree_map(
+            lambda buf, x: jnp.where(here.reshape(-1, *([1] * x.ndim)), x[None], buf), rows, row
+        )
         return t + 1, next_obs, next_state, ended, rows
 
     taken, _, last, _, out = jax.lax.while_loop(
