@@ -312,6 +312,8 @@ class Trainer:
     def episode(
         self, state: TrainState, episode: jax.Array, acted: tuple | None = None
     ) -> tuple[TrainState, dict]:
+        """One pass of Algorithm 1's outer loop for one seed, plus the target sync, the greedy
+        test and the trigger; ``acted`` is :meth:`act`'s result (the chunk's), else acted here."""
         s = self.spec
         (_, k_update, k_test), env_params = self._episode_setup(state.key, episode)
         decayed = self.decay_fraction(state, episode) >= 1.0
