@@ -412,11 +412,14 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(local_run, tiny_sweep
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
     landed = {s["shard"] for s in read_index(out)["shards"] if s["status"] == "done"}
-    assert 1 <= len(landed) < 4
+    # A second shard can land (its file written atomically) after the index was read and
+    # before the kill, so the index may name fewer shards than the files on disk; --resume
+    # skips every shard whose file exists.
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("shards/*.npz")}
+    assert 1 <= len(landed) <= len(stamps) < 4
 
     summary = run_sweep(load_sweep(tiny_sweep_file), out, LocalEngine(2), resume=True)
-    assert summary.shards_skipped == len(landed) and summary.shards_run == 4 - len(landed)
+    assert summary.shards_skipped == len(stamps) and summary.shards_run == 4 - len(stamps)
     index = read_index(out)
     ids = [s["shard"] for s in index["shards"]]
     assert len(ids) == len(set(ids)) == 4 and all(s["status"] == "done" for s in index["shards"])
