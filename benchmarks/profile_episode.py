@@ -43,7 +43,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from coadapt.experiment.checkpoints import check_fingerprint, load_checkpoint  # noqa: E402
+from coadapt.experiment.checkpoints import read_meta, restore_state  # noqa: E402
 from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
 from coadapt.experiment.provenance import read_run_config  # noqa: E402
 from coadapt.learn.chunk import act_batch  # noqa: E402
@@ -60,17 +60,13 @@ def _timed(fn, *args) -> float:
 def trained_state(checkpoint: Path) -> tuple:
     """``(trainer, state, episodes done)`` of a shard checkpoint in a run folder's
     ``checkpoints/<algorithm>/``, checked against that run's config as ``--resume`` checks."""
-    meta, leaves, _ = load_checkpoint(checkpoint, with_metrics=False)
     run = checkpoint.resolve().parents[2]
     config = read_run_config(run)
-    check_fingerprint(meta, config, checkpoint, fix=f"give a shard checkpoint of {str(run)!r}")
+    meta = read_meta(checkpoint)
     trainer = make_trainer(config, str(meta["algorithm"]))
-    structure = jax.eval_shape(lambda: trainer.init_batch([int(x) for x in meta["seeds"]]))
-    shapes = [x.shape for x in jax.tree_util.tree_leaves(structure)]
-    if [x.shape for x in leaves] != shapes:
-        raise SystemExit(f"{checkpoint}: does not match the trainer of {run}/config.toml")
-    treedef = jax.tree_util.tree_structure(structure)
-    state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    template = jax.eval_shape(lambda: trainer.init_batch([int(x) for x in meta["seeds"]]))
+    fix = f"give a shard checkpoint of {str(run)!r}"
+    meta, state, _ = restore_state(checkpoint, template, config, fix=fix)
     return trainer, state, int(meta["episodes_done"])
 
 

@@ -189,6 +189,33 @@ def load_checkpoint(
     return meta, leaves, metrics
 
 
+def restore_state(
+    path: Path,
+    template: Any,
+    config: ExperimentConfig | str,
+    *,
+    seeds: Sequence[int] | None = None,
+    fix: str = START_OVER,
+) -> tuple[dict[str, Any], Any, dict[str, np.ndarray]]:
+    """``(meta, state, metrics)`` of a shard checkpoint, refused unless it was written for
+    ``config`` (and ``seeds``) and its leaves have ``template``'s shapes (a trainer's state
+    or its ``jax.eval_shape``)."""
+    import jax
+
+    meta, saved, metrics = load_checkpoint(path)
+    check_fingerprint(meta, config, path, seeds=seeds, fix=fix)
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    if len(saved) != len(leaves) or any(
+        a.shape != b.shape for a, b in zip(saved, leaves, strict=True)
+    ):
+        raise CoadaptError(f"checkpoint {str(path)!r} does not match this trainer; {fix}")
+    return (
+        meta,
+        jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in saved]),
+        metrics,
+    )
+
+
 def save_params_snapshot(
     path: Path, meta: Mapping[str, Any], params: Sequence[np.ndarray], *, exclusive: bool = False
 ) -> None:

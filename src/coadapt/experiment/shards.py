@@ -23,9 +23,8 @@ from coadapt.errors import CoadaptError, NonFiniteError
 from coadapt.experiment import prefix
 from coadapt.experiment.checkpoints import (
     append_metrics,
-    check_fingerprint,
     config_fingerprint,
-    load_checkpoint,
+    restore_state,
     save_checkpoint,
     save_params_snapshot,
     snapshot_path,
@@ -117,21 +116,13 @@ def run_shard(
     fingerprint = config_fingerprint(config)
     trainer = make_trainer(config, algorithm)
     state = trainer.init_batch(seeds)
-    leaves, treedef = jax.tree_util.tree_flatten(state)
+    leaves = jax.tree_util.tree_leaves(state)
     done = 0
     collected: dict[str, list[np.ndarray]] = {}
     ckpt = Path(checkpoint) if checkpoint else None
     # A fork (experiment/prefix.py) is this shard's own checkpoint, written by its base.
     if ckpt is not None and ckpt.exists() and (resume or prefix.fork_file(ckpt)):
-        meta, saved, metrics = load_checkpoint(ckpt)
-        check_fingerprint(meta, fingerprint, ckpt, seeds=seeds)
-        if len(saved) != len(leaves) or any(
-            a.shape != b.shape for a, b in zip(saved, leaves, strict=True)
-        ):
-            raise CoadaptError(
-                f"checkpoint {str(ckpt)!r} does not match this trainer; rerun with --force"
-            )
-        state = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in saved])
+        meta, state, metrics = restore_state(ckpt, state, fingerprint, seeds=seeds)
         done = int(meta["episodes_done"])
         collected = {k: [v] for k, v in metrics.items()}
         if done:  # one chunk file for what came before, then this process's chunks
@@ -145,7 +136,7 @@ def run_shard(
     )
     if done:
         fired = bool(collected and np.concatenate(collected["trigger_fired"]).any())
-        fork.observe(done, fired, saved, collected)
+        fork.observe(done, fired, jax.tree_util.tree_leaves(state), collected)
     total = config.episodes
     chunk = config.run.chunk_episodes
     # Chunks also end at each scheduled malfunction episode, where the online parameters are
