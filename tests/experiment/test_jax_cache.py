@@ -63,6 +63,24 @@ def test_cache_info_and_clear_remove_only_jax_entries(cache_env, tmp_path):
     assert_refused(nothing.returncode, nothing.stderr, "nothing to clear", "is not a folder")
 
 
+def test_a_refused_command_leaves_no_cache_folder_and_a_real_one_fills_it(cache_env, tmp_path):
+    # "A refused run writes nothing": no folder made up front, and no op run (so compiled and
+    # cached) at import or while checking the input.
+    folder = tmp_path / "cache"
+    bad = coadapt("train", "--preset", "tiny", "--set", "episodes=0", "--out", tmp_path / "run",
+                  env=cache_env)  # fmt: skip
+    assert_refused(bad.returncode, bad.stderr, "episodes")
+    assert not folder.exists() and not (tmp_path / "run").exists()
+    info = coadapt("cache", "info", env=cache_env)
+    assert info.returncode == 0 and "0 compiled programs (made at the first compile)" in info.stdout
+    cleared = coadapt("cache", "clear", env=cache_env)
+    assert cleared.returncode == 0 and "nothing to clear" in cleared.stdout
+    assert not folder.exists()
+    solved = coadapt("env", "solve", "--json", env=cache_env)
+    assert solved.returncode == 0, solved.stderr
+    assert list(folder.glob("*-cache")), "a command that compiles writes the cache"
+
+
 def test_cache_off_says_so(cache_env):
     result = coadapt("cache", "clear", env={**cache_env, jax_cache.ENV: "off"})
     assert result.returncode == 0 and "off" in result.stdout

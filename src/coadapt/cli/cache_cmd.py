@@ -21,6 +21,9 @@ def info() -> None:
     if folder is None:
         typer.echo(f"compile cache: off ({jax_cache.ENV}=off)")
         return
+    if not folder.exists() and jax_cache.creatable(folder):
+        typer.echo(f"compile cache: {folder}: 0 compiled programs (made at the first compile)")
+        return
     if not folder.is_dir():
         typer.echo(f"compile cache: {_unusable(folder)}")
         return
@@ -40,6 +43,9 @@ def clear() -> None:
     if folder is None:
         typer.echo(f"compile cache: off ({jax_cache.ENV}=off); nothing to clear")
         return
+    if not folder.exists() and jax_cache.creatable(folder):
+        typer.echo(f"compile cache: {folder} does not exist yet; nothing to clear")
+        return
     if not folder.is_dir():
         raise CoadaptError(f"nothing to clear: {_unusable(folder)}")
     removed = jax_cache.clear(folder)
@@ -47,7 +53,7 @@ def clear() -> None:
 
 
 def _unusable(folder: object) -> str:
-    # enable() could not make it (a path below a file, no permission): runs go without.
+    # JAX could not make it (a path below a file, no permission): runs go without.
     from coadapt.experiment import jax_cache
 
     return (

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 UP, DOWN, LEFT, RIGHT, IDLE = 0, 1, 2, 3, 4
 N_ACTIONS = 5
 ACTION_NAMES = ("up", "down", "left", "right", "idle")
 #: Row/column offsets per action; rows are numbered from the top, so up lowers the row.
-DELTAS = jnp.array([[-1, 0], [1, 0], [0, -1], [0, 1], [0, 0]], dtype=jnp.int32)
+#: A NumPy constant: a JAX array here would run (and compile) an op at import, so that even a
+#: command refused before any work wrote a compile-cache entry.
+DELTAS = np.array([[-1, 0], [1, 0], [0, -1], [0, 1], [0, 0]], dtype=np.int32)
 
 # Malfunction kinds, as data so that changing them never recompiles.
 HEALTHY, IMMOBILE, ONE_WAY, ERRATIC = 0, 1, 2, 3
@@ -61,7 +64,7 @@ def resolve_moves(positions: jax.Array, actions: jax.Array, height: int, width: 
     """
     n = positions.shape[0]
     eye = jnp.eye(n, dtype=bool)
-    delta = DELTAS[actions]
+    delta = jnp.asarray(DELTAS)[actions]
     moving = actions != IDLE
     target = positions + delta
     # push_mat[i, j]: i moves into the cell of j, and j is idle.

@@ -67,11 +67,7 @@ def enable() -> Path | None:
     Before JAX is imported this sets JAX's environment variables, which worker processes
     spawned later inherit; after, it updates JAX's config."""
     folder = cache_dir()
-    if folder is None:
-        return None
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
+    if folder is None or not creatable(folder):
         return None  # an unwritable home: run without the cache rather than fail
     # JAX's own variables, where the user set them, win.
     defaults = {
@@ -91,6 +87,17 @@ def enable() -> Path | None:
     for name, value in unset.items():
         jax.config.update(name.lower(), value)
     return folder
+
+
+def creatable(folder: Path) -> bool:
+    """Whether JAX can write ``folder`` or create it at its first compile. Nothing is made
+    here: a command refused before any work leaves no cache folder behind."""
+    probe = folder
+    while not probe.exists():
+        if probe.parent == probe:
+            return False
+        probe = probe.parent
+    return probe.is_dir() and os.access(probe, os.W_OK | os.X_OK)
 
 
 #: The file names of JAX's cache entries: ``<program>-<sha256>-cache`` and its ``-atime``.
