@@ -190,11 +190,15 @@ def lock_run_folder(out: Path) -> tuple[RunLock, CreatedPaths]:
     return lock, created
 
 
-def undo_created(out: Path, created: CreatedPaths) -> None:
+def undo_created(out: Path, created: CreatedPaths, lock: RunLock | None = None) -> None:
     """Remove what :func:`lock_run_folder` created, for a run refused before writing (its lock
-    still held): the lock file, then each folder it made, deepest first, while it is empty."""
+    still held): the lock file, then each folder it made, deepest first, while it is empty.
+    A lock file that was there before gets back what ``lock`` overwrote (the last holder's PID,
+    and its times)."""
     if created.lock_file:
         (out / LOCK).unlink(missing_ok=True)
+    elif lock is not None:
+        lock.restore_previous()
     for folder in created.folders:
         try:
             folder.rmdir()
@@ -211,6 +215,8 @@ class RunLock:
     def __init__(self, out: Path) -> None:
         self.path = out / LOCK
         self.handle: IO[str] | None = None
+        #: What the file held before this lock wrote its PID, and its (atime, mtime) in ns.
+        self.previous: tuple[str, tuple[int, int]] | None = None
 
     def acquire(self) -> RunLock:
         # A lock file unlinked (a refused run's undo) between our open and our flock is no lock:
@@ -271,10 +277,24 @@ class RunLock:
             handle.close()  # the lock of an unlinked file: try the path again
             return None
         handle.seek(0)
+        status = os.fstat(handle.fileno())
+        self.previous = (handle.read(), (status.st_atime_ns, status.st_mtime_ns))
+        handle.seek(0)
         handle.truncate()
         handle.write(f"{os.getpid()}\n")
         handle.flush()
         return handle
+
+    def restore_previous(self) -> None:
+        """Put back what the file held before :meth:`acquire` (a refused run writes nothing)."""
+        if self.handle is None or self.previous is None:
+            return
+        text, times = self.previous
+        self.handle.seek(0)
+        self.handle.truncate()
+        self.handle.write(text)
+        self.handle.flush()
+        os.utime(self.handle.fileno(), ns=times)
 
     def release(self) -> None:
         if self.handle is not None:

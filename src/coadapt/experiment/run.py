@@ -142,7 +142,7 @@ def run_experiment(
         write_outputs(results, out, run_info=info)
     except BaseException:
         if not wrote:
-            undo_created(out, created)
+            undo_created(out, created, lock)
         raise
     finally:
         if started and engine is not None:  # started for --force, then refused

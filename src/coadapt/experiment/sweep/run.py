@@ -144,7 +144,7 @@ def run_sweep(
         try:
             previous = _check_out(root, sweep, resume)
         except BaseException:
-            undo_created(root, created)
+            undo_created(root, created, lock)
             raise
         if progress is not None:
             progress({"event": "started", "engine": engine.name, "root": str(root)})
