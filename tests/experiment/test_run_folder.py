@@ -84,13 +84,13 @@ def test_the_lock_never_writes_through_a_link_and_a_refusal_leaves_what_it_found
     assert list(kept.iterdir()) == []
     # A lock file an earlier run left (its PID, its times) gets back what this lock overwrote.
     earlier = kept / manifest.LOCK
-    earlier.write_text("4242\n")
+    earlier.write_bytes(b"4242\n\xff")  # a hand-edited one need not even be text
     os.utime(earlier, ns=(10**18, 10**18))
     lock, created = manifest.lock_run_folder(kept)
     assert earlier.read_text() == f"{os.getpid()}\n"  # held: the holder's PID, for a refusal
     manifest.undo_created(kept, created, lock)
     lock.release()
-    assert earlier.read_text() == "4242\n" and earlier.stat().st_mtime_ns == 10**18
+    assert earlier.read_bytes() == b"4242\n\xff" and earlier.stat().st_mtime_ns == 10**18
 
 
 def test_a_refused_lock_never_removes_the_holders_lock_file(

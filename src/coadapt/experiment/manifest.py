@@ -216,7 +216,7 @@ class RunLock:
         self.path = out / LOCK
         self.handle: IO[str] | None = None
         #: What the file held before this lock wrote its PID, and its (atime, mtime) in ns.
-        self.previous: tuple[str, tuple[int, int]] | None = None
+        self.previous: tuple[bytes, tuple[int, int]] | None = None
 
     def acquire(self) -> RunLock:
         # A lock file unlinked (a refused run's undo) between our open and our flock is no lock:
@@ -276,9 +276,10 @@ class RunLock:
         if current != os.fstat(handle.fileno()).st_ino:
             handle.close()  # the lock of an unlinked file: try the path again
             return None
-        handle.seek(0)
+        # As bytes: what a hand-edited lock file holds need not be text.
         status = os.fstat(handle.fileno())
-        self.previous = (handle.read(), (status.st_atime_ns, status.st_mtime_ns))
+        held = os.pread(handle.fileno(), status.st_size, 0)
+        self.previous = (held, (status.st_atime_ns, status.st_mtime_ns))
         handle.seek(0)
         handle.truncate()
         handle.write(f"{os.getpid()}\n")
@@ -289,12 +290,11 @@ class RunLock:
         """Put back what the file held before :meth:`acquire` (a refused run writes nothing)."""
         if self.handle is None or self.previous is None:
             return
-        text, times = self.previous
-        self.handle.seek(0)
-        self.handle.truncate()
-        self.handle.write(text)
-        self.handle.flush()
-        os.utime(self.handle.fileno(), ns=times)
+        held, times = self.previous
+        fd = self.handle.fileno()  # the PID was flushed: nothing is left in the handle's buffer
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, held, 0)
+        os.utime(fd, ns=times)
 
     def release(self) -> None:
         if self.handle is not None:
