@@ -21,6 +21,7 @@ from coadapt.experiment.engines import LocalEngine, make_engine
 from coadapt.experiment.manifest import LOCK, RunLock
 from coadapt.experiment.ray_engine import import_ray
 from coadapt.experiment.sweep import load_sweep, parse_sweep, read_index, run_sweep
+from coadapt.experiment.sweep.spec import shorten_cell_id
 from coadapt.experiment.sweep.store import INDEX_COLUMNS
 from tests.helpers import assert_refused
 
@@ -96,6 +97,27 @@ def test_cell_names_are_safe_folder_names():
         "type=erratic_0.3__network.hidden=64+64__env.resource_reward=-1.0",
         "type=erratic_0.3__network.hidden=64+64__env.resource_reward=1.0",
     ]
+
+
+def test_long_cell_names_are_shortened_to_one_folder_name_and_kept_apart():
+    # Four keys make names of 101 to 125 bytes: each was refused (a folder name part holds 100
+    # bytes), so the sweep could not run at all.
+    text = """
+    [base]
+    preset = "tiny"
+    [grid]
+    "learning.lr" = [0.0005, 0.00051]
+    "learning.gamma" = [0.99]
+    "learning.target_update_every" = [200]
+    "exploration.decay_episodes" = [100, 1000]
+    """
+    names = [c.cell_id for c in expand(text).cells]
+    assert all(n.startswith("learning.lr=0.0005") and len(n.encode()) == 96 for n in names)
+    assert len(set(names)) == 4
+    assert all(c.config.name.endswith(c.cell_id) for c in expand(text).cells)
+    # A name that fits is never touched (a sweep's folders stay where they were).
+    assert shorten_cell_id("x" * 100) == "x" * 100
+    assert shorten_cell_id("é" * 60).startswith("é" * 43 + "-")  # whole characters only
 
 
 def test_seeds_per_shard_splits_the_seed_axis():

@@ -111,6 +111,23 @@ class Sweep:
         return sum(len(s.seeds) * self.cell(s.cell_id).config.episodes for s in self.shards)
 
 
+#: A cell's folder name is one path part (at most 100 bytes, ``config_checks``); a longer name
+#: keeps this many bytes of its start and a digest of the whole, leaving room for the ``-N``
+#: that tells apart cells whose names are equal.
+CELL_ID_KEPT = 87
+
+
+def shorten_cell_id(cell_id: str) -> str:
+    """``cell_id`` itself where it fits a folder name, else its first :data:`CELL_ID_KEPT`
+    bytes, ``-`` and 8 hex digits of its sha256 (96 bytes)."""
+    raw = cell_id.encode()
+    if len(raw) <= 100:
+        return cell_id
+    digest = hashlib.sha256(raw).hexdigest()[:8]
+    kept = raw[:CELL_ID_KEPT].decode(errors="ignore")  # never half a character
+    return f"{kept}-{digest}"
+
+
 def shipped_sweep_names() -> list[str]:
     folder = resources.files("coadapt") / "configs" / "sweeps"
     if not folder.is_dir():
@@ -288,10 +305,7 @@ def parse_sweep(
                 ):
                     value = f"v{grid[key].index(value) + 1}"
                 parts.append(f"{short}={slug(value)}")
-            cell_id = "__".join(parts) or "default"
-            if len(cell_id) > 120:
-                digest = hashlib.sha256(cell_id.encode()).hexdigest()[:8]
-                cell_id = f"{cell_id[:100]}-{digest}"
+            cell_id = shorten_cell_id("__".join(parts) or "default")
             unique, n = cell_id, 2
             while unique in used:
                 unique, n = f"{cell_id}-{n}", n + 1
