@@ -83,6 +83,9 @@ def test_fidelity_verdicts_judge_stability_false_alarms_and_delay():
     assert fidelity_verdicts(frame, _detections(alarm + hit), 24.0, 0, 30)[1].holds is False
     assert fidelity_verdicts(frame, nothing, 24.0, 0, None) == []
     assert fidelity_verdicts(frame, nothing, None, 0, 30)[0].holds is None
+    # No greedy test in the phase (tests at 0, 10, 20, 30; phase 21-29): no verdict, said so.
+    empty = fidelity_verdicts(frame, nothing, 24.0, 21, 30)[0]
+    assert empty.holds is None and "no greedy test falls in episodes 21-29" in empty.evidence
 
 
 def test_recovery_verdict_counts_runs_at_ninety_percent_of_the_new_optimum():

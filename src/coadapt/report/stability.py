@@ -53,6 +53,11 @@ def stability_per_run(
     return out.reset_index()
 
 
+def _has_tests(metrics: pd.DataFrame, start: int, end: int) -> bool:
+    inside = metrics["episode"].between(start, end - 1) & metrics["test_reward"].notna()
+    return bool(inside.any())
+
+
 def stability_summary(per_run: pd.DataFrame) -> pd.DataFrame:
     """Per algorithm: the mean and the lowest seed's optimal share, the runs, the seeds at
     100%, and the false alarms summed over its runs."""
@@ -97,6 +102,13 @@ def fidelity_verdicts(
     if optimum_team is None:
         claim = "Before the malfunction, the learners hold the exact optimum"
         verdicts.append(Verdict(claim, None, "the exact optimum is unknown for this config"))
+    elif not _has_tests(metrics, start, end):
+        # A config whose greedy tests all fall outside the phase (a ``test_every`` longer than
+        # it): no evidence either way, said so, rather than a run refused after training.
+        claim = "Before the malfunction, the learners hold the exact optimum"
+        verdicts.append(
+            Verdict(claim, None, f"no greedy test falls in episodes {start:,}-{end - 1:,}")
+        )
     else:
         runs = stability_per_run(metrics, optimum_team, start, end)
         for algorithm in algorithms:
