@@ -175,18 +175,25 @@ def test_refusals_through_the_real_entry_point(cli_env: dict, tmp_path: Path) ->
         (("train", "--preset", "tiny", "--out", mine, "--force"), ("no manifest.json",)),
         (("train", "--preset", "tiny", "--out", tmp_path / "mine" / "report.html" / "x"),
          ("is a file, not a folder",)),
+        # JAX's own variables: refused as it is imported (not as some config key's error), or
+        # at its first op (a backend this machine lacks).
+        (("train", "--preset", "tiny", "--out", tmp_path / "j"),
+         ("JAX_COMPILATION_CACHE_MAX_SIZE='abc'", "unset it"),
+         {"JAX_COMPILATION_CACHE_MAX_SIZE": "abc"}),
+        (("env", "show"), ("JAX_ENABLE_X64='maybe'",), {"JAX_ENABLE_X64": "maybe"}),
+        (("env", "show"), ("backend 'nope'", "set JAX_PLATFORMS to cpu"), {"JAX_PLATFORMS": "nope"}),
     ]  # fmt: skip
     processes = [
         subprocess.Popen(
-            [sys.executable, "-m", "coadapt", *map(str, args)],
-            env=cli_env,
+            [sys.executable, "-m", "coadapt", *map(str, case[0])],
+            env={**cli_env, **(case[2] if len(case) > 2 else {})},
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )  # fmt: skip
-        for args, _ in cases
+        for case in cases
     ]
-    for process, (_, needles) in zip(processes, cases, strict=True):
+    for process, (_, needles, *_) in zip(processes, cases, strict=True):
         _, err = process.communicate(timeout=300)
         assert_refused(process.returncode, err, *needles)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["layout.txt", "mine"]

@@ -6,6 +6,7 @@ to stderr and exits with status 2, with no traceback.
 
 from __future__ import annotations
 
+import re
 import sys
 
 import typer
@@ -44,11 +45,35 @@ def fail(message: str) -> None:
     raise SystemExit(2)
 
 
+def check_jax_environment() -> None:
+    """JAX reads its ``JAX_*`` environment variables as it is imported, and refuses a bad one
+    with a ``ValueError`` wherever that first import happens (inside a config check, it would
+    read as that key's error). So where any is set, import JAX here and name the variable."""
+    import os
+
+    if "jax" in sys.modules or not any(name.startswith("JAX_") for name in os.environ):
+        return
+    try:
+        import jax  # noqa: F401
+    except ValueError as exc:  # JAX's two forms: a typed flag's, a boolean's
+        flag = re.search(r'Invalid value "(.*)" for JAX flag (\w+)', str(exc))
+        truth = re.search(r"invalid truth value '(.*)' for environment '(\w+)'", str(exc))
+        found = flag or truth
+        if found is None:
+            raise CoadaptError(f"JAX refused its environment ({exc}); fix or unset it") from None
+        value, name = found.groups()
+        raise CoadaptError(
+            f"the environment variable {name.upper()}={value!r} is not a value JAX takes; fix "
+            "it or unset it"
+        ) from None
+
+
 def main() -> None:
     from coadapt.experiment import jax_cache
 
     try:
         jax_cache.enable()  # before JAX is imported: this process and its workers use it
+        check_jax_environment()
         # Not typer's standalone mode, so that its usage errors get this module's one line,
         # not a boxed panel; ``Exit`` (``--help``, a command's own status) comes back as a code.
         status = app(prog_name="coadapt", standalone_mode=False)
@@ -65,6 +90,11 @@ def main() -> None:
         fail("aborted (an input ended early or a prompt was interrupted); rerun the command")
     except CoadaptError as exc:
         fail(str(exc))
+    except RuntimeError as exc:
+        # JAX_PLATFORMS naming a backend this machine lacks surfaces at the first JAX op.
+        if "Unable to initialize backend" not in str(exc):
+            raise
+        fail(f"{str(exc).splitlines()[0]}; set JAX_PLATFORMS to cpu, or unset it")
     except (OSError, UnicodeError) as exc:
         # Whatever the file system refuses (a read-only --out, a path below a file, a name too
         # long, a binary file read as text): one line, never a traceback.
