@@ -182,11 +182,18 @@ def test_refusals_through_the_real_entry_point(cli_env: dict, tmp_path: Path) ->
          {"JAX_COMPILATION_CACHE_MAX_SIZE": "abc"}),
         (("env", "show"), ("JAX_ENABLE_X64='maybe'",), {"JAX_ENABLE_X64": "maybe"}),
         (("env", "show"), ("backend 'nope'", "set JAX_PLATFORMS to cpu"), {"JAX_PLATFORMS": "nope"}),
+        # An empty path is not the current folder, and a line break is no part of a name.
+        (("train", "--preset", "tiny", "--out", ""), ("'--out'", "is empty; give a path")),
+        (("train", "--preset", "tiny", "--out", tmp_path / "a\nb"),
+         ("holds a control character",)),
+        (("evaluate", ""), ("is empty",)),
+        (("env", "show", "--layout", ""), ("--layout is empty",)),
     ]  # fmt: skip
     processes = [
         subprocess.Popen(
             [sys.executable, "-m", "coadapt", *map(str, case[0])],
             env={**cli_env, **(case[2] if len(case) > 2 else {})},
+            cwd=tmp_path,  # where an empty --out would land
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

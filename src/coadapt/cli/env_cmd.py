@@ -41,6 +41,8 @@ def layout_spec(text: str) -> str:
 
     if text in PRESETS:
         return text
+    if not text.strip():  # as a path, "" is the current folder
+        raise CoadaptError("--layout is empty; give a layout file, a preset or a text layout")
     try:
         is_file, is_dir = Path(text).is_file(), Path(text).is_dir()
     except (OSError, ValueError):  # not a usable file name, e.g. far too long

@@ -23,6 +23,7 @@ from coadapt.cli.engine_options import (
     MaxRetries,
     Retries,
 )
+from coadapt.cli.paths import checked_path
 from coadapt.errors import CoadaptError
 from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
 
@@ -160,7 +161,9 @@ def reproduce(
     preset: Annotated[
         str, typer.Option(help="Shipped preset: paper (the full protocol) or quick.")
     ] = "paper",
-    out: Annotated[Path | None, typer.Option(help="Run folder (default: runs/<preset>).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Run folder (default: runs/<preset>).", parser=checked_path)
+    ] = None,
     seeds: Annotated[int | None, typer.Option(help="Number of seeds (runs).")] = None,
     episodes: Annotated[int | None, typer.Option(help="Training episodes per run.")] = None,
     malfunction_at: Annotated[
@@ -196,13 +199,18 @@ def reproduce(
 
 
 def evaluate(
-    run_dir: Annotated[Path, typer.Argument(help="A run folder (the --out of reproduce/train).")],
+    run_dir: Annotated[
+        Path,
+        typer.Argument(help="A run folder (the --out of reproduce/train).", parser=checked_path),
+    ],
     episodes: Annotated[
         int, typer.Option(help="Greedy episodes per seed (1 to 10,000).")
     ] = EVALUATION_EPISODES,
     checkpoint: Annotated[
         Path | None,
-        typer.Option(help="Evaluate this checkpoint file instead of the final ones."),
+        typer.Option(
+            help="Evaluate this checkpoint file instead of the final ones.", parser=checked_path
+        ),
     ] = None,
 ) -> None:
     """Re-evaluate the final (or a given) checkpoint with more greedy episodes.
@@ -251,7 +259,10 @@ def evaluate(
 
 
 def render(
-    run_dir: Annotated[Path, typer.Argument(help="A run folder (the --out of reproduce/train).")],
+    run_dir: Annotated[
+        Path,
+        typer.Argument(help="A run folder (the --out of reproduce/train).", parser=checked_path),
+    ],
     algorithm: Annotated[str, typer.Option(help="Algorithm of the run to show.")] = "ca-vdn",
     seed: Annotated[int | None, typer.Option(help="Seed (default: the run's first).")] = None,
     when: Annotated[
@@ -263,7 +274,10 @@ def render(
     ] = "after",
     gif: Annotated[
         Path | None,
-        typer.Option(help="GIF to write (default: RUN_DIR/<algorithm>-seed<k>-<when>.gif)."),
+        typer.Option(
+            help="GIF to write (default: RUN_DIR/<algorithm>-seed<k>-<when>.gif).",
+            parser=checked_path,
+        ),
     ] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing GIF.")] = False,
     fps: Annotated[int, typer.Option(help="Frames per second.")] = GIF_FPS,

@@ -17,6 +17,7 @@ from coadapt.cli.engine_options import (
     GpusPerShard,
     MaxRetries,
 )
+from coadapt.cli.paths import checked_path
 from coadapt.errors import CoadaptError
 
 
@@ -43,7 +44,11 @@ def sweep_command(
         help="A sweep TOML file, or a shipped sweep: smoke, study, stability, qmix-stability.",
     ),
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="Output folder (default: runs/sweeps/<name>)."
+        None,
+        "--out",
+        "-o",
+        help="Output folder (default: runs/sweeps/<name>).",
+        parser=checked_path,
     ),
     engine: EngineName = "local",
     address: Address = None,
@@ -138,9 +143,11 @@ def sweep_command(
 
 
 def report_command(
-    directory: Path = typer.Argument(..., help="A sweep's output folder (with index.json)."),
+    directory: Path = typer.Argument(
+        ..., help="A sweep's output folder (with index.json).", parser=checked_path
+    ),
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="Report file (default DIR/report.html)."
+        None, "--out", "-o", help="Report file (default DIR/report.html).", parser=checked_path
     ),
     force: bool = typer.Option(
         False, "--force", help="Overwrite an existing --out file (DIR/report.html always is)."

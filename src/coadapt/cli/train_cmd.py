@@ -17,6 +17,7 @@ from coadapt.cli.engine_options import (
     MaxRetries,
     Retries,
 )
+from coadapt.cli.paths import checked_path
 from coadapt.errors import CoadaptError
 
 config_app = typer.Typer(
@@ -28,7 +29,9 @@ config_app = typer.Typer(
 def train(
     config: Annotated[
         Path | None,
-        typer.Option(help="Experiment TOML (e.g. a run folder's config.toml)."),
+        typer.Option(
+            help="Experiment TOML (e.g. a run folder's config.toml).", parser=checked_path
+        ),
     ] = None,
     preset: Annotated[
         str | None, typer.Option(help="A shipped preset instead of --config.")
@@ -38,7 +41,8 @@ def train(
         typer.Option("--set", help="Override a key, e.g. --set learning.lr=3e-4 (repeatable)."),
     ] = None,
     out: Annotated[
-        Path | None, typer.Option(help="Run folder (default: runs/<config name>).")
+        Path | None,
+        typer.Option(help="Run folder (default: runs/<config name>).", parser=checked_path),
     ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue the run in --out from its checkpoints.")
@@ -94,7 +98,7 @@ def list_presets() -> None:
 
 @config_app.command("validate")
 def validate_file(
-    file: Annotated[Path, typer.Argument(help="Experiment TOML to check.")],
+    file: Annotated[Path, typer.Argument(help="Experiment TOML to check.", parser=checked_path)],
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Overrides to check with it (repeatable).")
     ] = None,
