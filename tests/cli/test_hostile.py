@@ -207,6 +207,25 @@ def test_refusals_through_the_real_entry_point(cli_env: dict, tmp_path: Path) ->
     assert (mine / "report.html").read_text() == "mine"
 
 
+def test_a_local_engine_option_on_ray_is_refused_not_ignored(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = (
+        "train",
+        "--preset",
+        "tiny",
+        "--engine",
+        "ray",
+        "--retries",
+        "2",
+        "--out",
+        tmp_path / "r",
+    )
+    code, _, err = run_main(monkeypatch, capsys, *args)
+    assert_refused(code, err, "--retries is the local engine's", "--max-retries")
+    assert list(tmp_path.iterdir()) == []
+
+
 # ----- --force deletes only what a run wrote ----------------------------------------------------
 def _users_folder(root: Path) -> Path:
     """A folder that looks like a run (config.toml, report.html, figures/, checkpoints/) but

@@ -275,6 +275,23 @@ def test_cli_dry_run_lists_cells(monkeypatch, capsys):
     assert len(out.splitlines()) == 25
 
 
+def test_cli_dry_run_checks_every_option_and_the_out_folder(tmp_path, monkeypatch, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine")
+    cases = [
+        (("--engine", "foo"), "unknown engine 'foo'"),
+        (("--gpus-per-shard", "-5"), "--gpus-per-shard must be"),
+        (("--connect-timeout", "-1"), "--connect-timeout must be"),
+        (("--address", "x"), "--address needs --engine ray"),
+        (("--out", str(a_file)), "is a file"),
+        (("--engine", "ray", "--keep-checkpoints"), "--keep-checkpoints needs --engine local"),
+    ]
+    for extra, needle in cases:
+        code, _, err = run_cli(monkeypatch, capsys, "sweep", "smoke", "--dry-run", *extra)
+        assert_refused(code, err, needle)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
 def test_missing_ray_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(CoadaptError, match=r"pip install 'coadapt\[ray\]'"):

@@ -84,20 +84,13 @@ def sweep_command(
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
     from coadapt.experiment.engines import make_engine
-    from coadapt.experiment.sweep import default_out, load_sweep, run_sweep
+    from coadapt.experiment.sweep import check_out, default_out, load_sweep, run_sweep
     from coadapt.report.format import format_duration
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
     root = out if out is not None else default_out(sweep)
-    if dry_run:
-        typer.echo(
-            f"{sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards, "
-            f"{sweep.seed_episodes:,} seed-episodes"
-        )
-        for cell in sweep.cells:
-            algorithms = ", ".join(cell.config.algorithms)
-            typer.echo(f"  {cell.cell_id}  [{algorithms}]  {cell.overrides}")
-        return
+    # Every option is checked before --dry-run lists anything: building an engine connects to
+    # nothing (that is engine.start(), in run_sweep).
     runner = make_engine(
         engine,
         workers=workers or None,
@@ -106,6 +99,23 @@ def sweep_command(
         max_retries=max_retries,
         connect_timeout=connect_timeout,
     )
+    if keep_checkpoints and not runner.shares_disk:
+        raise CoadaptError(
+            f"--keep-checkpoints needs --engine local (--engine {engine}'s tasks may run on "
+            "other machines and write no checkpoints here); drop it, or run the sweep locally"
+        )
+    if dry_run:
+        # --out too: not a file, another kind of folder, or another sweep (this sweep's own
+        # folder is fine: listing it is what a --resume would need).
+        check_out(root, sweep, resume=True)
+        typer.echo(
+            f"{sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards, "
+            f"{sweep.seed_episodes:,} seed-episodes"
+        )
+        for cell in sweep.cells:
+            algorithms = ", ".join(cell.config.algorithms)
+            typer.echo(f"  {cell.cell_id}  [{algorithms}]  {cell.overrides}")
+        return
 
     def progress(event: dict[str, Any]) -> None:
         if event.get("event") == "started":  # printed once connected: errors stay one line

@@ -28,7 +28,13 @@ Modules: :mod:`.spec` (the file, its cells and shards), :mod:`.keys` (dotted key
 (running it on an engine); its report is :mod:`coadapt.report.sweep_report`.
 """
 
-from coadapt.experiment.sweep.run import SweepSummary, default_out, run_sweep, sweep_report
+from coadapt.experiment.sweep.run import (
+    SweepSummary,
+    check_out,
+    default_out,
+    run_sweep,
+    sweep_report,
+)
 from coadapt.experiment.sweep.spec import Cell, Shard, Sweep, load_sweep, parse_sweep
 from coadapt.experiment.sweep.store import read_index
 
@@ -37,6 +43,7 @@ __all__ = [
     "Shard",
     "Sweep",
     "SweepSummary",
+    "check_out",
     "default_out",
     "load_sweep",
     "parse_sweep",

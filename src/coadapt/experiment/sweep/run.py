@@ -74,7 +74,7 @@ def write_cell(root: Path, sweep: Sweep, cell: Cell, index: SweepIndex) -> None:
 SWEEP_FOLDER = FolderKind("sweep", INDEX_JSON)
 
 
-def _check_out(root: Path, sweep: Sweep, resume: bool) -> dict[str, Any] | None:
+def check_out(root: Path, sweep: Sweep, resume: bool) -> dict[str, Any] | None:
     """Refuse to mix sweeps in one folder; return the previous index when resuming."""
     if not guard_out_dir(root, SWEEP_FOLDER, resume=resume):
         return None
@@ -134,7 +134,7 @@ def run_sweep(
     from coadapt.experiment.engines import ShardJob, ShardOutcome
 
     root = Path(out)
-    _check_out(root, sweep, resume)  # refused before the engine starts: nothing written
+    check_out(root, sweep, resume)  # refused before the engine starts: nothing written
     engine.start()
     lock = None
     try:
@@ -142,7 +142,7 @@ def run_sweep(
         # folder is checked again under it (another sweep may have written it meanwhile).
         lock, created = lock_run_folder(root)
         try:
-            previous = _check_out(root, sweep, resume)
+            previous = check_out(root, sweep, resume)
         except BaseException:
             undo_created(root, created, lock)
             raise
