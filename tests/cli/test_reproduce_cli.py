@@ -341,7 +341,26 @@ def _another_config(out: Path) -> tuple[str, ...]:
     return ("seeds-0-0.npz", "another config")
 
 
-@pytest.mark.parametrize("damage", [_torn_checkpoint, _torn_chunk, _copied_over, _another_config])
+def _another_algorithm(out: Path) -> tuple[str, ...]:
+    # One config for both: the fingerprint and the seeds match, only the algorithm does not.
+    shutil.copy(out / "checkpoints" / "ca-vdn" / "seeds-0-0.npz", out / "checkpoints" / "vdn")
+    return ("vdn/seeds-0-0.npz", "holds ca-vdn, not vdn", "copied or renamed")
+
+
+def _another_shape(out: Path) -> tuple[str, ...]:
+    ckpt = out / "checkpoints" / "vdn" / "seeds-1-1.npz"
+    meta, leaves, metrics = checkpoints.load_checkpoint(ckpt)
+    widest = max(range(len(leaves)), key=lambda i: leaves[i].size)
+    leaves[widest] = leaves[widest][..., :1]
+    checkpoints.save_checkpoint(ckpt, meta, leaves, metrics)
+    return ("seeds-1-1.npz", "does not match this trainer", "--force")
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [_torn_checkpoint, _torn_chunk, _copied_over, _another_config, _another_algorithm,
+     _another_shape],
+)  # fmt: skip
 def test_a_damaged_run_is_refused_on_resume_before_anything_starts(
     damage: Any,
     tiny_run: Path,
@@ -361,10 +380,21 @@ def test_a_damaged_run_is_refused_on_resume_before_anything_starts(
         code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")
         assert_refused(code, err, *needles)
         assert not (out / "evaluation.csv").exists()
+    evaluated = {
+        _another_algorithm: ("holds ca-vdn, not vdn", "restore it"),
+        _another_shape: ("does not match this run's trainer", "restore it"),
+    }
+    if damage in evaluated:
+        code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")
+        assert_refused(code, err, *evaluated[damage])
     if damage is _another_config:
         # Resuming with other options is refused from config.toml, naming what differs.
         code, _, err = run_main(monkeypatch, capsys, *resume, "--seeds", "3")
         assert_refused(code, err, "another config", "seeds: 2 -> 3")
+        # An emptied config.toml is named, not blamed on a checkpoint.
+        (out / "config.toml").write_text("")
+        code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")
+        assert_refused(code, err, "config.toml' is empty", "restore")
 
 
 @pytest.mark.parametrize(

@@ -189,6 +189,17 @@ def load_checkpoint(
     return meta, leaves, metrics
 
 
+def check_leaves(path: Path, saved: Sequence[np.ndarray], template: Any, *, fix: str) -> None:
+    """Refuse ``path`` unless its leaves have ``template``'s count and shapes."""
+    import jax
+
+    leaves = jax.tree_util.tree_leaves(template)
+    if len(saved) != len(leaves) or any(
+        a.shape != b.shape for a, b in zip(saved, leaves, strict=True)
+    ):
+        raise CoadaptError(f"checkpoint {str(path)!r} does not match this trainer; {fix}")
+
+
 def restore_state(
     path: Path,
     template: Any,
@@ -204,11 +215,8 @@ def restore_state(
 
     meta, saved, metrics = load_checkpoint(path)
     check_fingerprint(meta, config, path, seeds=seeds, fix=fix)
-    leaves, treedef = jax.tree_util.tree_flatten(template)
-    if len(saved) != len(leaves) or any(
-        a.shape != b.shape for a, b in zip(saved, leaves, strict=True)
-    ):
-        raise CoadaptError(f"checkpoint {str(path)!r} does not match this trainer; {fix}")
+    check_leaves(path, saved, template, fix=fix)
+    treedef = jax.tree_util.tree_structure(template)
     return (
         meta,
         jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in saved]),

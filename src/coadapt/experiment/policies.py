@@ -80,17 +80,28 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
         meta, leaves = load_params_snapshot(path)
     else:
         meta, leaves, _ = load_checkpoint(path, with_metrics=False)
-    check_fingerprint(meta, config, path, fix="pass a checkpoint of this run folder")
+    check_fingerprint(
+        meta,
+        config,
+        path,
+        fix="pass a checkpoint of this run folder (or restore its config.toml, if edited)",
+    )
     name = str(meta["algorithm"])
     if algorithm is not None and name != algorithm:
-        raise CoadaptError(f"checkpoint {str(path)!r} holds {name}, not {algorithm}")
+        raise CoadaptError(
+            f"checkpoint {str(path)!r} holds {name}, not {algorithm}: it was copied or renamed; "
+            "restore it, or retrain the run (--force)"
+        )
     seeds = [int(s) for s in meta["seeds"]]
     _, structure = _state_structure(config, name, seeds)
     target = structure.params if is_snapshot else structure
     treedef = jax.tree_util.tree_structure(target)
     shapes = [x.shape for x in jax.tree_util.tree_leaves(target)]
     if len(leaves) != len(shapes) or any(a.shape != b for a, b in zip(leaves, shapes, strict=True)):
-        raise CoadaptError(f"checkpoint {str(path)!r} does not match this run's trainer")
+        raise CoadaptError(
+            f"checkpoint {str(path)!r} does not match this run's trainer (an array's shape was "
+            "altered); restore it, or retrain the run (--force)"
+        )
     tree = jax.tree_util.tree_unflatten(treedef, [np.asarray(x) for x in leaves])
     params = tree if is_snapshot else tree.params
     return Policy(name, seeds, params, int(meta["episodes_done"]), path)

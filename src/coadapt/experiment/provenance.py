@@ -70,7 +70,13 @@ def read_run_config(out_dir: str | os.PathLike[str]) -> ExperimentConfig:
             f"{str(out_dir)!r} holds no coadapt run (no config.toml); pass the --out folder of "
             "`coadapt reproduce` or `coadapt train`"
         )
-    return validate(load_toml(path))
+    data = load_toml(path)
+    if not data:  # coadapt writes every key; read as defaults, it would be another config
+        raise CoadaptError(
+            f"{str(path)!r} is empty; restore the run's config (every run writes it whole), or "
+            "rerun it with --force"
+        )
+    return validate(data)
 
 
 def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
