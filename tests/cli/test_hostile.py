@@ -524,3 +524,12 @@ def test_render_refuses_a_folder_as_the_gif(
         )
         assert_refused(code, err, "is a folder")
     assert list(folder.iterdir()) == []
+    # Not a .gif: refused, --force or not, so a run's own files are never overwritten.
+    config = fault_run.out / "config.toml"
+    before = config.read_bytes()
+    for target in (config, tmp_path / "x.png"):
+        code, _, err = run_main(
+            monkeypatch, capsys, "render", fault_run.out, "--gif", target, "--force"
+        )
+        assert_refused(code, err, "does not end in .gif")
+    assert config.read_bytes() == before and not (tmp_path / "x.png").exists()

@@ -223,6 +223,12 @@ def render_episode(
     target = Path(gif) if gif is not None else out / f"{algorithm}-seed{seed}-{when}.gif"
     if target.is_dir():
         raise CoadaptError(f"--gif {str(target)!r} is a folder; give a file name such as run.gif")
+    if target.suffix.lower() != ".gif":
+        # What is written is a GIF; and so --force can never overwrite a run's own files
+        # (config.toml, a checkpoint, the metrics), none of which ends in .gif.
+        raise CoadaptError(
+            f"--gif {str(target)!r} does not end in .gif; give a file name such as run.gif"
+        )
     if os.path.lexists(target) and not force:  # a dangling link is the user's too
         raise CoadaptError(f"{str(target)!r} exists; pass --force to overwrite it or another --gif")
     policies = load_policies(out, algorithm, when, config=config, log=log, seed=seed)
