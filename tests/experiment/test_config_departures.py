@@ -23,3 +23,9 @@ def test_every_listed_key_exists_in_the_config_model():
         node = config
         for part in key.split("."):
             node = node[part]
+
+
+def test_a_key_set_twice_takes_its_last_value():
+    # As a later command-line option overrides an earlier one (the suite's own FAULT_ARGS do).
+    config = load_config(preset="tiny", overrides=["learning.lr=0.01", "learning.lr=0.002"])
+    assert config.learning.lr == 0.002
