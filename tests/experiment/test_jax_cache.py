@@ -63,7 +63,7 @@ def test_cache_info_and_clear_remove_only_jax_entries(cache_env, tmp_path):
     assert_refused(nothing.returncode, nothing.stderr, "nothing to clear", "is not a folder")
 
 
-def test_a_refused_command_leaves_no_cache_folder_and_a_real_one_fills_it(cache_env, tmp_path):
+def test_a_refused_command_leaves_no_cache_folder(cache_env, tmp_path):
     # "A refused run writes nothing": no folder made up front, and no op run (so compiled and
     # cached) at import or while checking the input.
     folder = tmp_path / "cache"
@@ -76,9 +76,8 @@ def test_a_refused_command_leaves_no_cache_folder_and_a_real_one_fills_it(cache_
     cleared = coadapt("cache", "clear", env=cache_env)
     assert cleared.returncode == 0 and "nothing to clear" in cleared.stdout
     assert not folder.exists()
-    solved = coadapt("env", "solve", "--json", env=cache_env)
-    assert solved.returncode == 0, solved.stderr
-    assert list(folder.glob("*-cache")), "a command that compiles writes the cache"
+    # (That JAX then makes the folder at its first compile: the next test, which starts
+    # without one.)
 
 
 def test_cache_off_says_so(cache_env):
@@ -121,6 +120,7 @@ def test_the_cache_is_bounded_and_locked_and_jax_variables_win(jax_imported, cac
         assert "Error writing persistent compilation cache" not in run.stderr
         return int(run.stdout.split()[-1])
 
+    assert not folder.exists()  # made by JAX at its first compile, not by enable()
     assert compile_one({**cache_env, "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}, "3") == -1
     unbounded = {p.name for p in folder.glob("*-cache")}
     assert unbounded and not list(folder.glob("*-atime")) and not (folder / ".lockfile").exists()
