@@ -6,6 +6,7 @@ to stderr and exits with status 2, with no traceback.
 
 from __future__ import annotations
 
+import os
 import re
 import sys
 
@@ -45,13 +46,13 @@ def fail(message: str) -> None:
     raise SystemExit(2)
 
 
-def check_jax_environment() -> None:
+def check_jax_environment(user_set: list[str]) -> None:
     """JAX reads its ``JAX_*`` environment variables as it is imported, and refuses a bad one
     with a ``ValueError`` wherever that first import happens (inside a config check, it would
-    read as that key's error). So where any is set, import JAX here and name the variable."""
-    import os
-
-    if "jax" in sys.modules or not any(name.startswith("JAX_") for name in os.environ):
+    read as that key's error). So where the user set any (``user_set``: not those
+    :func:`jax_cache.enable` sets), import JAX here and name the variable. Without, a command
+    that needs no JAX (``--help``) starts in a fifth of a second, not a second and a half."""
+    if "jax" in sys.modules or not user_set:
         return
     try:
         import jax  # noqa: F401
@@ -72,8 +73,9 @@ def main() -> None:
     from coadapt.experiment import jax_cache
 
     try:
+        user_set = [name for name in os.environ if name.startswith("JAX_")]
         jax_cache.enable()  # before JAX is imported: this process and its workers use it
-        check_jax_environment()
+        check_jax_environment(user_set)
         # Not typer's standalone mode, so that its usage errors get this module's one line,
         # not a boxed panel; ``Exit`` (``--help``, a command's own status) comes back as a code.
         status = app(prog_name="coadapt", standalone_mode=False)
