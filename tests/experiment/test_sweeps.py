@@ -266,6 +266,8 @@ def test_cli_unknown_sweep_name(monkeypatch, capsys, tmp_path):
         monkeypatch, capsys, "sweep", "no-such-sweep", "--out", str(tmp_path / "o")
     )
     assert code == 2 and "smoke" in err and "study" in err
+    code, _, err = run_cli(monkeypatch, capsys, "sweep", "", "--out", str(tmp_path / "o"))
+    assert_refused(code, err, "the sweep is empty", "smoke")
 
 
 def test_cli_dry_run_lists_cells(monkeypatch, capsys):

@@ -137,6 +137,10 @@ def shipped_sweep_names() -> list[str]:
 
 def sweep_source(name_or_path: str | Path) -> tuple[str, str, Path | None]:
     """The text, a label and the folder of a sweep file, or of a shipped sweep by name."""
+    if not str(name_or_path).strip():  # as a path, "" is the current folder
+        raise CoadaptError(
+            f"the sweep is empty; give a TOML file or one of {', '.join(shipped_sweep_names())}"
+        )
     path = Path(name_or_path)
     if path.is_dir():
         raise CoadaptError(f"sweep file {str(path)!r} is a folder; give a TOML file")
