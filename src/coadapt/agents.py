@@ -33,13 +33,18 @@ def agent_color(k: int) -> str:
     return AGENT_COLORS[k % len(AGENT_COLORS)]
 
 
+def _digits(text: str) -> bool:
+    return text.isascii() and text.isdigit()
+
+
 def agent_index(agent: str | int, n_agents: int) -> int:
     """``agent_k`` (or ``k``) to ``k``, with a clear error for a wrong id."""
     if isinstance(agent, bool):  # an int to Python, but never an agent id
         raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
-    if isinstance(agent, int) or (isinstance(agent, str) and agent.isdigit()):
+    # ASCII digits only: str.isdigit() also takes '²', which int() refuses.
+    if isinstance(agent, int) or (isinstance(agent, str) and _digits(agent)):
         k = int(agent)
-    elif isinstance(agent, str) and agent.startswith("agent_") and agent[6:].isdigit():
+    elif isinstance(agent, str) and agent.startswith("agent_") and _digits(agent[6:]):
         k = int(agent[6:])
     else:
         raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")

@@ -193,6 +193,20 @@ def test_missing_actions_and_bad_settings_are_clear_errors() -> None:
     _, state = env.reset(jax.random.key(0))
     with pytest.raises(CoadaptError, match="no action for agent_2, agent_3; give an action 0..4"):
         env.step(jax.random.key(1), state, _actions([0, 0], AGENTS[:2]))
+    idle = dict.fromkeys(AGENTS, 4)
+    for bad, needle in (
+        ({**idle, "agent_0": 2.7}, "agent_0 is a float32"),  # never cut to 2 (left)
+        ({**idle, "agent_0": True}, "agent_0 is a bool"),  # never promoted to 1 (down)
+        ({**idle, "agent_7": 1}, "no agent agent_7"),
+        (jnp.full(4, 4), "dict of agent to action.*got an array"),
+    ):
+        with pytest.raises(CoadaptError, match=needle):
+            env.step(jax.random.key(1), state, bad)
+    # Out of range, which jit cannot refuse: idle, never a move read from the table's end.
+    for value in (-3, -1, 5):
+        _, moved, _, _, infos = env.step(jax.random.key(1), state, {**idle, "agent_0": value})
+        assert np.array_equal(moved.world.positions, state.world.positions)
+        assert int(infos["effective_action"][0]) == 4
     with pytest.raises(CoadaptError, match="unknown layout"):
         GridWorldJaxMARL("nowhere")
     with pytest.raises(CoadaptError, match="unknown agent id 'agent_7'"):

@@ -388,3 +388,16 @@ def test_changing_malfunctions_does_not_recompile() -> None:
     params = core.make_params(text, max_steps=7)
     step(KEY, start(params), actions, params)
     assert len(traces) == 2
+
+
+def test_core_step_checks_the_actions_shape_and_dtype_as_it_traces() -> None:
+    params = core.make_params()
+    _, state = core.reset(None, params)
+    for bad, needle in (
+        (jnp.array([4, 4, 4]), r"shape \(3,\); give one integer action 0..4 per agent"),
+        (jnp.array(4), r"shape \(\)"),
+        (jnp.array([1.0, 4, 4, 4]), "dtype float32"),
+        (jnp.array([True, False, True, False]), "dtype bool"),
+    ):
+        with pytest.raises(CoadaptError, match=needle):
+            STEP(jax.random.key(1), state, bad, params)

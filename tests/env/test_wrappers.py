@@ -201,6 +201,52 @@ def test_bad_construction_and_use_are_clear_errors() -> None:
         env.state()
 
 
+@pytest.mark.parametrize(
+    ("build", "needle"),
+    [
+        (lambda: wrappers.parallel_env(malfunctions={"agent_3": None}), "is not text"),
+        (lambda: wrappers.parallel_env(malfunctions={"agent_3": 1}), "is not text"),
+        (lambda: core.make_params(malfunctions=[("agent_3", "immobile")]), "not a mapping"),
+        (lambda: core.make_params(malfunctions={"agent_²": "immobile"}), "unknown agent id"),
+        (lambda: wrappers.parallel_env(layout=None), "layout None is not text"),
+        (lambda: core.make_params(["*..*", ".01."]), "is not text"),
+        (lambda: core.make_params(max_steps=2.5), "max_steps must be a whole number"),
+        (lambda: core.make_params(max_steps="x"), "max_steps must be a whole number"),
+        (lambda: core.make_params(step_penalty=float("nan")), "step_penalty must be a finite"),
+        (lambda: core.make_params(resource_reward="x"), "resource_reward must be a finite"),
+    ],
+)
+def test_malformed_settings_are_named(build, needle: str) -> None:
+    with pytest.raises(CoadaptError, match=needle):
+        build()
+
+
+def test_settings_take_numpy_and_jax_scalars() -> None:
+    params = core.make_params(max_steps=np.int64(7), resource_reward=jnp.float32(3.0))
+    assert params.max_steps == 7 and float(params.resource_reward) == 3.0
+
+
+@pytest.mark.parametrize("seed", [1.5, "3", -1, True])
+def test_a_seed_is_a_non_negative_integer(seed: object) -> None:
+    with pytest.raises(CoadaptError, match="seed must be a non-negative integer"):
+        wrappers.parallel_env().reset(seed=seed)  # type: ignore[arg-type]
+
+
+def test_seeds_past_32_bits_get_their_own_keys() -> None:
+    def data(seed: int) -> list[int]:
+        return jax.random.key_data(wrappers._seed_key(seed)).tolist()
+
+    assert data(5) == jax.random.key_data(jax.random.key(5)).tolist()  # below 2**32: as before
+    assert len({str(data(s)) for s in (0, 2**32, 5, 2**32 + 5, 2**63, 2**64 + 5)}) == 6
+
+
+def test_a_parallel_step_takes_a_dict() -> None:
+    env = wrappers.parallel_env()
+    env.reset(seed=0)
+    with pytest.raises(CoadaptError, match="dict of agent to action"):
+        env.step(None)  # type: ignore[arg-type]
+
+
 def test_render_modes() -> None:
     env = wrappers.parallel_env(render_mode="ansi")
     env.reset(seed=0)
@@ -299,6 +345,15 @@ def test_gym_step_errors() -> None:
         env.step([0, 7, 0, 0])
     with pytest.raises(CoadaptError, match="sequence of 4 actions"):
         env.step(3)  # type: ignore[arg-type]
+    with pytest.raises(CoadaptError, match="not a mapping"):  # its keys are no actions
+        env.step({0: 4, 1: 4, 2: 4, 3: 4})  # type: ignore[arg-type]
+    short = wrappers.GridWorldGymEnv(max_steps=1)
+    short.reset(seed=0)
+    assert short.step([4, 4, 4, 4])[3]  # truncated
+    with pytest.raises(CoadaptError, match="the episode is over; call reset"):
+        short.step([4, 4, 4, 4])
+    short.reset(seed=0)
+    assert short.step([4, 4, 4, 4])[3]  # a reset starts the next one
 
 
 def test_gymma_style_use() -> None:

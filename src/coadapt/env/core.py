@@ -13,6 +13,8 @@ in agent order, then each resource's availability (1.0 unconsumed, 0.0 consumed)
 from __future__ import annotations
 
 import dataclasses
+import math
+import operator
 from collections.abc import Mapping
 from typing import Any
 
@@ -73,6 +75,29 @@ class EnvState:
 MAX_STEPS = 2**31 - 1
 
 
+def _whole(value: Any, name: str) -> int:
+    """``value`` as an int: never a float cut short (2.5 steps) or a bool."""
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        return operator.index(value)
+    except TypeError:
+        raise CoadaptError(f"{name} must be a whole number, got {value!r}") from None
+
+
+def _finite(value: Any, name: str) -> float:
+    """``value`` as a finite float: a NaN reward would make every return NaN."""
+    try:
+        if isinstance(value, str | bytes | bool):
+            raise TypeError
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not math.isfinite(number):
+        raise CoadaptError(f"{name} must be a finite number, got {value!r}")
+    return number
+
+
 def make_params(
     layout: str | Layout = "paper",
     max_steps: int | None = None,
@@ -82,7 +107,9 @@ def make_params(
 ) -> EnvParams:
     """Build an instance; defaults are the paper's (4x4, 4 agents, 4 resources, 25 steps)."""
     lay = get_layout(layout)
-    steps = default_max_steps(lay) if max_steps is None else int(max_steps)
+    steps = default_max_steps(lay) if max_steps is None else _whole(max_steps, "max_steps")
+    for name, value in (("resource_reward", resource_reward), ("step_penalty", step_penalty)):
+        _finite(value, name)
     if steps < 1:
         raise CoadaptError(f"max_steps must be at least 1, got {steps}")
     if steps > MAX_STEPS:
@@ -119,6 +146,25 @@ def reset(key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
     return observe(state, params), state
 
 
+def _joint_actions(actions: Any, n_agents: int) -> jax.Array:
+    """``actions`` as ``(n,)`` int32. The shape and an integer dtype are checked as the step is
+    traced (both are static); a value outside 0..4, which jit cannot refuse, acts as idle
+    rather than index the move table from its end."""
+    joint = jnp.asarray(actions)
+    if joint.shape != (n_agents,):
+        raise CoadaptError(
+            f"actions have shape {joint.shape}; give one integer action 0..4 per agent, shape "
+            f"({n_agents},)"
+        )
+    if not jnp.issubdtype(joint.dtype, jnp.integer):
+        raise CoadaptError(
+            f"actions have dtype {joint.dtype}; give integers 0 up, 1 down, 2 left, 3 right or "
+            "4 idle"
+        )
+    joint = joint.astype(jnp.int32)
+    return jnp.where((joint >= 0) & (joint < rules.N_ACTIONS), joint, rules.IDLE)
+
+
 def step(
     key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams
 ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
@@ -128,7 +174,7 @@ def step(
     termination) are kept apart so that learners bootstrap on truncation.
     """
     m = params.malfunctions
-    actions = jnp.asarray(actions, jnp.int32)
+    actions = _joint_actions(actions, params.n_agents)
     effective = rules.effective_actions(key, actions, m.kind, m.direction, m.prob)
     positions = rules.resolve_moves(state.positions, effective, params.height, params.width)
     rewards, consumed, eaten, on_resource = rules.consume_and_reward(

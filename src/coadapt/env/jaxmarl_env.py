@@ -192,13 +192,29 @@ class GridWorldJaxMARL(_Base):
         dict[str, jax.Array], JaxMARLState, dict[str, jax.Array], dict[str, jax.Array], dict
     ]:
         """One :func:`coadapt.env.core.step` under the state's malfunctions, no reset."""
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
+        if not isinstance(actions, Mapping):
             raise CoadaptError(
-                f"no action for {', '.join(missing)}; give an action 0..4 for every agent "
-                f"({', '.join(self.agents)})"
+                f"actions must be a dict of agent to action, e.g. {{'{self.agents[0]}': 4, ...}}; "
+                f"got {'an array' if hasattr(actions, 'shape') else type(actions).__name__}"
             )
-        joint = jnp.stack([jnp.asarray(actions[a]).astype(jnp.int32) for a in self.agents])
+        missing = [a for a in self.agents if a not in actions]
+        unknown = [str(a) for a in actions if a not in self.agents]
+        if missing or unknown:
+            raise CoadaptError(
+                f"no action for {', '.join(missing)}; " * bool(missing)
+                + f"no agent {', '.join(unknown)}; " * bool(unknown)
+                + f"give an action 0..4 for every agent ({', '.join(self.agents)})"
+            )
+        # Checked per agent, before stacking promotes a bool or a float: neither is cut to a move.
+        # (core.step makes a value outside 0..4, which jit cannot refuse, idle.)
+        values = [jnp.asarray(actions[a]) for a in self.agents]
+        for agent, value in zip(self.agents, values, strict=True):
+            if value.shape != () or not jnp.issubdtype(value.dtype, jnp.integer):
+                raise CoadaptError(
+                    f"the action of {agent} is a {value.dtype} of shape {value.shape}; give one "
+                    "integer 0 up, 1 down, 2 left, 3 right or 4 idle"
+                )
+        joint = jnp.stack(values)
         params = self.params.with_malfunctions(state.malfunctions)
         obs, world, rewards, terminated, truncated, info = core.step(
             key, state.world, joint, params

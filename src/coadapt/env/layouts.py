@@ -124,6 +124,11 @@ def get_layout(spec: str | Layout) -> Layout:
     """A preset name or a text layout (anything containing a newline or a '*')."""
     if isinstance(spec, Layout):
         return spec
+    if not isinstance(spec, str):
+        raise CoadaptError(
+            f"layout {spec!r} is not text; use a preset ({', '.join(sorted(PRESETS))}) or a "
+            "text layout (rows separated by newlines)"
+        )
     if spec in PRESETS:
         return parse_layout(PRESETS[spec], name=spec)
     if "\n" in spec or "*" in spec or all(ch in ".0123456789" for ch in spec):

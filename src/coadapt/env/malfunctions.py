@@ -81,8 +81,18 @@ def malfunctions_from(spec: Mapping[str, str] | None, n_agents: int) -> Malfunct
     kind = np.zeros(n_agents, np.int32)
     direction = np.zeros(n_agents, np.int32)
     prob = np.zeros(n_agents, np.float32)
+    form = "give a mapping such as {'agent_3': 'immobile'}"
+    if spec is not None and not isinstance(spec, Mapping):
+        raise CoadaptError(
+            f"malfunctions {spec!r} is not a mapping of agent to malfunction; {form}"
+        )
     for agent, text in (spec or {}).items():
         k = agent_index(agent, n_agents)
+        if not isinstance(text, str):
+            raise CoadaptError(
+                f"malfunction {text!r} of {agent} is not text; use none, immobile, "
+                "one-way:<up|down|left|right> or erratic:<p>"
+            )
         kind[k], direction[k], prob[k] = parse_malfunction(text)
     return Malfunctions(jnp.asarray(kind), jnp.asarray(direction), jnp.asarray(prob))
 

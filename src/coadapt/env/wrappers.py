@@ -112,10 +112,25 @@ def _jit_reset(
 
 
 def _seed_key(seed: int | None) -> jax.Array:
-    """A PRNG key from ``seed``, or from fresh OS entropy when ``seed`` is ``None``."""
+    """A PRNG key from ``seed`` (a non-negative integer, as Gymnasium's), or from fresh OS
+    entropy when ``seed`` is ``None``. A key holds 32 bits of seed: the bits above them are
+    folded in, so that seeds ``s`` and ``s + 2**32`` differ (a seed below 2**32 keeps its key)."""
     if seed is None:
         seed = int(np.random.SeedSequence().generate_state(1)[0])
-    return jax.random.key(int(seed))
+    try:
+        if isinstance(seed, bool):
+            raise TypeError
+        value = operator.index(seed)
+    except TypeError:
+        raise CoadaptError(f"seed must be a non-negative integer or None, got {seed!r}") from None
+    if value < 0:
+        raise CoadaptError(f"seed must be a non-negative integer or None, got {seed!r}")
+    key = jax.random.key(value & 0xFFFFFFFF)
+    high = value >> 32
+    while high:
+        key = jax.random.fold_in(key, high & 0xFFFFFFFF)
+        high >>= 32
+    return key
 
 
 def _check_action(agent: Any, action: Any) -> int:
@@ -152,6 +167,7 @@ class _GridWorldCore:
         self._key = _seed_key(0)
         self._seeded = False
         self._state: core.EnvState | None = None
+        self._over = False  # the episode has ended: the next step needs a reset
         self._obs: np.ndarray | None = None
         self._positions: list[tuple[int, int]] = []
         self._resource_cells = {
@@ -169,6 +185,7 @@ class _GridWorldCore:
             self._key = _seed_key(seed)
             self._seeded = True
         self._key, obs, self._state = _jit_reset(self._key, self.params)
+        self._over = False
         obs, positions = jax.device_get((obs, self._state.positions))
         self._obs = obs
         self._positions = [(int(r), int(c)) for r, c in positions.tolist()]
@@ -183,6 +200,7 @@ class _GridWorldCore:
         )
         out = _unpack(np.asarray(packed), self.params.obs_dim, self.n_agents)
         self._obs, self._positions = out.obs, out.positions
+        self._over = bool(out.terminated or out.truncated)
         self._render_human()
         return out
 
@@ -311,6 +329,11 @@ class GridWorldParallelEnv(_GridWorldCore, ParallelEnv):
         """One joint step; ``actions`` maps every live agent to an action 0..4."""
         if not self.agents:
             raise CoadaptError("the episode is over (or never started); call reset() first")
+        if not isinstance(actions, Mapping):
+            raise CoadaptError(
+                f"actions must be a dict of agent to action, e.g. {{'{self.agents[0]}': 4, ...}}; "
+                f"got {type(actions).__name__}"
+            )
         for agent in actions:
             if agent not in self.possible_agents:
                 raise CoadaptError(
@@ -418,6 +441,13 @@ class GridWorldGymEnv(_GridWorldCore, gymnasium.Env):
     def step(  # type: ignore[override]
         self, actions: Sequence[Any]
     ) -> tuple[tuple[np.ndarray, ...], list[float], bool, bool, dict[str, Any]]:
+        if self._state is not None and self._over:
+            raise CoadaptError("the episode is over; call reset() to start the next one")
+        if isinstance(actions, Mapping):  # its keys would be read as the actions
+            raise CoadaptError(
+                f"actions must be a sequence of {self.n_agents} actions, one per agent in "
+                "order, not a mapping"
+            )
         try:
             values = list(actions)
         except TypeError:
