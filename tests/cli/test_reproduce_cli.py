@@ -382,7 +382,7 @@ def test_a_damaged_run_is_refused_on_resume_before_anything_starts(
         assert not (out / "evaluation.csv").exists()
     evaluated = {
         _another_algorithm: ("holds ca-vdn, not vdn", "restore it"),
-        _another_shape: ("does not match this run's trainer", "restore it"),
+        _another_shape: ("does not match this trainer", "restore it"),
     }
     if damage in evaluated:
         code, _, err = run_main(monkeypatch, capsys, "evaluate", out, "--episodes", "1")

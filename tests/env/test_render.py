@@ -213,3 +213,17 @@ def test_write_gif_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
         render.write_gif([render.render_rgb(paper(), start(paper()))], path)
     assert path.read_bytes() == b"old"
     assert os.listdir(tmp_path) == ["episode.gif"]
+
+
+@pytest.mark.parametrize(
+    ("actions", "needle"),
+    [
+        ([[2.7, 4, 4, 4]], "got float64 values"),  # never cut to 2 (left)
+        ([[True, False, True, False]], "got bool values"),  # never 1 (down)
+        ([[4, 4, 4]], r"shape \(steps, 4\)"),
+        ([[5, 4, 4, 4]], "0 up, 1 down"),
+    ],
+)
+def test_a_replay_refuses_what_is_not_a_joint_action(actions: list, needle: str) -> None:
+    with pytest.raises(CoadaptError, match=needle):
+        render.rollout_states(core.make_params(), actions, KEY)

@@ -221,9 +221,13 @@ def test_malformed_settings_are_named(build, needle: str) -> None:
         build()
 
 
-def test_settings_take_numpy_and_jax_scalars() -> None:
+def test_settings_take_numpy_and_jax_scalars_and_traced_rewards() -> None:
     params = core.make_params(max_steps=np.int64(7), resource_reward=jnp.float32(3.0))
     assert params.max_steps == 7 and float(params.resource_reward) == 3.0
+    assert core.make_params(max_steps=25.0).max_steps == 25  # a float that is a whole number
+    # Rewards are data: params built under vmap (one reward per env) are never refused.
+    rewards = jax.vmap(lambda r: core.make_params(resource_reward=r).resource_reward)
+    assert np.asarray(rewards(jnp.array([1.0, 2.0]))).tolist() == [1.0, 2.0]
 
 
 @pytest.mark.parametrize("seed", [1.5, "3", -1, True])

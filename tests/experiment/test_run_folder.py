@@ -351,16 +351,23 @@ def test_write_outputs_is_a_function_of_the_results(
 def _fake_checkpoint(
     out: Path, config: object, algorithm: str, seeds: list[int], done: int
 ) -> None:
+    import jax
+
+    from coadapt.experiment.config import state_template
+
+    # A state of the trainer's shapes (zeros): resume checks every leaf against it.
+    template = state_template(config, algorithm, seeds)[1]  # type: ignore[arg-type]
+    leaves = [np.zeros(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(template)]
     meta = {
         "fingerprint": checkpoints.config_fingerprint(config),  # type: ignore[arg-type]
         "algorithm": algorithm,
         "seeds": seeds,
         "episodes_done": done,
-        "n_leaves": 0,
+        "n_leaves": len(leaves),
     }
     path = checkpoints.shard_checkpoint_path(out / "checkpoints", algorithm, seeds)
     # Its metrics inline, as a forked or resumed shard's first save holds them.
-    checkpoints.save_checkpoint(path, meta, [], {"loss": np.zeros((done, len(seeds)))})
+    checkpoints.save_checkpoint(path, meta, leaves, {"loss": np.zeros((done, len(seeds)))})
 
 
 def test_resume_keeps_the_seed_sharding_of_the_checkpoints(tmp_path: Path) -> None:

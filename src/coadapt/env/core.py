@@ -75,18 +75,32 @@ class EnvState:
 MAX_STEPS = 2**31 - 1
 
 
-def _whole(value: Any, name: str) -> int:
-    """``value`` as an int: never a float cut short (2.5 steps) or a bool."""
+def integer_value(value: Any) -> int | None:
+    """``value`` as a Python int where it is an integer (Python, NumPy or a concrete JAX
+    scalar), else None: never a bool, never a float cut short."""
+    if isinstance(value, bool):
+        return None
     try:
-        if isinstance(value, bool):
-            raise TypeError
         return operator.index(value)
     except TypeError:
-        raise CoadaptError(f"{name} must be a whole number, got {value!r}") from None
+        return None
 
 
-def _finite(value: Any, name: str) -> float:
-    """``value`` as a finite float: a NaN reward would make every return NaN."""
+def _whole(value: Any, name: str) -> int:
+    """``value`` as an int: an integer, or a float that is one (25.0), never 2.5 cut short."""
+    whole = integer_value(value)
+    if whole is None and isinstance(value, float) and value.is_integer():
+        whole = int(value)
+    if whole is None:
+        raise CoadaptError(f"{name} must be a whole number, got {value!r}")
+    return whole
+
+
+def _finite(value: Any, name: str) -> None:
+    """Refuse a value that is not a finite number: a NaN reward would make every return NaN.
+    A traced value (params built under jit or vmap) is data, checked by nobody."""
+    if isinstance(value, jax.core.Tracer):
+        return
     try:
         if isinstance(value, str | bytes | bool):
             raise TypeError
@@ -95,7 +109,6 @@ def _finite(value: Any, name: str) -> float:
         number = math.nan
     if not math.isfinite(number):
         raise CoadaptError(f"{name} must be a finite number, got {value!r}")
-    return number
 
 
 def make_params(
@@ -161,8 +174,9 @@ def _joint_actions(actions: Any, n_agents: int) -> jax.Array:
             f"actions have dtype {joint.dtype}; give integers 0 up, 1 down, 2 left, 3 right or "
             "4 idle"
         )
-    joint = joint.astype(jnp.int32)
-    return jnp.where((joint >= 0) & (joint < rules.N_ACTIONS), joint, rules.IDLE)
+    # Compared before the cast: an int64 2**32 + 3 would wrap to 3, a move.
+    valid = (joint >= 0) & (joint < rules.N_ACTIONS)
+    return jnp.where(valid, joint, rules.IDLE).astype(jnp.int32)
 
 
 def step(

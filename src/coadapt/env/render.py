@@ -153,11 +153,16 @@ def render_rgb(params: core.EnvParams, state: core.EnvState, cell_px: int = 48) 
 def _joint_actions(actions_seq: Any, n_agents: int) -> np.ndarray:
     """``actions_seq`` as a ``(T, n_agents)`` int32 array, with errors for bad input."""
     try:
-        array = np.asarray(actions_seq, dtype=np.int64)
+        array = np.asarray(actions_seq)
     except (TypeError, ValueError) as error:
         raise CoadaptError(
             f"actions must be a list of joint actions of {n_agents} integers 0..4: {error}"
         ) from None
+    if array.size and array.dtype.kind not in "iu":  # a float is never cut to a move
+        raise CoadaptError(
+            f"actions must be a list of joint actions of {n_agents} integers 0..4; got "
+            f"{array.dtype} values"
+        )
     if array.size == 0:
         return np.zeros((0, n_agents), np.int32)
     if array.ndim != 2 or array.shape[1] != n_agents:

@@ -12,7 +12,6 @@ gymnasium import coadapt, which registers the ids) and ``env_args.time_limit=25`
 
 from __future__ import annotations
 
-import operator
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -117,13 +116,8 @@ def _seed_key(seed: int | None) -> jax.Array:
     folded in, so that seeds ``s`` and ``s + 2**32`` differ (a seed below 2**32 keeps its key)."""
     if seed is None:
         seed = int(np.random.SeedSequence().generate_state(1)[0])
-    try:
-        if isinstance(seed, bool):
-            raise TypeError
-        value = operator.index(seed)
-    except TypeError:
-        raise CoadaptError(f"seed must be a non-negative integer or None, got {seed!r}") from None
-    if value < 0:
+    value = core.integer_value(seed)
+    if value is None or value < 0:
         raise CoadaptError(f"seed must be a non-negative integer or None, got {seed!r}")
     key = jax.random.key(value & 0xFFFFFFFF)
     high = value >> 32
@@ -135,11 +129,8 @@ def _seed_key(seed: int | None) -> jax.Array:
 
 def _check_action(agent: Any, action: Any) -> int:
     """An action as a Python int in 0..4, or a CoadaptError naming the agent and the value."""
-    try:
-        value = operator.index(action)
-    except TypeError:
-        value = None
-    if value is None or isinstance(action, bool) or not 0 <= value < rules.N_ACTIONS:
+    value = core.integer_value(action)
+    if value is None or not 0 <= value < rules.N_ACTIONS:
         raise CoadaptError(
             f"action {action!r} for {agent} is not valid; "
             "use an integer 0 up, 1 down, 2 left, 3 right or 4 idle"

@@ -189,6 +189,16 @@ def load_checkpoint(
     return meta, leaves, metrics
 
 
+def check_algorithm(meta: Mapping[str, Any], algorithm: str, path: Path, *, fix: str) -> None:
+    """Refuse ``path`` unless it holds ``algorithm``: a base algorithm and its CA- variant share
+    one config (so one fingerprint), and a checkpoint copied across their folders passes that."""
+    if meta.get("algorithm") != algorithm:
+        raise CoadaptError(
+            f"checkpoint {str(path)!r} holds {meta.get('algorithm')}, not {algorithm}: it was "
+            f"copied or renamed; {fix}"
+        )
+
+
 def check_leaves(path: Path, saved: Sequence[np.ndarray], template: Any, *, fix: str) -> None:
     """Refuse ``path`` unless its leaves have ``template``'s count and shapes."""
     import jax

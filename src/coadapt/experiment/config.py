@@ -380,6 +380,14 @@ def paper_departures(config: ExperimentConfig) -> list[tuple[str, str, str, str]
     return rows
 
 
+def state_template(config: ExperimentConfig, algorithm: str, seeds: list[int]) -> tuple:
+    """``(trainer, jax.eval_shape of its state for seeds)``: what a checkpoint must match."""
+    import jax
+
+    trainer = make_trainer(config, algorithm)
+    return trainer, jax.eval_shape(lambda: trainer.init_batch(seeds))
+
+
 def make_trainer(config: ExperimentConfig, algorithm: str) -> Any:
     """The one bridge from a config to the config-free ``coadapt.learn.trainer.Trainer``."""
     import jax.numpy as jnp

@@ -12,7 +12,9 @@ import numpy as np
 
 from coadapt.errors import CoadaptError
 from coadapt.experiment.checkpoints import (
+    check_algorithm,
     check_fingerprint,
+    check_leaves,
     existing_shards,
     is_params_snapshot,
     load_checkpoint,
@@ -20,7 +22,7 @@ from coadapt.experiment.checkpoints import (
     metrics_chunk_owner,
     snapshot_path,
 )
-from coadapt.experiment.config import ExperimentConfig
+from coadapt.experiment.config import ExperimentConfig, state_template
 from coadapt.experiment.provenance import read_run_config
 from coadapt.experiment.schedule import host_schedule
 from coadapt.experiment.shards import shard_name
@@ -43,15 +45,6 @@ class Policy:
 
         index = self.seeds.index(seed)
         return jax.tree_util.tree_map(lambda x: x[index], self.params)
-
-
-def _state_structure(config: ExperimentConfig, algorithm: str, seeds: list[int]) -> Any:
-    import jax
-
-    from coadapt.experiment.config import make_trainer
-
-    trainer = make_trainer(config, algorithm)
-    return trainer, jax.eval_shape(lambda: trainer.init_batch(seeds))
 
 
 def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None = None) -> Policy:
@@ -87,21 +80,14 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
         fix="pass a checkpoint of this run folder (or restore its config.toml, if edited)",
     )
     name = str(meta["algorithm"])
-    if algorithm is not None and name != algorithm:
-        raise CoadaptError(
-            f"checkpoint {str(path)!r} holds {name}, not {algorithm}: it was copied or renamed; "
-            "restore it, or retrain the run (--force)"
-        )
+    retrain = "restore it, or retrain the run (--force)"
+    if algorithm is not None:
+        check_algorithm(meta, algorithm, path, fix=retrain)
     seeds = [int(s) for s in meta["seeds"]]
-    _, structure = _state_structure(config, name, seeds)
+    _, structure = state_template(config, name, seeds)
     target = structure.params if is_snapshot else structure
     treedef = jax.tree_util.tree_structure(target)
-    shapes = [x.shape for x in jax.tree_util.tree_leaves(target)]
-    if len(leaves) != len(shapes) or any(a.shape != b for a, b in zip(leaves, shapes, strict=True)):
-        raise CoadaptError(
-            f"checkpoint {str(path)!r} does not match this run's trainer (an array's shape was "
-            "altered); restore it, or retrain the run (--force)"
-        )
+    check_leaves(path, leaves, target, fix=retrain)
     tree = jax.tree_util.tree_unflatten(treedef, [np.asarray(x) for x in leaves])
     params = tree if is_snapshot else tree.params
     return Policy(name, seeds, params, int(meta["episodes_done"]), path)

@@ -10,6 +10,7 @@ from pathlib import Path
 from coadapt.errors import CoadaptError, RunFolderError, os_error_message
 from coadapt.experiment.checkpoints import (
     START_OVER,
+    check_algorithm,
     check_fingerprint,
     check_leaves,
     config_fingerprint,
@@ -120,14 +121,11 @@ def resume_point(
                 f"the checkpoints in {str(root)!r} do not split the seeds {seeds[0]}..{seeds[-1]} "
                 "into shards of one run; use --force to start over"
             )
-    import jax
-
-    from coadapt.experiment.config import make_trainer
+    from coadapt.experiment.config import state_template
 
     fingerprint = config_fingerprint(config)
     done: dict[tuple[str, tuple[int, ...]], int] = {}
     for algorithm, shards in found.items():
-        trainer = make_trainer(config, algorithm) if shards else None
         for (first, last), path in shards.items():
             meta = read_meta(path)  # refuses a corrupt file clearly
             check_fingerprint(meta, fingerprint, path)
@@ -138,17 +136,12 @@ def resume_point(
                     f"checkpoint {str(path)!r} holds seeds {shard_name(meta['seeds'])}, not the "
                     f"seeds its name says: {moved}"
                 )
-            if meta.get("algorithm") != algorithm:  # one config: VDN's and CA-VDN's match
-                raise CoadaptError(
-                    f"checkpoint {str(path)!r} holds {meta.get('algorithm')}, not {algorithm}: "
-                    f"{moved}"
-                )
+            check_algorithm(meta, algorithm, path, fix="restore it, or use --force to start over")
             # Then all of it, metrics chunks included, and its shapes: a torn chunk or an
             # altered array is refused before anything starts (a finished shard's outputs are
             # rewritten from it), not by a worker or `evaluate` later.
             _, saved, _ = load_checkpoint(path)
-            template = jax.eval_shape(lambda t=trainer, s=seeds: t.init_batch(s))
-            check_leaves(path, saved, template, fix=START_OVER)
+            check_leaves(path, saved, state_template(config, algorithm, seeds)[1], fix=START_OVER)
             done[(algorithm, tuple(meta["seeds"]))] = int(meta["episodes_done"])
     return workers, done
 
