@@ -294,6 +294,18 @@ def test_cli_dry_run_checks_every_option_and_the_out_folder(tmp_path, monkeypatc
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
 
 
+def test_options_an_engine_cannot_honour_are_refused_by_the_library_too(tmp_path, tiny_sweep_file):
+    from coadapt.experiment.ray_engine import RayEngine
+    from coadapt.experiment.run import run_experiment
+
+    sweep = expand(tiny_sweep_file.read_text())
+    with pytest.raises(CoadaptError, match="--keep-checkpoints needs --engine local"):
+        run_sweep(sweep, tmp_path / "s", RayEngine(), keep_checkpoints=True)
+    with pytest.raises(CoadaptError, match="--retries is the local engine's; on --engine ray"):
+        run_experiment(sweep.cells[0].config, tmp_path / "r", engine=RayEngine(), retries=1)
+    assert list(tmp_path.iterdir()) == []  # neither started nor wrote anything
+
+
 def test_missing_ray_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(CoadaptError, match=r"pip install 'coadapt\[ray\]'"):

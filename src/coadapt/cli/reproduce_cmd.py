@@ -138,11 +138,6 @@ def run_and_report(
 
     _positive(workers, "--workers")
     _positive(retries, "--retries", 0)
-    if retries and engine != "local":
-        raise CoadaptError(
-            "--retries is the local engine's; on --engine ray a shard whose worker died is "
-            "rerun by Ray (--max-retries)"
-        )
     runner = None
     if engine == "local" and address is None:
         # run_experiment builds this engine itself (in the driver's process for one shard).

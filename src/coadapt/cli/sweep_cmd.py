@@ -84,7 +84,13 @@ def sweep_command(
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
     from coadapt.experiment.engines import make_engine
-    from coadapt.experiment.sweep import check_out, default_out, load_sweep, run_sweep
+    from coadapt.experiment.sweep import (
+        check_keep_checkpoints,
+        check_out,
+        default_out,
+        load_sweep,
+        run_sweep,
+    )
     from coadapt.report.format import format_duration
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
@@ -99,12 +105,8 @@ def sweep_command(
         max_retries=max_retries,
         connect_timeout=connect_timeout,
     )
-    if keep_checkpoints and not runner.shares_disk:
-        raise CoadaptError(
-            f"--keep-checkpoints needs --engine local (--engine {engine}'s tasks may run on "
-            "other machines and write no checkpoints here); drop it, or run the sweep locally"
-        )
     if dry_run:
+        check_keep_checkpoints(runner, keep_checkpoints)
         # --out too: not a file, another kind of folder, or another sweep (this sweep's own
         # folder is fine: listing it is what a --resume would need).
         check_out(root, sweep, resume=True)

@@ -12,6 +12,7 @@ import os
 import time
 from pathlib import Path
 
+from coadapt.errors import CoadaptError
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.engines import Engine, LocalEngine, ShardJob, ShardOutcome, plan_jobs
 from coadapt.experiment.manifest import lock_run_folder, record, undo_created
@@ -50,6 +51,12 @@ def run_experiment(
     The folder is locked for the whole run (:mod:`~.manifest`): a second writer is refused.
     """
     out = Path(out_dir)
+    if retries and engine is not None:
+        # Only the local engine built here reruns a dead worker's shards; never ignored.
+        raise CoadaptError(
+            f"--retries is the local engine's; on --engine {engine.name} a shard whose worker "
+            "died is rerun by the engine itself (Ray: --max-retries)"
+        )
     # Every check that needs no lock comes first: a refused run writes nothing.
     check_out_dir(out, config, resume, force, dry=True)
     n_workers = effective_workers(config, workers)

@@ -30,6 +30,7 @@ Modules: :mod:`.spec` (the file, its cells and shards), :mod:`.keys` (dotted key
 
 from coadapt.experiment.sweep.run import (
     SweepSummary,
+    check_keep_checkpoints,
     check_out,
     default_out,
     run_sweep,
@@ -43,6 +44,7 @@ __all__ = [
     "Shard",
     "Sweep",
     "SweepSummary",
+    "check_keep_checkpoints",
     "check_out",
     "default_out",
     "load_sweep",

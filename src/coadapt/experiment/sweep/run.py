@@ -74,6 +74,15 @@ def write_cell(root: Path, sweep: Sweep, cell: Cell, index: SweepIndex) -> None:
 SWEEP_FOLDER = FolderKind("sweep", INDEX_JSON)
 
 
+def check_keep_checkpoints(engine: Engine, keep_checkpoints: bool) -> None:
+    """Checkpoints are kept only where the engine's workers write to this machine's disk."""
+    if keep_checkpoints and not engine.shares_disk:
+        raise CoadaptError(
+            f"--keep-checkpoints needs --engine local (--engine {engine.name}'s tasks may run "
+            "on other machines and write no checkpoints here); drop it, or run the sweep locally"
+        )
+
+
 def check_out(root: Path, sweep: Sweep, resume: bool) -> dict[str, Any] | None:
     """Refuse to mix sweeps in one folder; return the previous index when resuming."""
     if not guard_out_dir(root, SWEEP_FOLDER, resume=resume):
@@ -134,6 +143,7 @@ def run_sweep(
     from coadapt.experiment.engines import ShardJob, ShardOutcome
 
     root = Path(out)
+    check_keep_checkpoints(engine, keep_checkpoints)
     check_out(root, sweep, resume)  # refused before the engine starts: nothing written
     engine.start()
     lock = None
