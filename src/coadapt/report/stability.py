@@ -31,9 +31,7 @@ def stability_per_run(
     ``tests``, and ``false_alarms``: trigger firings at episodes ``< end``."""
     if not start < end:
         raise CoadaptError(f"stability: need start < end, got {start} and {end}")
-    wide = wide_test_rewards(metrics)
-    episodes = wide.index.get_level_values("episode")
-    team = wide.loc[(episodes >= start) & (episodes < end), TEAM]
+    team = _phase_team(metrics, start, end)
     if team.empty:
         raise CoadaptError(
             f"stability: no greedy tests between episodes {start} and {end}; train longer"
@@ -53,9 +51,11 @@ def stability_per_run(
     return out.reset_index()
 
 
-def _has_tests(metrics: pd.DataFrame, start: int, end: int) -> bool:
-    inside = metrics["episode"].between(start, end - 1) & metrics["test_reward"].notna()
-    return bool(inside.any())
+def _phase_team(metrics: pd.DataFrame, start: int, end: int) -> pd.Series:
+    """The team's greedy test returns at episodes ``start <= e < end``."""
+    wide = wide_test_rewards(metrics)
+    episodes = wide.index.get_level_values("episode")
+    return wide.loc[(episodes >= start) & (episodes < end), TEAM]
 
 
 def stability_summary(per_run: pd.DataFrame) -> pd.DataFrame:
@@ -102,7 +102,7 @@ def fidelity_verdicts(
     if optimum_team is None:
         claim = "Before the malfunction, the learners hold the exact optimum"
         verdicts.append(Verdict(claim, None, "the exact optimum is unknown for this config"))
-    elif not _has_tests(metrics, start, end):
+    elif _phase_team(metrics, start, end).empty:
         # A config whose greedy tests all fall outside the phase (a ``test_every`` longer than
         # it): no evidence either way, said so, rather than a run refused after training.
         claim = "Before the malfunction, the learners hold the exact optimum"

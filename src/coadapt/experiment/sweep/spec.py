@@ -112,8 +112,7 @@ class Sweep:
 
 
 #: A cell's folder name is one path part (at most 100 bytes, ``config_checks``); a longer name
-#: keeps this many bytes of its start and a digest of the whole, leaving room for the ``-N``
-#: that tells apart cells whose names are equal.
+#: keeps this many bytes of its start and a digest of the whole.
 CELL_ID_KEPT = 87
 
 
@@ -309,10 +308,11 @@ def parse_sweep(
                 ):
                     value = f"v{grid[key].index(value) + 1}"
                 parts.append(f"{short}={slug(value)}")
-            cell_id = shorten_cell_id("__".join(parts) or "default")
+            full = "__".join(parts) or "default"
+            cell_id = shorten_cell_id(full)
             unique, n = cell_id, 2
-            while unique in used:
-                unique, n = f"{cell_id}-{n}", n + 1
+            while unique in used:  # shortened again where "-N" takes it past 100 bytes
+                unique, n = shorten_cell_id(f"{full}-{n}"), n + 1
             used.add(unique)
             config = cell_config(
                 base_values, base_flat, overrides, algorithms_axis, name, unique, label
