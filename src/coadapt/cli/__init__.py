@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import re
 import sys
+from collections.abc import Callable
 
 import typer
 
@@ -46,27 +47,57 @@ def fail(message: str) -> None:
     raise SystemExit(2)
 
 
+#: JAX's variables that a run commonly sets, each read here as JAX reads it (``None``: any
+#: text; a backend JAX_PLATFORMS lacks is refused at the first JAX op, below).
+_TRUTH = ("y", "yes", "t", "true", "on", "1", "n", "no", "f", "false", "off", "0")
+_JAX_READERS: dict[str, Callable[[str], object] | None] = {
+    "JAX_PLATFORMS": None,
+    "JAX_COMPILATION_CACHE_DIR": None,
+    "JAX_COMPILATION_CACHE_MAX_SIZE": int,
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": float,
+    "JAX_ENABLE_X64": lambda text: _TRUTH.index(text.lower()),
+}
+
+
 def check_jax_environment(user_set: list[str]) -> None:
     """JAX reads its ``JAX_*`` environment variables as it is imported, and refuses a bad one
     with a ``ValueError`` wherever that first import happens (inside a config check, it would
-    read as that key's error). So where the user set any (``user_set``: not those
-    :func:`jax_cache.enable` sets), import JAX here and name the variable. Without, a command
-    that needs no JAX (``--help``) starts in a fifth of a second, not a second and a half."""
-    if "jax" in sys.modules or not user_set:
-        return
-    try:
-        import jax  # noqa: F401
-    except ValueError as exc:  # JAX's two forms: a typed flag's, a boolean's
-        flag = re.search(r'Invalid value "(.*)" for JAX flag (\w+)', str(exc))
-        truth = re.search(r"invalid truth value '(.*)' for environment '(\w+)'", str(exc))
-        found = flag or truth
-        if found is None:
-            raise CoadaptError(f"JAX refused its environment ({exc}); fix or unset it") from None
-        value, name = found.groups()
+    read as that key's error). So the variables the user set (``user_set``: not those
+    :func:`jax_cache.enable` sets) are checked here, and named: the common ones read as JAX
+    reads them, any other by importing JAX now. (Importing JAX costs a command that needs none,
+    ``--help``, a second.)"""
+    bad: tuple[str, str] | None = None
+    for name in user_set:
+        reader = _JAX_READERS.get(name, _import_jax)
+        try:
+            if reader is not None:
+                reader(os.environ[name])
+        except ValueError as exc:
+            bad = (name, os.environ[name]) if reader is not _import_jax else _jax_flag(exc)
+            break
+    if bad is not None:
+        name, value = bad
         raise CoadaptError(
-            f"the environment variable {name.upper()}={value!r} is not a value JAX takes; fix "
-            "it or unset it"
-        ) from None
+            f"the environment variable {name}={value!r} is not a value JAX takes; fix it or "
+            "unset it"
+        )
+
+
+def _import_jax(_: str) -> None:
+    if "jax" not in sys.modules:
+        import jax  # noqa: F401
+
+
+def _jax_flag(exc: ValueError) -> tuple[str, str]:
+    """The variable and value in JAX's own refusal (its two forms: a typed flag's, a
+    boolean's)."""
+    flag = re.search(r'Invalid value "(.*)" for JAX flag (\w+)', str(exc))
+    truth = re.search(r"invalid truth value '(.*)' for environment '(\w+)'", str(exc))
+    found = flag or truth
+    if found is None:
+        raise CoadaptError(f"JAX refused its environment ({exc}); fix or unset it") from None
+    value, name = found.groups()
+    return name.upper(), value
 
 
 def main() -> None:
