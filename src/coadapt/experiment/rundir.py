@@ -130,13 +130,13 @@ def resume_point(
             meta = read_meta(path)  # refuses a corrupt file clearly
             check_fingerprint(meta, fingerprint, path)
             seeds = list(range(first, last + 1))
-            moved = "it was copied or renamed; restore it, or use --force to start over"
+            restore = "restore it, or use --force to start over"
             if [int(s) for s in meta["seeds"]] != seeds:
                 raise CoadaptError(
                     f"checkpoint {str(path)!r} holds seeds {shard_name(meta['seeds'])}, not the "
-                    f"seeds its name says: {moved}"
+                    f"seeds its name says: it was copied or renamed; {restore}"
                 )
-            check_algorithm(meta, algorithm, path, fix="restore it, or use --force to start over")
+            check_algorithm(meta, algorithm, path, fix=restore)
             # Then all of it, metrics chunks included, and its shapes: a torn chunk or an
             # altered array is refused before anything starts (a finished shard's outputs are
             # rewritten from it), not by a worker or `evaluate` later.

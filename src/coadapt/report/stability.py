@@ -36,6 +36,11 @@ def stability_per_run(
         raise CoadaptError(
             f"stability: no greedy tests between episodes {start} and {end}; train longer"
         )
+    return _per_run(metrics, team, optimum_team, end)
+
+
+def _per_run(metrics: pd.DataFrame, team: pd.Series, optimum_team: float, end: int) -> pd.DataFrame:
+    """:func:`stability_per_run` from the phase's team test returns (:func:`_phase_team`)."""
     hit = (team - optimum_team).abs() < OPTIMUM_TOLERANCE
     grouped = pd.DataFrame({"hit": hit, "team": team}).groupby(level=["algorithm", "seed"])
     out = pd.DataFrame(
@@ -102,7 +107,7 @@ def fidelity_verdicts(
     if optimum_team is None:
         claim = "Before the malfunction, the learners hold the exact optimum"
         verdicts.append(Verdict(claim, None, "the exact optimum is unknown for this config"))
-    elif _phase_team(metrics, start, end).empty:
+    elif (team := _phase_team(metrics, start, end)).empty:
         # A config whose greedy tests all fall outside the phase (a ``test_every`` longer than
         # it): no evidence either way, said so, rather than a run refused after training.
         claim = "Before the malfunction, the learners hold the exact optimum"
@@ -110,7 +115,7 @@ def fidelity_verdicts(
             Verdict(claim, None, f"no greedy test falls in episodes {start:,}-{end - 1:,}")
         )
     else:
-        runs = stability_per_run(metrics, optimum_team, start, end)
+        runs = _per_run(metrics, team, optimum_team, end)  # the phase's tests, pivoted once
         for algorithm in algorithms:
             mine = runs[runs["algorithm"] == algorithm]
             share, worst = float(mine["optimal_share"].mean()), float(mine["optimal_share"].min())
