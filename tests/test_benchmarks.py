@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -62,3 +64,33 @@ def test_op_profile_names_each_part_of_algorithm_one():
     calls = [n for *_, op_name, n in result["by_op"] if "td_loss" in op_name]
     assert max(calls) == updates, calls
     assert result["wall_ms"] > 0.0
+
+
+def test_episode_profile_reads_a_finished_runs_shard_checkpoint(tiny_run, tmp_path):
+    """``profile_episode.py --checkpoint``: the trained state, checked as ``--resume`` checks
+    it, and refused for a checkpoint of another run's config."""
+    import shutil
+
+    import jax
+    import pytest
+
+    from coadapt.errors import CoadaptError
+    from coadapt.experiment.checkpoints import load_checkpoint
+    from coadapt.experiment.provenance import read_run_config
+
+    profile_episode = _benchmark("profile_episode")
+    path = tiny_run / "checkpoints" / "ca-vdn" / "seeds-1-1.npz"
+    trainer, state, done = profile_episode.trained_state(path)
+    meta, leaves, _ = load_checkpoint(path)
+    assert done == meta["episodes_done"] == read_run_config(tiny_run).episodes
+    assert [int(s) for s in meta["seeds"]] == [1] and state.key.shape[0] == 1
+    for restored, saved in zip(jax.tree_util.tree_leaves(state), leaves, strict=True):
+        np.testing.assert_array_equal(np.asarray(restored), saved)
+
+    other = tmp_path / "other"
+    shutil.copytree(tiny_run / "checkpoints", other / "checkpoints")
+    text = (tiny_run / "config.toml").read_text()
+    assert "lr = 0.001" in text
+    (other / "config.toml").write_text(text.replace("lr = 0.001", "lr = 0.002", 1))
+    with pytest.raises(CoadaptError, match="shard checkpoint of"):
+        profile_episode.trained_state(other / "checkpoints" / "ca-vdn" / path.name)
