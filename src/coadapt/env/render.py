@@ -150,7 +150,7 @@ def render_rgb(params: core.EnvParams, state: core.EnvState, cell_px: int = 48) 
     return np.asarray(image, dtype=np.uint8)
 
 
-def _joint_actions(actions_seq: Any, n_agents: int) -> np.ndarray:
+def _action_plan(actions_seq: Any, n_agents: int) -> np.ndarray:
     """``actions_seq`` as a ``(T, n_agents)`` int32 array, with errors for bad input."""
     try:
         array = np.asarray(actions_seq)
@@ -180,7 +180,7 @@ def rollout_states(params: core.EnvParams, actions_seq: Any, key: jax.Array) -> 
 
     A replay of the plan through the one rollout (:func:`coadapt.env.rollout.rollout`).
     """
-    joint = _joint_actions(actions_seq, params.n_agents)[: params.max_steps]
+    joint = _action_plan(actions_seq, params.n_agents)[: params.max_steps]
     # Padded to the episode's length, so one compilation serves plans of every length.
     padded = np.full((params.max_steps, params.n_agents), rules.IDLE, np.int32)
     padded[: len(joint)] = joint
