@@ -61,7 +61,8 @@ def main() -> None:
         hit = [agent_index(m["agent"], n_agents) for m in config["malfunctions"]]
         values = returns.to_numpy()
         fires = sorted(int(e) for e in g[g.trigger_fired].episode.unique())
-        exact_until = fires[0] if fires else len(values)
+        # The firing episode's own return is one the trigger saw: exact through it.
+        exact_until = fires[0] + 1 if fires else len(values)
         drops = windowed_drops(values[:exact_until], rearm, window, reference)
         eps, d = drops[:, 0].astype(int), drops[:, 1:]
         before = d[eps < malfunction]
