@@ -383,3 +383,25 @@ def test_the_trigger_defaults_are_the_configs() -> None:
     assert defaulted == {"z", "name_fraction", "mode"}
     for name in defaulted:
         assert fields[name].default == getattr(config, name), name
+
+
+def test_the_shipped_defaults_fire_after_the_delay_the_docs_predict() -> None:
+    """docs/adaptation.md's table for the defaults (100/300/12; studies/trigger_delays.py):
+    a drop of 26 fires about ceil(window * threshold / 26) - 1 = 46 episodes after it starts,
+    and a drop of 11, below the threshold, never fires."""
+    from coadapt.experiment.config import TriggerConfig
+
+    config = TriggerConfig()
+    shipped = MalfunctionTrigger(
+        window=config.window, reference_window=config.reference_window, threshold=config.threshold
+    )
+    start = 2 * shipped.buffer_length
+    predicted = math.ceil(shipped.window * shipped.threshold / 26.0) - 1
+    for seed in range(2):
+        returns = healthy_returns(seed, start + 2 * shipped.window)
+        dropped = returns.copy()
+        dropped[start:, 3] -= 26.0
+        times = firings(run(shipped, jnp.asarray(dropped))[1])
+        assert len(times) == 1 and abs(times[0] - start - predicted) <= 4, (times, predicted)
+        returns[start:, 3] -= 11.0
+        assert not bool(run(shipped, jnp.asarray(returns))[1].any())
