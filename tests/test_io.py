@@ -97,3 +97,59 @@ def test_a_write_onto_a_folder_names_the_folder_not_a_temp_file(tmp_path: Path) 
         atomic_write_text(tmp_path / "evaluation.csv", "x")
     assert info.value.filename == str(tmp_path / "evaluation.csv")
     assert [p.name for p in tmp_path.iterdir()] == ["evaluation.csv"]
+
+
+FILE_SIZE_LIMIT = """
+import resource, sys
+from pathlib import Path
+from coadapt import io
+from coadapt.errors import os_error_message
+target = Path(sys.argv[1]) / "metrics.npz"
+target.write_bytes(b"old")
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+try:
+    io.atomic_write_bytes(target, b"x" * 100_000)
+except OSError as exc:
+    print(exc.filename == str(target), target.read_bytes() == b"old")
+    print(os_error_message(exc))
+"""
+
+
+def test_a_file_size_limit_names_the_file_and_the_fix(tmp_path: Path) -> None:
+    """A real ``ulimit -f``: the failing write names no file; the error names the target (not
+    the temp file), the message gives a fix, the old file stays and no temp file is left.
+    (Python ignores SIGXFSZ, so the write fails with EFBIG.) Its own process: the limit
+    applies to every later write."""
+    import subprocess
+    import sys
+
+    result = subprocess.run(
+        [sys.executable, "-c", FILE_SIZE_LIMIT, str(tmp_path)],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    named_and_kept, message = result.stdout.splitlines()
+    assert named_and_kept == "True True"
+    assert message.startswith(f"{str(tmp_path / 'metrics.npz')!r}: file too large")
+    assert "ulimit -f" in message and "--resume" in message
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.npz"]
+
+
+def test_a_full_disk_during_the_write_names_the_target(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    from coadapt.errors import os_error_message
+
+    def full(handle: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")  # as write() raises it
+
+    with pytest.raises(OSError) as info:
+        io.atomic_write(tmp_path / "report.html", full)
+    assert info.value.filename == str(tmp_path / "report.html")
+    assert os_error_message(info.value) == (
+        f"{str(tmp_path / 'report.html')!r}: the disk is full; free some space, then rerun "
+        "(with --resume for a run)"
+    )
+    assert list(tmp_path.iterdir()) == []

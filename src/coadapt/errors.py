@@ -62,6 +62,13 @@ def os_error_message(exc: OSError | UnicodeError, what: str | None = None) -> st
         fix = "a name in this path is too long; choose a shorter one"
     elif code == errno.ENOSPC:
         fix = "the disk is full; free some space, then rerun (with --resume for a run)"
+    elif code == errno.EFBIG:
+        fix = (
+            "file too large for this process's file-size limit (ulimit -f) or the file "
+            "system; raise the limit or write elsewhere, then rerun (with --resume for a run)"
+        )
+    elif code == errno.EDQUOT:
+        fix = "the disk quota is used up; free some space, then rerun (with --resume for a run)"
     else:
         fix = f"{exc.strerror or type(exc).__name__}"
     return f"{path}: {fix}"

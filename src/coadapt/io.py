@@ -58,9 +58,13 @@ def atomic_write(
             os.unlink(tmp_name)
         else:
             os.replace(tmp_name, target)
-    except BaseException:
+    except BaseException as exc:
         # Never leave the temp file behind, whatever went wrong.
         Path(tmp_name).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno is not None and exc.filename in (None, tmp_name):
+            # A write, flush or fsync names no file (a full disk, a file-size limit), and a
+            # failed rename names the temp file: name the file the caller asked for.
+            raise type(exc)(exc.errno, exc.strerror, str(target)) from None
         raise
     return target
 

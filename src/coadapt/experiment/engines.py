@@ -40,7 +40,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from coadapt.errors import CoadaptError, ShardFailed
+from coadapt.errors import CoadaptError, ShardFailed, os_error_message
 from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 from coadapt.experiment.shards import SINGLE_THREAD_XLA, Progress, worker_count
 from coadapt.experiment.worker_events import exit_with_parent, progress_queue, reporter
@@ -190,6 +190,10 @@ def _execute_reporting(job: ShardJob, events: Any) -> ShardOutcome:
 
 
 def error_text(exc: BaseException) -> str:
+    """A failed shard's error as one line (a file-system error as the CLI words it: the file
+    and a fix)."""
+    if isinstance(exc, (OSError, UnicodeError)):
+        return os_error_message(exc)
     lines = [line for line in str(exc).strip().splitlines() if line.strip()]
     return f"{type(exc).__name__}: {lines[-1] if lines else ''}".strip()
 
