@@ -153,3 +153,15 @@ def test_a_full_disk_during_the_write_names_the_target(
         "(with --resume for a run)"
     )
     assert list(tmp_path.iterdir()) == []
+
+
+def test_remove_temp_files_takes_only_the_writers_temp_files(tmp_path: Path) -> None:
+    kept = [tmp_path / "seeds-0-1.npz", tmp_path / "notes.tmp", tmp_path / ".x.short.tmp"]
+    for path in kept:
+        path.write_bytes(b"")
+    (tmp_path / "vdn").mkdir()
+    torn = [tmp_path / ".seeds-0-1.npz.abc_1234.tmp", tmp_path / "vdn" / ".a.npz.zzzzzzzz.tmp"]
+    for path in torn:
+        path.write_bytes(b"half")
+    assert sorted(io.remove_temp_files(tmp_path)) == sorted(torn)
+    assert sorted(tmp_path.rglob("*")) == sorted([*kept, tmp_path / "vdn"])

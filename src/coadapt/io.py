@@ -11,6 +11,7 @@ import errno
 import io
 import json
 import os
+import re
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -29,6 +30,9 @@ def _current_umask() -> int:
 
 
 _UMASK = _current_umask()
+
+#: :func:`atomic_write`'s temp files: ``.<target's name>.<mkstemp's 8 characters>.tmp``.
+TEMP_FILE = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
 
 
 def atomic_write(
@@ -67,6 +71,20 @@ def atomic_write(
             raise type(exc)(exc.errno, exc.strerror, str(target)) from None
         raise
     return target
+
+
+def remove_temp_files(folder: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temp files under ``folder`` (recursively) that a writer stopped mid-write
+    left there: SIGTERM or SIGKILL give it no time to clean up. Only for a folder the caller
+    holds (a run's, under its lock), where no write is in flight. Returns what it deleted."""
+    removed = []
+    for root, _, files in os.walk(folder):
+        for name in files:
+            if TEMP_FILE.match(name):
+                path = Path(root) / name
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:

@@ -276,9 +276,14 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(
                 proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     assert not (out / "metrics.parquet").exists()  # it really died mid-run
+    # What a worker killed mid-write leaves (whether this kill hit one is chance): the resume
+    # removes it.
+    torn = out / "checkpoints" / "vdn" / ".seeds-0-0.npz.k1ll3d_x.tmp"
+    torn.write_bytes(b"half a checkpoint")
 
     resumed = coadapt(*args, "--resume", env=cli_env)
     assert resumed.returncode == 0, resumed.stderr[-4000:]
+    assert not list(out.rglob("*.tmp"))
     expected = pd.read_parquet(tiny_run / "metrics.parquet")
     actual = pd.read_parquet(out / "metrics.parquet")
     # The TD loss may differ in its last bits across seed batchings; everything else is exact.

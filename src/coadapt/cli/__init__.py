@@ -101,8 +101,10 @@ def _jax_flag(exc: ValueError) -> tuple[str, str]:
 
 
 def main() -> None:
+    from coadapt.cli import interrupts
     from coadapt.experiment import jax_cache
 
+    interrupts.install()
     try:
         user_set = [name for name in os.environ if name.startswith("JAX_")]
         jax_cache.enable()  # before JAX is imported: this process and its workers use it
@@ -134,6 +136,8 @@ def main() -> None:
         fail(os_error_message(exc))
     except KeyboardInterrupt:
         status = 130  # outside a command (typer turns one inside into Exit(130))
+    finally:
+        interrupts.cancel()
     if status == 130:
         typer.echo(f"coadapt: interrupted; {INTERRUPTED_FIX}", err=True)
     # ``Exit(code)`` comes back as its code; a command returns None.

@@ -23,7 +23,7 @@ from coadapt.experiment.progress import ProgressDisplay, stderr_console
 from coadapt.experiment.provenance import config_text
 from coadapt.experiment.rundir import check_out_dir, effective_workers, resume_point
 from coadapt.experiment.shards import raise_failure, shard_name, shard_seeds
-from coadapt.io import atomic_write_bytes, atomic_write_text
+from coadapt.io import atomic_write_bytes, atomic_write_text, remove_temp_files
 
 
 def run_experiment(
@@ -75,6 +75,8 @@ def run_experiment(
         start: dict[tuple[str, tuple[int, ...]], int] = {}
         if resume:
             kept, start = resume_point(out, config, n_workers)
+            # What writers killed mid-write (kill -9) left; the folder is locked: none runs.
+            remove_temp_files(out / "checkpoints")
             if kept != n_workers and show_progress:
                 stderr_console().print(
                     f"resuming with the run's own seed sharding: {kept} worker(s) instead of "
@@ -133,6 +135,10 @@ def run_experiment(
             if started:
                 engine.close()
                 started = False
+            if engine.shares_disk:
+                # A worker stopped mid-write (Ctrl-C stops the workers with SIGTERM) leaves
+                # its temp file; the workers are gone now, and the folder is still locked.
+                remove_temp_files(root)
         results = results_from_checkpoints(out, config)
         if not finished:
             results.wall_seconds = time.perf_counter() - began

@@ -11,6 +11,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue as queue_module
+import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -23,7 +24,12 @@ from coadapt.experiment.shards import Progress
 
 def exit_with_parent(parent: int) -> None:
     """A worker's (or the manager's) initializer: exit once the driver ``parent`` is gone, so
-    that a driver killed with SIGKILL leaves nothing training or waiting on its pipes."""
+    that a driver killed with SIGKILL leaves nothing training or waiting on its pipes.
+
+    Ctrl-C reaches the terminal's whole process group; the driver alone handles it and stops
+    its workers, so the workers ignore it (a worker's own ``KeyboardInterrupt`` would print a
+    traceback from the pool's internals)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def watch() -> None:
         while os.getppid() == parent:

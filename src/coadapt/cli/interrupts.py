@@ -1,0 +1,51 @@
+"""Ctrl-C that always stops a command.
+
+Python raises ``KeyboardInterrupt`` wherever the main thread is when SIGINT arrives. Inside a
+garbage-collector callback (JAX registers one) or a ``__del__`` method the exception is
+printed as "Exception ignored" and dropped, and the command would run on to its end. The
+handler here sees that case and raises the interrupt a moment later, outside the callback.
+"""
+
+from __future__ import annotations
+
+import gc
+import signal
+from types import FrameType
+
+#: Seconds until an interrupt that arrived inside a callback is raised again.
+RETRY_S = 0.05
+
+
+def _inside_a_swallowing_call(frame: FrameType | None) -> bool:
+    """Whether ``frame`` runs in a gc callback or a ``__del__``, which drop exceptions."""
+    callbacks = {getattr(callback, "__code__", None) for callback in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in callbacks or frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    if _inside_a_swallowing_call(frame):
+        signal.setitimer(signal.ITIMER_REAL, RETRY_S)  # SIGALRM comes back here
+        return
+    raise KeyboardInterrupt
+
+
+def install() -> None:
+    """Make SIGINT stop the command even when it lands in a callback. A SIGINT that is not
+    Python's default (ignored, as in a background job, or someone's own handler) is left as
+    it is, as on a platform without ``setitimer``."""
+    if not hasattr(signal, "setitimer"):
+        return
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGALRM, _interrupt)
+
+
+def cancel() -> None:
+    """Drop a pending re-raise (the command has stopped: its interrupt was handled)."""
+    if hasattr(signal, "setitimer"):
+        signal.setitimer(signal.ITIMER_REAL, 0)

@@ -1,0 +1,77 @@
+"""Ctrl-C stops a command: even when it lands in a garbage-collector callback (JAX has one,
+where Python drops the exception), and with one line, not a worker's traceback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+#: SIGINT sent from inside a gc callback, so that Python's handler runs there.
+IN_A_GC_CALLBACK = """
+import gc, os, signal, sys, time
+if sys.argv[1] == "install":
+    from coadapt.cli import interrupts
+    interrupts.install()
+sent = []
+def callback(phase, info):
+    if phase == "start" and not sent:
+        sent.append(1)
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(10_000):  # the handler runs here, inside the callback
+            pass
+gc.callbacks.append(callback)
+try:
+    gc.collect()
+    time.sleep(3)
+    print("ran on")
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+
+
+def test_an_interrupt_inside_a_gc_callback_still_stops_the_command() -> None:
+    def run(mode: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-c", IN_A_GC_CALLBACK, mode],
+            capture_output=True, text=True, timeout=60, check=False,
+        )  # fmt: skip
+
+    plain = run("plain")  # Python's own handler: the interrupt is dropped
+    assert plain.stdout.strip() == "ran on" and "KeyboardInterrupt" in plain.stderr
+    handled = run("install")
+    assert handled.stdout.strip() == "interrupted", handled.stderr[-2000:]
+    assert handled.stderr == ""
+
+
+def test_ctrl_c_mid_training_stops_in_one_line(cli_env: dict, tmp_path: Path) -> None:
+    """SIGINT to the whole process group, as a terminal sends it: the driver stops its
+    workers, prints one line and exits 130; the workers (which ignore it) print nothing."""
+    out = tmp_path / "run"
+    args = ["reproduce", "--preset", "tiny", "--out", str(out), "--workers", "2"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "coadapt", *args], env=cli_env, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 300
+        while not list((out / "checkpoints").glob("*/seeds-*.npz")):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+    assert proc.returncode == 130, err[-3000:]
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert lines[-1] == (
+        "coadapt: interrupted; a run or sweep continues from its checkpoints with --resume"
+    ), err[-3000:]
+    # Before it, only the progress lines: no traceback from the driver or a worker.
+    assert all(line.startswith(("tiny: ", "vdn: ", "ca-vdn: ")) for line in lines[:-1]), err
+    assert not list(out.rglob("*.tmp"))
