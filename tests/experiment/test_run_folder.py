@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -170,6 +171,143 @@ def test_force_refuses_a_folder_it_cannot_read_before_deleting_anything(
     with pytest.raises(CoadaptError, match=r"cannot delete files in .*vdn.*permission denied"):
         rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
     assert all(p.read_text() == "old" for p in files)
+
+
+def _snapshot(folder: Path) -> dict[str, tuple[str, bytes | None, int, int]]:
+    """Every entry under ``folder`` (links not followed): its kind, bytes, mode and mtime."""
+    found: dict[str, tuple[str, bytes | None, int, int]] = {}
+    for root, dirs, names in os.walk(folder):
+        for name in [*dirs, *names]:
+            path = Path(root) / name
+            info = path.lstat()
+            kind = "link" if path.is_symlink() else "dir" if path.is_dir() else "file"
+            data = path.read_bytes() if kind == "file" else None
+            found[path.relative_to(folder).as_posix()] = (
+                kind,
+                data,
+                info.st_mode,
+                info.st_mtime_ns,
+            )
+    return found
+
+
+@pytest.mark.parametrize(
+    "stuck", ["report.html", "checkpoints/vdn/seeds-0-1.npz", "config.toml", "checkpoints/vdn"]
+)
+def test_force_deletes_all_or_nothing_when_one_entry_cannot_be_deleted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, stuck: str
+) -> None:
+    """The issue's case (an immutable file, chattr +i, or another user's in a sticky folder):
+    the folder checks pass, the one entry cannot go. Simulated: root ignores permissions."""
+    import errno
+
+    files = _fake_run(tmp_path)
+    (tmp_path / "checkpoints" / "vdn" / ".seeds-0-1.npz.a1b2c3d4.tmp").write_text("partial")
+    (tmp_path / "figures" / "link.png").symlink_to("table.png")  # moved as a link
+    manifest.record(tmp_path, [tmp_path / "figures" / "link.png"])
+    (tmp_path / manifest.LOCK).write_text("4242\n")
+    before = _snapshot(tmp_path)
+    real_rename = os.rename
+    blocked = tmp_path / stuck
+
+    def rename(src, dst):  # type: ignore[no-untyped-def]
+        if Path(src) == blocked:
+            raise PermissionError(errno.EPERM, "Operation not permitted", str(src))
+        return real_rename(src, dst)
+
+    monkeypatch.setattr(os, "rename", rename)
+    with pytest.raises(CoadaptError) as info:
+        rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"--force: cannot delete {str(blocked)!r} (Operation not permitted)")
+    assert "nothing was deleted" in message and "fix its permissions" in message
+    assert _snapshot(tmp_path) == before  # the old run whole: no file, folder or stage more or less
+    monkeypatch.undo()
+    rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert [p.name for p in tmp_path.iterdir()] == [manifest.LOCK]  # the lock is kept
+    assert all(not p.exists() for p in files)
+
+
+def test_force_keeps_the_run_whole_when_its_manifest_cannot_be_deleted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    _fake_run(tmp_path)
+    before = _snapshot(tmp_path)
+    real_replace = os.replace
+    listed = tmp_path / manifest.MANIFEST
+
+    def replace(src, dst):  # type: ignore[no-untyped-def]
+        if Path(dst) == listed:
+            raise PermissionError(errno.EPERM, "Operation not permitted", str(src), None, str(dst))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(CoadaptError, match=r"cannot delete '.*manifest\.json' \(Operation not"):
+        manifest.clear_run(tmp_path)
+    assert _snapshot(tmp_path) == before
+
+
+def test_force_puts_everything_back_when_interrupted_while_it_moves(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _fake_run(tmp_path)
+    before = _snapshot(tmp_path)
+    real_rename = os.rename
+
+    def rename(src, dst):  # type: ignore[no-untyped-def]
+        if Path(src).name == "report.html":
+            raise KeyboardInterrupt
+        return real_rename(src, dst)
+
+    monkeypatch.setattr(os, "rename", rename)
+    with pytest.raises(KeyboardInterrupt):
+        manifest.clear_run(tmp_path)
+    assert _snapshot(tmp_path) == before
+
+
+def test_a_staging_folder_a_killed_force_left_is_the_runs_own(tmp_path: Path) -> None:
+    """A --force killed between moving the old run away and deleting it (or part way through
+    the moves) leaves a staging folder: never the user's file, deleted by the next --force."""
+    files = _fake_run(tmp_path)
+    stage = tmp_path / f"{manifest.STAGING_PREFIX}k1ll3d_9"
+    stage.mkdir()
+    os.rename(tmp_path / "table.csv", stage / "0")  # part way through the moves
+    (stage / "1").mkdir()  # a run folder moved, with what it held
+    (stage / "1" / "seeds-0-1.npz").write_text("old")
+    listed = manifest.read_manifest(tmp_path)
+    assert listed is not None and manifest.foreign_file(tmp_path, listed) is None
+    rundir.check_out_dir(tmp_path, TINY, resume=False, force=True, dry=True)
+    assert stage.is_dir()
+    rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert list(tmp_path.iterdir()) == []
+    assert all(not p.exists() for p in files)
+    # Killed after the moves: the manifest and the staging folder are all that is left.
+    _fake_run(tmp_path)
+    stage.mkdir()
+    (stage / "0").write_text("old")
+    for path in tmp_path.iterdir():
+        if path.name not in (manifest.MANIFEST, stage.name):
+            os.rename(path, stage / f"moved-{path.name}")
+    rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert list(tmp_path.iterdir()) == []
+    # A --resume of a run with one leaves it be; only its own name, at the top, is the run's.
+    _fake_run(tmp_path)
+    (tmp_path / "config.toml").write_text(provenance.config_text(TINY))
+    stage.mkdir()
+    rundir.check_out_dir(tmp_path, TINY, resume=True, force=False)
+    assert stage.is_dir()
+    for mine in ("figures/.coadapt-clearing.abcd1234/", ".coadapt-clearing.mine/"):
+        (tmp_path / mine).mkdir()
+        with pytest.raises(CoadaptError, match=f"holds '{re.escape(mine)}', which no coadapt"):
+            rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+        (tmp_path / mine).rmdir()
+    (tmp_path / f"{manifest.STAGING_PREFIX}notadir").write_text("mine")  # a file, not a folder
+    with pytest.raises(CoadaptError, match=r"holds '\.coadapt-clearing\.notadir', which no"):
+        rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
+    assert stage.is_dir() and (tmp_path / "config.toml").is_file()
 
 
 def test_resume_refuses_a_folder_of_another_config(tmp_path: Path) -> None:

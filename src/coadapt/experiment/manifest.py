@@ -13,26 +13,32 @@ when the holder exits, however it exits (``kill -9`` included), so a stale lock 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import fcntl
 import json
 import os
 import re
+import shutil
 import stat
+import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from coadapt.errors import RunFolderError
-from coadapt.io import atomic_write_text
+from coadapt.errors import RunFolderError, os_error_message
+from coadapt.io import TEMP_FILE, atomic_write_text
 
 MANIFEST = "manifest.json"
 LOCK = ".coadapt.lock"
 _KIND = "coadapt run manifest"
-# io.atomic_write's temp files: ".<name>.<8 random characters>.tmp" beside the target.
-_TEMP = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
+# clear_run's staging folders (tempfile.mkdtemp: the prefix and 8 random characters), at the top
+# of a run folder: the old run's entries between their move and their deletion. One left by a
+# --force killed part way holds only entries of the run: the run's own, deleted by the next one.
+STAGING_PREFIX = ".coadapt-clearing."
+_STAGING = re.compile(r"^\.coadapt-clearing\.[A-Za-z0-9_]{8}$")
 
 
 def read_manifest(out: Path) -> set[str] | None:
@@ -69,7 +75,8 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
     """The first entry under ``out`` (sorted) that is not the run's own, or None: a file (or
     link) the manifest does not list, or a folder that holds none of the run's files (a
     folder of the user's, even an empty one). A folder that cannot be read is refused: what
-    it holds cannot be checked."""
+    it holds cannot be checked. A staging folder of :func:`clear_run` at the top of ``out`` is
+    the run's own (all it ever holds is entries of the run), and is not looked into."""
     own = listed | {MANIFEST, LOCK}
     folders = _run_folders(listed)
     foreign: list[str] = []
@@ -87,6 +94,8 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
         here = Path(root)
         links = [d for d in dirs if (here / d).is_symlink()]  # not followed: checked as files
         dirs[:] = [d for d in dirs if d not in links]
+        if here == out:  # a staging folder of a --force killed part way: the run's own
+            dirs[:] = [d for d in dirs if not _STAGING.match(d)]
         for name in dirs:
             rel = (here / name).relative_to(out).as_posix()
             if rel not in folders:
@@ -95,7 +104,7 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
             path = here / name
             if _owned(out, path, own):
                 continue
-            temp = _TEMP.match(name)
+            temp = TEMP_FILE.match(name)
             if temp and _owned(out, path.parent / temp.group("name"), own):
                 continue  # a write of coadapt's own cut short (kill -9)
             foreign.append(path.relative_to(out).as_posix())
@@ -121,7 +130,18 @@ def _owned(out: Path, path: Path, own: set[str]) -> bool:
 
 def clear_run(out: Path, dry: bool = False) -> None:
     """``--force``: delete the files of the run in ``out``; refuse if anything else is there.
-    ``dry``: only check that it may."""
+    ``dry``: only check that it may.
+
+    All or nothing: every entry of the run (its files, then its folders, deepest first) is first
+    moved (``os.rename``, never a copy) into a new staging folder ``.coadapt-clearing.<random>``
+    in ``out``, and only once all of them are there is that folder deleted. An entry that cannot
+    be moved (an immutable file, another user's file in a sticky folder, ...) could not have
+    been deleted either: every entry already moved goes back to its own path, and the refusal
+    names that entry, the old run whole. ``manifest.json`` stays in place (whether it can be
+    deleted is checked, see :func:`_try_replace`) and is deleted last, and the lock stays: a
+    ``--force`` killed part way leaves a folder that is still the run, with its staging
+    folder, which :func:`foreign_file` counts as the run's own and the next ``--force`` moves
+    into its own staging folder and deletes with it (a ``--resume`` leaves it be)."""
     listed = read_manifest(out)
     if listed is None:
         raise RunFolderError(
@@ -135,8 +155,8 @@ def clear_run(out: Path, dry: bool = False) -> None:
             "deletes only a run's own files: move it away or choose another --out"
         )
     folders = {out / name for name in _run_folders(listed)}
-    # Deleting needs write access to each folder: checked for all of them first, so that a
-    # refusal leaves the old run whole rather than half deleted.
+    # Deleting needs write access to each folder: checked for all of them first, the most
+    # common refusal named before anything is moved.
     stuck = sorted(f for f in [out, *folders] if f.is_dir() and not os.access(f, os.W_OK | os.X_OK))
     if stuck:
         raise RunFolderError(
@@ -145,16 +165,143 @@ def clear_run(out: Path, dry: bool = False) -> None:
         )
     if dry:
         return
-    files = [p for p in out.rglob("*") if not (p.is_dir() and not p.is_symlink())]
-    # What marks the folder as a run goes last: if a deletion still fails, the folder is
-    # still a run, and --force can be given again.
-    last = {out / MANIFEST, out / "config.toml", out / LOCK}
-    for path in sorted(files, key=lambda p: (p in last, str(p))):
-        if path.name != LOCK:
-            path.unlink(missing_ok=True)
-    for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
-        if folder.is_dir() and not any(folder.iterdir()):  # only files of the run were in it
-            folder.rmdir()
+    files, run_dirs = _run_entries(out)
+    try:
+        stage = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=out))
+    except OSError as exc:
+        raise RunFolderError(f"--force: {os_error_message(exc, str(out))}") from None
+    _stage(out, stage, files, run_dirs)
+    try:
+        shutil.rmtree(stage)
+    except OSError as exc:
+        raise RunFolderError(
+            f"--force: the old run's files were moved into {str(stage)!r} but it could not be "
+            f"deleted ({_reason(exc)}); delete it yourself, or give --force again"
+        ) from None
+    try:
+        (out / MANIFEST).unlink(missing_ok=True)  # last: until here the folder is still a run
+    except OSError as exc:
+        raise RunFolderError(
+            f"--force: {os_error_message(exc, str(out / MANIFEST))}; then give --force again"
+        ) from None
+
+
+def _run_entries(out: Path) -> tuple[list[Path], list[Path]]:
+    """What :func:`clear_run` moves away: first the staging folders a ``--force`` killed part
+    way left (each whole: the run's own), then every file (or link) under ``out`` but the lock
+    and the manifest, ``config.toml`` last (what marks the folder as a run: a ``--force``
+    killed part way leaves a run); then every folder of the run, deepest first."""
+    leftovers: list[Path] = []
+    files: list[Path] = []
+    found: list[Path] = []
+    for root, dirs, names in os.walk(out):
+        here = Path(root)
+        links = [d for d in dirs if (here / d).is_symlink()]  # not followed: moved as files
+        dirs[:] = [d for d in dirs if d not in links]
+        if here == out:
+            leftovers += sorted(here / d for d in dirs if _STAGING.match(d))
+            dirs[:] = [d for d in dirs if not _STAGING.match(d)]
+            names = [n for n in names if n not in (LOCK, MANIFEST)]
+        files += [here / n for n in [*names, *links]]
+        found += [here / d for d in dirs]
+    files.sort(key=lambda p: (p == out / "config.toml", str(p)))
+    found.sort(key=lambda p: (-len(p.parts), str(p)))
+    return leftovers + files, found
+
+
+def _stage(out: Path, stage: Path, files: list[Path], folders: list[Path]) -> None:
+    """Move ``files``, then ``folders`` (each empty by then), into ``stage``, then check that
+    the manifest can be deleted; if any of it fails, or the process is interrupted, put back
+    every entry moved, remove ``stage`` and refuse, naming the entry."""
+    moved: list[tuple[Path, Path]] = []
+    manifest = out / MANIFEST
+    is_folder = set(folders)
+    # A refusal puts back their times too (each move changes them): the folder as it was.
+    times: dict[Path, tuple[int, int]] = {}
+    for folder in [out, *folders]:
+        with contextlib.suppress(OSError):
+            info = os.lstat(folder)
+            times[folder] = (info.st_atime_ns, info.st_mtime_ns)
+    try:
+        for path in [*files, *folders]:
+            if path in is_folder and os.listdir(path):
+                # Something landed in it since the check: never moved away with the run.
+                raise OSError(errno.ENOTEMPTY, os.strerror(errno.ENOTEMPTY), str(path))
+            target = stage / str(len(moved))
+            try:
+                os.rename(path, target)
+            except FileNotFoundError:
+                if os.path.lexists(path):
+                    raise
+                continue  # gone meanwhile: nothing to delete
+            moved.append((path, target))
+        if os.path.lexists(manifest):
+            _try_replace(manifest, stage / MANIFEST)
+    except BaseException as exc:
+        unmoved = _put_back(moved)
+        if unmoved is not None:
+            raise RunFolderError(
+                f"--force: stopped ({_reason(exc)}), and {str(unmoved[0])!r} could not be moved "
+                f"back from {str(unmoved[1])!r} ({_reason(unmoved[2])}): the old run's other "
+                f"files are in {str(stage)!r}; move them back by hand, or give --force again "
+                "once it can delete them"
+            ) from None
+        with contextlib.suppress(OSError):
+            stage.rmdir()
+        for folder, ns in times.items():
+            with contextlib.suppress(OSError):
+                os.utime(folder, ns=ns, follow_symlinks=False)
+        if not isinstance(exc, OSError):
+            raise  # an interrupt (Ctrl-C): the old run is whole again
+        if exc.errno == errno.EXDEV:
+            fix = f"it is on another file system than {str(out)!r}; move it away"
+        elif exc.errno in (errno.EPERM, errno.EACCES, errno.EROFS):
+            fix = "fix its permissions (or its immutable flag: chattr -i)"
+        else:
+            fix = "fix that"
+        raise RunFolderError(
+            f"--force: cannot delete {_failed(exc)!r} ({_reason(exc)}), so nothing was deleted: "
+            f"{fix}, or choose another --out"
+        ) from None
+
+
+def _try_replace(manifest: Path, probe: Path) -> None:
+    """Whether ``manifest`` can be deleted, without a moment in which the folder has none (a
+    kill then would leave a folder that is no longer a run): a copy of it in ``probe`` replaces
+    it, which the system refuses exactly where it refuses to delete it."""
+    try:
+        shutil.copy2(manifest, probe)
+        os.replace(probe, manifest)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            probe.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(manifest)) from None
+    except BaseException:
+        with contextlib.suppress(OSError):
+            probe.unlink(missing_ok=True)
+        raise
+
+
+def _put_back(moved: list[tuple[Path, Path]]) -> tuple[Path, Path, OSError] | None:
+    """Move each entry back to its own path, the last moved first (a folder before what was
+    in it); the first that could not be, or None."""
+    for path, target in reversed(moved):
+        try:
+            os.rename(target, path)
+        except OSError as exc:
+            return path, target, exc
+    return None
+
+
+def _failed(exc: OSError) -> str:
+    """The path a failed move names (its source: the entry that could not be moved)."""
+    return os.fsdecode(exc.filename) if exc.filename is not None else "a file"
+
+
+def _reason(exc: BaseException) -> str:
+    if isinstance(exc, OSError):
+        return exc.strerror or type(exc).__name__
+    return type(exc).__name__
 
 
 @dataclass(frozen=True)
