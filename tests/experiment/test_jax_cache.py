@@ -134,11 +134,12 @@ def test_the_cache_is_bounded_and_locked_and_jax_variables_win(jax_imported, cac
 
 def test_adopting_entries_keeps_their_age_and_touches_nothing_else(tmp_path):
     import os
+    import zlib
 
     old, new = "jit_old-" + "0" * 64, "jit_new-" + "1" * 64
-    (tmp_path / f"{old}-cache").write_bytes(b"x")
+    (tmp_path / f"{old}-cache").write_bytes(zlib.compress(b"a program"))
     os.utime(tmp_path / f"{old}-cache", ns=(10**18, 10**18))
-    (tmp_path / f"{new}-cache").write_bytes(b"y")
+    (tmp_path / f"{new}-cache").write_bytes(zlib.compress(b"another"))
     (tmp_path / f"{new}-atime").write_bytes((7).to_bytes(8, "little"))
     (tmp_path / "notes.txt").write_text("the user's")
     (tmp_path / "browser-cache").write_text("the user's")
@@ -148,3 +149,21 @@ def test_adopting_entries_keeps_their_age_and_touches_nothing_else(tmp_path):
     assert (tmp_path / "notes.txt").read_text() == "the user's"
     assert not (tmp_path / "browser-atime").exists()
     assert jax_cache.adopt_unbounded_entries(tmp_path) == 0
+
+
+def test_a_torn_entry_is_deleted_not_adopted(tmp_path):
+    """A write cut short (disk full, ``ulimit -f``, ``kill -9``) leaves JAX's entry torn and
+    without its ``-atime``: deleted, so that the next compile writes it whole (JAX never
+    rewrites an entry that exists). Whole entries, and any that has its ``-atime``, stay."""
+    import zlib
+
+    program = zlib.compress(bytes(range(256)) * 400)
+    torn, whole, timed = ("jit_" + name + "-" + "2" * 64 for name in ("torn", "whole", "timed"))
+    (tmp_path / f"{torn}-cache").write_bytes(program[: len(program) // 2])
+    (tmp_path / f"{whole}-cache").write_bytes(program)
+    (tmp_path / f"{timed}-cache").write_bytes(program[:10])
+    (tmp_path / f"{timed}-atime").write_bytes((7).to_bytes(8, "little"))
+    assert jax_cache.adopt_unbounded_entries(tmp_path) == 1
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != ".lockfile") == sorted(
+        [f"{whole}-cache", f"{whole}-atime", f"{timed}-cache", f"{timed}-atime"]
+    )

@@ -19,6 +19,7 @@ import contextlib
 import os
 import re
 import sys
+import zlib
 from pathlib import Path
 
 from coadapt.errors import CoadaptError
@@ -118,7 +119,12 @@ def adopt_unbounded_entries(folder: Path) -> int:
 
     Bounded, JAX reads every entry's ``-atime`` before each write, and one missing file makes
     every write fail (a warning, and the program is compiled again on every run). Under JAX's
-    own lock; returns how many entries were adopted."""
+    own lock; returns how many entries were adopted.
+
+    JAX writes an entry in place, then its ``-atime``: a write cut short (a full disk, a
+    file-size limit, ``kill -9``) leaves a torn entry with no ``-atime``, which JAX would
+    never rewrite (every run would warn and compile that program again). Such an entry is
+    deleted here instead of adopted, so the next compile writes it whole."""
 
     def unadopted() -> list[tuple[Path, Path]]:
         pairs = [(e, e.with_name(e.name.removesuffix("-cache") + "-atime")) for e in entries]
@@ -134,11 +140,39 @@ def adopt_unbounded_entries(folder: Path) -> int:
         with filelock.FileLock(str(folder / ".lockfile"), timeout=10):
             for entry, atime in unadopted():
                 with contextlib.suppress(FileNotFoundError):  # evicted meanwhile
+                    if _torn(entry):
+                        entry.unlink()
+                        continue
                     atime.write_bytes(entry.stat().st_mtime_ns.to_bytes(8, "little"))
                     adopted += 1
         return adopted
     except OSError:  # filelock.Timeout included: JAX will warn about what it cannot write
         return 0
+
+
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+
+
+def _torn(entry: Path) -> bool:
+    """Whether ``entry``'s compressed stream (JAX's: zlib, or zstd where a zstd module is
+    installed) ends before its end marker. An entry in a format not known here is kept."""
+    data = entry.read_bytes()
+    if data.startswith(_ZSTD_MAGIC):
+        try:
+            import zstandard
+
+            zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        except ImportError:
+            return False
+        except zstandard.ZstdError:
+            return True
+        return False
+    stream = zlib.decompressobj()
+    try:
+        stream.decompress(data)
+    except zlib.error:
+        return True
+    return not stream.eof
 
 
 def _entries(folder: Path) -> list[Path]:
