@@ -532,3 +532,144 @@ def test_report_never_overwrites_a_file_of_the_users_and_checks_the_index(
     (edited / "index.json").write_text(json.dumps(index))
     code, _, err = run_cli(monkeypatch, capsys, "report", str(edited))
     assert_refused(code, err, "index.json", "seed_episodes", "another --out")
+
+
+def folder_state(root: Path) -> dict[str, tuple[bytes | None, int]]:
+    """Every entry under ``root`` (the lock file too): its bytes (files) and mtime."""
+    return {
+        str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None, p.stat().st_mtime_ns)
+        for p in [root, *root.rglob("*")]
+    }
+
+
+def test_outputs_whole_notices_a_missing_or_unreadable_output(local_run, tmp_path, tiny_sweep_file):
+    from coadapt.experiment.sweep.run import outputs_whole
+
+    sweep = load_sweep(tiny_sweep_file)
+    cell = sweep.cell("one-fail")
+    damages = {
+        "config.toml": lambda p: p.write_text("[unclosed"),
+        "analysis.json": lambda p: p.write_text("{"),
+        "metrics.parquet": lambda p: p.write_bytes(p.read_bytes()[:200]),
+        "table.md": lambda p: p.unlink(),
+        "report.html": lambda p: p.unlink(),
+        "figures/detections.svg": lambda p: p.unlink(),
+    }
+    assert outputs_whole(local_run / "one-fail", cell)
+    for name, damage in damages.items():
+        copy = tmp_path / name.replace("/", "-")
+        shutil.copytree(local_run / "one-fail", copy)
+        assert outputs_whole(copy, cell)
+        damage(copy / name)
+        assert not outputs_whole(copy, cell), name
+
+
+@pytest.mark.parametrize(
+    ("damage", "needle"),
+    [
+        (lambda cell: (cell / "config.toml").unlink(), "config.toml' is unreadable"),
+        (lambda cell: (cell / "analysis.json").write_text("{"), "is not a coadapt analysis"),
+    ],
+    ids=["config-missing", "analysis-corrupt"],
+)
+def test_resume_rewrites_a_damaged_cell_from_its_shards(
+    damage, needle, local_run, tmp_path, tiny_sweep_file, monkeypatch, capsys
+):
+    """The fix `coadapt report` gives for a damaged cell (rerun the sweep with --resume) works:
+    the cell's outputs are written again from its landed shards, nothing is retrained."""
+    copy = tmp_path / "copy"
+    shutil.copytree(local_run, copy)
+    damage(copy / "one-fail")
+    code, _, err = run_cli(monkeypatch, capsys, "report", str(copy))
+    assert_refused(code, err, "one-fail", needle, "rerun the sweep with --resume")
+    shards = {p: p.stat().st_mtime_ns for p in copy.rglob("shards/*.npz")}
+    untouched = {p: p.stat().st_mtime_ns for p in (copy / "two-fail").rglob("*")}
+    code, _, err = run_cli(
+        monkeypatch, capsys, "sweep", str(tiny_sweep_file), "--out", str(copy), "--resume"
+    )
+    assert code == 0, err
+    assert "cell one-fail: outputs written" in err and "4 already landed, 0 run" in err
+    assert {p: p.stat().st_mtime_ns for p in copy.rglob("shards/*.npz")} == shards
+    assert {p: p.stat().st_mtime_ns for p in (copy / "two-fail").rglob("*")} == untouched
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(copy / "one-fail" / "metrics.parquet"),
+        pd.read_parquet(local_run / "one-fail" / "metrics.parquet"),
+    )
+    assert json.loads((copy / "one-fail" / "analysis.json").read_text()) == json.loads(
+        (local_run / "one-fail" / "analysis.json").read_text()
+    )
+    assert read_index(copy)["cells"] == read_index(local_run)["cells"]
+    code, out, err = run_cli(monkeypatch, capsys, "report", str(copy))
+    assert code == 0, err
+    assert out.strip() == str(copy / "report.html")
+
+
+def test_a_refused_resume_is_one_line_and_leaves_the_folder_as_it_was(
+    local_run, tmp_path, tiny_sweep_file, monkeypatch, capsys
+):
+    """A damaged or foreign shard result refuses --resume before anything is printed or
+    written: the lock file keeps its bytes (the last holder's PID) and its mtime."""
+    from coadapt.experiment.checkpoints import save_shard_result
+
+    copy = tmp_path / "copy"
+    shutil.copytree(local_run, copy)
+    sweep = load_sweep(tiny_sweep_file)
+    path = copy / "one-fail" / "shards" / "vdn-seeds-0-1.npz"
+    good = path.read_bytes()
+    path.write_bytes(good[:500])  # a truncated result
+    os.utime(copy / LOCK, ns=(10**18, 10**18))
+    (copy / LOCK).write_bytes(b"4242\n")
+    os.utime(copy / LOCK, ns=(10**18, 10**18))
+    before = folder_state(copy)
+    code, out, err = run_cli(
+        monkeypatch, capsys, "sweep", str(tiny_sweep_file), "--out", str(copy), "--resume"
+    )
+    assert_refused(code, err, "vdn-seeds-0-1.npz", "unreadable", "delete it")
+    assert out == ""
+    assert folder_state(copy) == before
+    with pytest.raises(CoadaptError, match="unreadable"):
+        run_sweep(sweep, copy, LocalEngine(1), resume=True)
+    assert folder_state(copy) == before
+    # Another config's result, intact: refused the same way.
+    path.write_bytes(good)
+    meta, metrics = load_shard_result(path)
+    save_shard_result(path, {**meta, "fingerprint": "0" * 16}, metrics)
+    before = folder_state(copy)
+    code, _, err = run_cli(
+        monkeypatch, capsys, "sweep", str(tiny_sweep_file), "--out", str(copy), "--resume"
+    )
+    assert_refused(code, err, "belongs to another config")
+    assert folder_state(copy) == before
+    assert (copy / LOCK).read_bytes() == b"4242\n"
+
+
+def test_report_refuses_a_folder_where_report_html_goes(
+    local_run, tmp_path, tiny_sweep_file, monkeypatch, capsys
+):
+    copy = tmp_path / "copy"
+    shutil.copytree(local_run, copy)
+    (copy / "report.html").unlink(missing_ok=True)  # the library's sweep writes none
+    (copy / "report.html").mkdir()
+    (copy / "report.html" / "mine.txt").write_text("mine")
+    before = folder_state(copy)
+    code, out, err = run_cli(monkeypatch, capsys, "report", str(copy))
+    assert_refused(code, err, "report.html' is a folder", "remove or rename it", "--out FILE")
+    assert out == "" and folder_state(copy) == before
+    # So is a sweep that would end by writing it, before it runs anything.
+    code, _, err = run_cli(
+        monkeypatch, capsys, "sweep", str(tiny_sweep_file), "--out", str(copy), "--resume"
+    )
+    assert_refused(code, err, "report.html' is a folder", "--no-report")
+    assert folder_state(copy) == before
+    # The fixes the messages give work.
+    code, out, err = run_cli(
+        monkeypatch, capsys, "report", str(copy), "--out", str(tmp_path / "r.html")
+    )
+    assert code == 0, err
+    assert (tmp_path / "r.html").read_text().startswith("<!DOCTYPE html>")
+    code, _, err = run_cli(
+        monkeypatch, capsys, "sweep", str(tiny_sweep_file), "--out", str(copy), "--resume",
+        "--no-report",
+    )  # fmt: skip
+    assert code == 0, err
+    assert (copy / "report.html" / "mine.txt").read_text() == "mine"

@@ -70,7 +70,7 @@ def test_report_shows_the_table_config_and_facts(
     table: pd.DataFrame, detections: pd.DataFrame, tmp_path: Path
 ) -> None:
     text = html.build_report(
-        tmp_path, title="R", sections=_report_sections(table, detections)
+        tmp_path / "report.html", title="R", sections=_report_sections(table, detections)
     ).read_text()
     assert (tmp_path / "report.html").is_file()
     row = table.set_index(["algorithm", "agent", "phase"]).loc[("ca-vdn", "team", "after")]
@@ -179,3 +179,14 @@ def test_verdict_options_and_missing_data(table: pd.DataFrame, metrics: pd.DataF
     assert {v.verdict for v in claims.verdicts_vs_paper(only_vdn)} == {"cannot tell"}
     with pytest.raises(CoadaptError, match="recovery_fraction"):
         claims.verdicts_vs_paper(table, recovery_fraction=0.0)
+
+
+def test_a_folder_where_the_report_goes_is_refused_and_left_alone(tmp_path: Path) -> None:
+    """Never ``<folder>/report.html``: a folder at the path is the user's, and one line says so."""
+    folder = tmp_path / "report.html"
+    folder.mkdir()
+    (folder / "mine.txt").write_text("mine")
+    with pytest.raises(CoadaptError, match=r"report.html' is a folder, not a report file; remove"):
+        html.build_report(folder, title="R", sections=[html.Section("S")])
+    assert [p.name for p in folder.iterdir()] == ["mine.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["report.html"]

@@ -95,6 +95,12 @@ def sweep_command(
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
     root = out if out is not None else default_out(sweep)
+    if report and not dry_run and (root / "report.html").is_dir():
+        # Refused before anything runs, not once the sweep is done.
+        raise CoadaptError(
+            f"{str(root / 'report.html')!r} is a folder, not a report file; remove or rename "
+            "it, or add --no-report (and build the report with `coadapt report DIR --out FILE`)"
+        )
     # Every option is checked before --dry-run lists anything: building an engine connects to
     # nothing (that is engine.start(), in run_sweep).
     runner = make_engine(
@@ -173,6 +179,10 @@ def report_command(
     if out is not None and out.is_dir():
         raise CoadaptError(f"--out {str(out)!r} is a folder; give the report's file name")
     own = directory / "report.html"
+    if out is None and own.is_dir():
+        raise CoadaptError(
+            f"{str(own)!r} is a folder, not a report file; remove or rename it, or give --out FILE"
+        )
     # lexists: a dangling link is the user's too.
     if out is not None and os.path.lexists(out) and not force and out.resolve() != own.resolve():
         raise CoadaptError(

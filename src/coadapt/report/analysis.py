@@ -123,21 +123,29 @@ def write_analysis(folder: str | os.PathLike[str], analysis: Analysis) -> Path:
     return atomic_write_text(Path(folder) / ANALYSIS_FILE, text)
 
 
-def read_analysis(folder: str | os.PathLike[str]) -> Analysis:
-    """The analysis of a run folder; a missing or foreign file is one clear error."""
+def read_analysis(folder: str | os.PathLike[str], *, fix: str | None = None) -> Analysis:
+    """The analysis of a run folder; a missing or foreign file is one clear error, ending in
+    ``fix`` where given (default: rewrite the run's outputs with ``coadapt train ...
+    --resume``)."""
     path = Path(folder) / ANALYSIS_FILE
     if not path.is_file():
         raise CoadaptError(
-            f"{str(folder)!r} has no {ANALYSIS_FILE}; rewrite its outputs with `coadapt train "
-            "--config <its config.toml> --out <it> --resume`"
+            f"{str(folder)!r} has no {ANALYSIS_FILE}; "
+            + (
+                fix
+                or "rewrite its outputs with `coadapt train --config <its config.toml> --out "
+                "<it> --resume`"
+            )
         )
     try:
         data = json.loads(path.read_text())
+        if not isinstance(data, dict):
+            raise ValueError(f"a JSON {type(data).__name__}, not an object")
         if data.get("version") != ANALYSIS_VERSION:
             raise ValueError(f"version {data.get('version')!r}")
         return Analysis.from_json(data)
     except (ValueError, KeyError, TypeError) as exc:
         raise CoadaptError(
-            f"{str(path)!r} is not a coadapt analysis ({exc}); rewrite the run's outputs with "
-            "--resume"
+            f"{str(path)!r} is not a coadapt analysis ({exc}); "
+            + (fix or "rewrite the run's outputs with --resume")
         ) from None

@@ -276,11 +276,14 @@ def build_report(
 ) -> Path:
     """Write the self-contained report to ``path`` atomically and return the file's path.
 
-    If ``path`` is an existing folder the file is ``<path>/report.html``.
+    A folder at ``path`` is refused (never written into, nor replaced).
     """
     target = Path(path)
     if target.is_dir():
-        target = target / "report.html"
+        raise CoadaptError(
+            f"{str(target)!r} is a folder, not a report file; remove or rename it, or write "
+            "the report to another file"
+        )
     if not sections:
         raise CoadaptError("a report needs at least one section; pass sections=[Section(...)]")
     return atomic_write_text(target, render_report(title, sections, subtitle))

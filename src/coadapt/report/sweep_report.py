@@ -52,7 +52,7 @@ def analyse_cell(root: Path, cell_id: str) -> CellReport:
             f"cell {cell_id!r}: {str(path)!r} is unreadable ({type(exc).__name__}); rerun the "
             "sweep with --resume"
         ) from None
-    analysis = read_analysis(folder)
+    analysis = read_analysis(folder, fix="rerun the sweep with --resume")
     return CellReport(
         cell_id=cell_id,
         algorithms=list(config.get("algorithms", [])),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +32,7 @@ from coadapt.experiment.sweep.store import (
     read_index,
     shard_meta,
 )
-from coadapt.io import atomic_write_bytes
+from coadapt.io import atomic_write_bytes, remove_temp_files
 
 if TYPE_CHECKING:
     from coadapt.experiment.engines import Engine
@@ -104,6 +105,54 @@ def _previous_cell(previous: dict[str, Any] | None, cell_id: str) -> dict[str, A
     return None
 
 
+def _landed_shards(root: Path, sweep: Sweep) -> dict[str, dict[str, Any]]:
+    """The metadata of every shard whose result file exists, each read and checked against
+    the sweep (refused, naming the file, when unreadable or another config's); writes
+    nothing."""
+    landed = {}
+    for shard in sweep.shards:
+        path = root / shard.result_path
+        if not path.is_file():
+            continue
+        meta, _ = load_shard_result(path)
+        expected = shard_meta(sweep, shard)
+        check_fingerprint(
+            meta,
+            expected.pop("fingerprint"),
+            path,
+            seeds=expected.pop("seeds"),
+            also=expected,
+            what="shard result",
+            fix="delete it or choose another --out",
+        )
+        landed[shard.shard_id] = meta
+    return landed
+
+
+def outputs_whole(folder: Path, cell: Cell) -> bool:
+    """Whether a written cell's outputs are all there and readable: every file
+    :func:`~coadapt.experiment.outputs.write_outputs` writes is a file, and the ones read back
+    (``config.toml``, ``analysis.json``, ``metrics.parquet``) parse. ``--resume`` rewrites a
+    cell whose outputs are not (from its landed shard results)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from coadapt.experiment.outputs import run_files
+    from coadapt.report.analysis import read_analysis
+
+    # evaluation.csv is `coadapt evaluate`'s, never written with the cell.
+    expected = [p for p in run_files(folder, cell.config, []) if p.name != "evaluation.csv"]
+    if not all(path.is_file() for path in expected):
+        return False
+    try:
+        tomllib.loads((folder / "config.toml").read_text())
+        read_analysis(folder)
+        pq.read_metadata(folder / "metrics.parquet")
+    except (OSError, ValueError, CoadaptError, pa.ArrowException):  # TOMLDecodeError: ValueError
+        return False
+    return True
+
+
 @dataclass
 class SweepSummary:
     root: Path
@@ -153,6 +202,10 @@ def run_sweep(
         lock, created = lock_run_folder(root)
         try:
             previous = check_out(root, sweep, resume)
+            # The result files, not the old index, decide what has landed; every one is read
+            # and checked before anything is written or printed: a refused resume (a damaged
+            # or foreign shard result) leaves the folder as it was, its lock file included.
+            landed_meta = _landed_shards(root, sweep)
         except BaseException:
             undo_created(root, created, lock)
             raise
@@ -161,25 +214,9 @@ def run_sweep(
         index = SweepIndex(root, sweep, engine.name)
         if previous is not None:
             index.started_at = str(previous.get("started_at", index.started_at))
-        # The result files, not the old index, decide what has landed.
         skipped = 0
-        for shard in sweep.shards:
-            path = root / shard.result_path
-            if not path.is_file():
-                continue
-            meta, _ = load_shard_result(path)
-            expected = shard_meta(sweep, shard)
-            check_fingerprint(
-                meta,
-                expected.pop("fingerprint"),
-                path,
-                seeds=expected.pop("seeds"),
-                also=expected,
-                what="shard result",
-                fix="delete it or choose another --out",
-            )
-            entry = index.shards[shard.shard_id]
-            entry.update(
+        for shard_id, meta in landed_meta.items():
+            index.shards[shard_id].update(
                 status="done",
                 seconds=meta.get("seconds"),
                 cpu_seconds=meta.get("cpu_seconds"),
@@ -196,14 +233,18 @@ def run_sweep(
                 index.shards[s.shard_id]["status"] == "done" for s in sweep.shards_of(cell.cell_id)
             ):
                 before = _previous_cell(previous, cell.cell_id)
-                if before is not None and (root / cell.cell_id / "metrics.parquet").is_file():
+                if before is not None and outputs_whole(root / cell.cell_id, cell):
                     # Written in an earlier run (its status is set only after the write).
                     index.cells[cell.cell_id].update(
                         status="done", report=before.get("report"), seconds=before.get("seconds")
                     )
                 else:
+                    # Never written, or damaged since (a file missing or unreadable): rewritten
+                    # from the landed shard results, nothing retrained.
                     write_cell(root, sweep, cell, index)
                     cells_written += 1
+                    if before is not None and progress is not None:
+                        progress({"event": "cell", "cell": cell.cell_id})
         index.save()
 
         pending = [s for s in sweep.shards if index.shards[s.shard_id]["status"] != "done"]
@@ -289,7 +330,15 @@ def run_sweep(
                     progress({"event": "cell", "cell": cell.cell_id})
 
         if jobs:
-            engine.run(jobs, landed)
+            if engine.shares_disk:
+                remove_temp_files(root)  # what writers killed mid-write (kill -9) left
+            try:
+                engine.run(jobs, landed)
+            finally:
+                if engine.shares_disk:
+                    # A worker stopped mid-write (Ctrl-C stops the workers with SIGTERM)
+                    # leaves its temp file; the workers are gone, the folder still locked.
+                    remove_temp_files(root)
         seconds = time.perf_counter() - start
     finally:
         if lock is not None:
