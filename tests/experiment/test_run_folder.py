@@ -291,6 +291,9 @@ def test_a_staging_folder_a_killed_force_left_is_the_runs_own(tmp_path: Path) ->
     for path in tmp_path.iterdir():
         if path.name not in (manifest.MANIFEST, stage.name):
             os.rename(path, stage / f"moved-{path.name}")
+    for resume in (False, True):  # no config.toml: not a run, but its manifest says --force
+        with pytest.raises(CoadaptError, match=r"no config\.toml.*--force to finish deleting"):
+            rundir.check_out_dir(tmp_path, TINY, resume=resume, force=False)
     rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
     assert list(tmp_path.iterdir()) == []
     # A --resume of a run with one leaves it be; only its own name, at the top, is the run's.

@@ -19,7 +19,7 @@ from coadapt.experiment.checkpoints import (
     read_meta,
 )
 from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.manifest import LOCK, clear_run, read_manifest
+from coadapt.experiment.manifest import LOCK, MANIFEST, clear_run, read_manifest
 from coadapt.experiment.provenance import config_differences, read_run_config
 from coadapt.experiment.shards import shard_name, shard_seeds, worker_count
 
@@ -66,9 +66,17 @@ def guard_out_dir(
         kind.clear(out, dry)
         return False
     if not ours:
+        # A manifest without its marker: what a --force cut short leaves (the marker goes
+        # before the manifest), which a --force finishes.
+        finish = (
+            f", or --force to finish deleting the run its {MANIFEST} lists (a --force cut "
+            "short)"
+            if kind.clear is not None and read_manifest(out) is not None
+            else ""
+        )
         raise RunFolderError(
             f"output folder {str(out)!r} is not empty and holds no coadapt {kind.what} (no "
-            f"{kind.marker}); choose another --out, or an empty folder"
+            f"{kind.marker}); choose another --out, or an empty folder{finish}"
         )
     if not resume:
         # --force only where a manifest says which files are the run's own.
