@@ -6,6 +6,7 @@ import io
 import json
 import os
 import re
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -191,6 +192,23 @@ def _snapshot(folder: Path) -> dict[str, tuple[str, bytes | None, int, int]]:
     return found
 
 
+def _fail_on(
+    monkeypatch: pytest.MonkeyPatch,
+    name: str,
+    hit: Callable[[str, str], bool],
+    error: BaseException,
+) -> None:
+    """``os.<name>`` (``rename``, ``replace``) raising ``error`` where ``hit(src, dst)``."""
+    real = getattr(os, name)
+
+    def patched(src: str, dst: str) -> None:
+        if hit(src, dst):
+            raise error
+        real(src, dst)
+
+    monkeypatch.setattr(os, name, patched)
+
+
 @pytest.mark.parametrize(
     "stuck", ["report.html", "checkpoints/vdn/seeds-0-1.npz", "config.toml", "checkpoints/vdn"]
 )
@@ -207,15 +225,9 @@ def test_force_deletes_all_or_nothing_when_one_entry_cannot_be_deleted(
     manifest.record(tmp_path, [tmp_path / "figures" / "link.png"])
     (tmp_path / manifest.LOCK).write_text("4242\n")
     before = _snapshot(tmp_path)
-    real_rename = os.rename
     blocked = tmp_path / stuck
-
-    def rename(src, dst):  # type: ignore[no-untyped-def]
-        if Path(src) == blocked:
-            raise PermissionError(errno.EPERM, "Operation not permitted", str(src))
-        return real_rename(src, dst)
-
-    monkeypatch.setattr(os, "rename", rename)
+    denied = PermissionError(errno.EPERM, "Operation not permitted", str(blocked))
+    _fail_on(monkeypatch, "rename", lambda src, dst: Path(src) == blocked, denied)
     with pytest.raises(CoadaptError) as info:
         rundir.check_out_dir(tmp_path, TINY, resume=False, force=True)
     message = str(info.value)
@@ -236,15 +248,9 @@ def test_force_keeps_the_run_whole_when_its_manifest_cannot_be_deleted(
 
     _fake_run(tmp_path)
     before = _snapshot(tmp_path)
-    real_replace = os.replace
     listed = tmp_path / manifest.MANIFEST
-
-    def replace(src, dst):  # type: ignore[no-untyped-def]
-        if Path(dst) == listed:
-            raise PermissionError(errno.EPERM, "Operation not permitted", str(src), None, str(dst))
-        return real_replace(src, dst)
-
-    monkeypatch.setattr(os, "replace", replace)
+    denied = PermissionError(errno.EPERM, "Operation not permitted")
+    _fail_on(monkeypatch, "replace", lambda src, dst: Path(dst) == listed, denied)
     with pytest.raises(CoadaptError, match=r"cannot delete '.*manifest\.json' \(Operation not"):
         manifest.clear_run(tmp_path)
     assert _snapshot(tmp_path) == before
@@ -255,14 +261,8 @@ def test_force_puts_everything_back_when_interrupted_while_it_moves(
 ) -> None:
     _fake_run(tmp_path)
     before = _snapshot(tmp_path)
-    real_rename = os.rename
-
-    def rename(src, dst):  # type: ignore[no-untyped-def]
-        if Path(src).name == "report.html":
-            raise KeyboardInterrupt
-        return real_rename(src, dst)
-
-    monkeypatch.setattr(os, "rename", rename)
+    hit = lambda src, dst: Path(src).name == "report.html"  # noqa: E731
+    _fail_on(monkeypatch, "rename", hit, KeyboardInterrupt())
     with pytest.raises(KeyboardInterrupt):
         manifest.clear_run(tmp_path)
     assert _snapshot(tmp_path) == before
