@@ -75,3 +75,27 @@ def test_ctrl_c_mid_training_stops_in_one_line(cli_env: dict, tmp_path: Path) ->
     # Before it, only the progress lines: no traceback from the driver or a worker.
     assert all(line.startswith(("tiny: ", "vdn: ", "ca-vdn: ")) for line in lines[:-1]), err
     assert not list(out.rglob("*.tmp"))
+
+
+def test_main_puts_back_the_signal_handlers_it_replaced(monkeypatch, capsys) -> None:
+    """``main`` may run inside another program (this test runner): it leaves the process's
+    SIGINT and SIGALRM handlers as it found them."""
+    import pytest
+
+    from coadapt.cli import interrupts, main
+
+    # Python's own handler to start from (a test runner's worker may have another).
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGALRM)
+        seen = []
+        monkeypatch.setattr(interrupts, "uninstall", lambda real=interrupts.uninstall: (
+            seen.append(signal.getsignal(signal.SIGINT)), real()))  # fmt: skip
+        monkeypatch.setattr(sys, "argv", ["coadapt", "cache", "info"])
+        with pytest.raises(SystemExit) as info:
+            main()
+        assert info.value.code == 0, capsys.readouterr().err
+        assert seen == [interrupts._interrupt]  # installed while the command ran
+        assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGALRM)) == before
+    finally:
+        signal.signal(signal.SIGINT, outer)

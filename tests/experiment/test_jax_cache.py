@@ -167,3 +167,13 @@ def test_a_torn_entry_is_deleted_not_adopted(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != ".lockfile") == sorted(
         [f"{whole}-cache", f"{whole}-atime", f"{timed}-cache", f"{timed}-atime"]
     )
+
+
+def test_a_torn_zstd_entry_is_seen_as_torn(tmp_path):
+    """Where JAX compresses with zstd (the ``zstandard`` package installed): an unfinished
+    frame is torn, a whole one is not."""
+    zstandard = pytest.importorskip("zstandard")
+    program = zstandard.ZstdCompressor().compress(bytes(range(256)) * 400)
+    for name, data, torn in (("whole", program, False), ("half", program[:200], True)):
+        (tmp_path / name).write_bytes(data)
+        assert jax_cache._torn(tmp_path / name) is torn, name

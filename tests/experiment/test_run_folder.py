@@ -313,6 +313,17 @@ def test_a_staging_folder_a_killed_force_left_is_the_runs_own(tmp_path: Path) ->
     assert stage.is_dir() and (tmp_path / "config.toml").is_file()
 
 
+def test_resume_refuses_a_folder_at_report_html_before_training(tmp_path: Path) -> None:
+    """The run's outputs end with report.html: a folder there is refused up front, not after
+    the whole training."""
+    (tmp_path / "config.toml").write_text(provenance.config_text(TINY))
+    (tmp_path / "report.html").mkdir()
+    with pytest.raises(CoadaptError, match=r"report\.html' is a folder, not a report file; remove"):
+        rundir.check_out_dir(tmp_path, TINY, resume=True, force=False)
+    (tmp_path / "report.html").rmdir()
+    rundir.check_out_dir(tmp_path, TINY, resume=True, force=False)
+
+
 def test_resume_refuses_a_folder_of_another_config(tmp_path: Path) -> None:
     (tmp_path / "config.toml").write_text(provenance.config_text(TINY))
     other = load_config(preset="tiny", overrides=["episodes=400", "learning.lr=0.01"])

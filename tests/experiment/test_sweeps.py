@@ -673,3 +673,14 @@ def test_report_refuses_a_folder_where_report_html_goes(
     )  # fmt: skip
     assert code == 0, err
     assert (copy / "report.html" / "mine.txt").read_text() == "mine"
+    # A cell's own report.html as a folder: refused before anything is written, too.
+    cell_report = copy / "one-fail" / "report.html"
+    cell_report.unlink()
+    cell_report.mkdir()
+    before = folder_state(copy)
+    code, out, err = run_cli(
+        monkeypatch, capsys, "sweep", str(tiny_sweep_file), "--out", str(copy), "--resume",
+        "--no-report",
+    )  # fmt: skip
+    assert_refused(code, err, "one-fail/report.html' is a folder", "--resume")
+    assert out == "" and folder_state(copy) == before

@@ -137,7 +137,7 @@ def main() -> None:
     except KeyboardInterrupt:
         status = 130  # outside a command (typer turns one inside into Exit(130))
     finally:
-        interrupts.cancel()
+        interrupts.uninstall()
     if status == 130:
         typer.echo(f"coadapt: interrupted; {INTERRUPTED_FIX}", err=True)
     # ``Exit(code)`` comes back as its code; a command returns None.

@@ -11,6 +11,7 @@ from __future__ import annotations
 import gc
 import signal
 from types import FrameType
+from typing import Any
 
 #: Seconds until an interrupt that arrived inside a callback is raised again.
 RETRY_S = 0.05
@@ -33,19 +34,29 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
+#: The handlers :func:`install` replaced, put back by :func:`uninstall`.
+_previous: dict[int, Any] = {}
+
+
 def install() -> None:
     """Make SIGINT stop the command even when it lands in a callback. A SIGINT that is not
     Python's default (ignored, as in a background job, or someone's own handler) is left as
     it is, as on a platform without ``setitimer``."""
-    if not hasattr(signal, "setitimer"):
+    if not hasattr(signal, "setitimer") or _previous:
         return
     if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         return
-    signal.signal(signal.SIGINT, _interrupt)
-    signal.signal(signal.SIGALRM, _interrupt)
+    for signum in (signal.SIGINT, signal.SIGALRM):
+        _previous[signum] = signal.signal(signum, _interrupt)
 
 
-def cancel() -> None:
-    """Drop a pending re-raise (the command has stopped: its interrupt was handled)."""
-    if hasattr(signal, "setitimer"):
-        signal.setitimer(signal.ITIMER_REAL, 0)
+def uninstall() -> None:
+    """Drop a pending re-raise (the command has stopped: its interrupt was handled) and put
+    back the handlers :func:`install` replaced (``main`` may run inside another program, a
+    test runner say)."""
+    if not _previous:
+        return
+    signal.setitimer(signal.ITIMER_REAL, 0)
+    for signum, handler in _previous.items():
+        signal.signal(signum, handler)
+    _previous.clear()

@@ -92,14 +92,16 @@ def sweep_command(
         run_sweep,
     )
     from coadapt.report.format import format_duration
+    from coadapt.report.html import check_report_file
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
     root = out if out is not None else default_out(sweep)
-    if report and not dry_run and (root / "report.html").is_dir():
+    if report and not dry_run:
         # Refused before anything runs, not once the sweep is done.
-        raise CoadaptError(
-            f"{str(root / 'report.html')!r} is a folder, not a report file; remove or rename "
-            "it, or add --no-report (and build the report with `coadapt report DIR --out FILE`)"
+        check_report_file(
+            root / "report.html",
+            "remove or rename it, or add --no-report (and build the report with `coadapt "
+            "report DIR --out FILE`)",
         )
     # Every option is checked before --dry-run lists anything: building an engine connects to
     # nothing (that is engine.start(), in run_sweep).
@@ -173,16 +175,15 @@ def report_command(
 ) -> None:
     """Build report.html for a sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum."""
     from coadapt.experiment.sweep import sweep_report
+    from coadapt.report.html import check_report_file
 
     if not directory.is_dir():
         raise CoadaptError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
     if out is not None and out.is_dir():
         raise CoadaptError(f"--out {str(out)!r} is a folder; give the report's file name")
     own = directory / "report.html"
-    if out is None and own.is_dir():
-        raise CoadaptError(
-            f"{str(own)!r} is a folder, not a report file; remove or rename it, or give --out FILE"
-        )
+    if out is None:
+        check_report_file(own, "remove or rename it, or give --out FILE")
     # lexists: a dangling link is the user's too.
     if out is not None and os.path.lexists(out) and not force and out.resolve() != own.resolve():
         raise CoadaptError(

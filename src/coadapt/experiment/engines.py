@@ -190,9 +190,9 @@ def _execute_reporting(job: ShardJob, events: Any) -> ShardOutcome:
 
 
 def error_text(exc: BaseException) -> str:
-    """A failed shard's error as one line (a file-system error as the CLI words it: the file
-    and a fix)."""
-    if isinstance(exc, (OSError, UnicodeError)):
+    """A failed shard's error as one line (an error about a named file as the CLI words it:
+    the file and a fix)."""
+    if isinstance(exc, OSError) and exc.errno is not None and exc.filename is not None:
         return os_error_message(exc)
     lines = [line for line in str(exc).strip().splitlines() if line.strip()]
     return f"{type(exc).__name__}: {lines[-1] if lines else ''}".strip()

@@ -154,23 +154,40 @@ _ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 
 
 def _torn(entry: Path) -> bool:
-    """Whether ``entry``'s compressed stream (JAX's: zlib, or zstd where a zstd module is
-    installed) ends before its end marker. An entry in a format not known here is kept."""
+    """Whether ``entry``'s compressed stream (JAX's: zstd where a zstd module is installed,
+    else zlib) ends before its end marker. An entry in a format not known here is kept."""
     data = entry.read_bytes()
     if data.startswith(_ZSTD_MAGIC):
-        try:
-            import zstandard
-
-            zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        except ImportError:
-            return False
-        except zstandard.ZstdError:
-            return True
-        return False
+        return _zstd_torn(data)
     stream = zlib.decompressobj()
     try:
         stream.decompress(data)
     except zlib.error:
+        return True
+    return not stream.eof
+
+
+def _zstd_torn(data: bytes) -> bool:
+    """As JAX picks its zstd: Python's own (3.14+), else the ``zstandard`` package; with
+    neither, JAX could not have written ``data``, and it is kept."""
+    try:
+        from compression import zstd  # type: ignore[import-not-found]
+    except ImportError:
+        zstd = None
+    if zstd is not None:
+        try:
+            zstd.decompress(data)  # one-shot: an unfinished frame is an error
+        except zstd.ZstdError:
+            return True
+        return False
+    try:
+        import zstandard  # type: ignore[import-not-found]
+    except ImportError:
+        return False
+    stream = zstandard.ZstdDecompressor().decompressobj()
+    try:
+        stream.decompress(data)  # streaming: an unfinished frame is no error, only not at eof
+    except zstandard.ZstdError:
         return True
     return not stream.eof
 

@@ -69,8 +69,7 @@ def guard_out_dir(
         # A manifest without its marker: what a --force cut short leaves (the marker goes
         # before the manifest), which a --force finishes.
         finish = (
-            f", or --force to finish deleting the run its {MANIFEST} lists (a --force cut "
-            "short)"
+            f", or --force to finish deleting the run its {MANIFEST} lists (a --force cut short)"
             if kind.clear is not None and read_manifest(out) is not None
             else ""
         )
@@ -96,6 +95,10 @@ def check_out_dir(
     ``dry``: check only (before the folder is locked), never delete."""
     if not guard_out_dir(out, RUN_FOLDER, resume=resume, force=force, dry=dry):
         return
+    from coadapt.report.html import check_report_file
+
+    # Found before training, not when the outputs are written at its end.
+    check_report_file(out / "report.html", "remove or rename it, then rerun with --resume")
     previous = read_run_config(out)
     if config_fingerprint(previous) != config_fingerprint(config):
         changes = config_differences(previous, config)

@@ -267,6 +267,13 @@ def render_report(title: str, sections: Sequence[Section], subtitle: str = "") -
     )
 
 
+def check_report_file(path: Path, fix: str) -> None:
+    """Refuse a folder where a report file goes (it is never written into, nor replaced);
+    ``fix`` is the fix that fits the caller's command."""
+    if path.is_dir():
+        raise CoadaptError(f"{str(path)!r} is a folder, not a report file; {fix}")
+
+
 def build_report(
     path: str | os.PathLike[str],
     *,
@@ -279,11 +286,7 @@ def build_report(
     A folder at ``path`` is refused (never written into, nor replaced).
     """
     target = Path(path)
-    if target.is_dir():
-        raise CoadaptError(
-            f"{str(target)!r} is a folder, not a report file; remove or rename it, or write "
-            "the report to another file"
-        )
+    check_report_file(target, "remove or rename it, or write the report to another file")
     if not sections:
         raise CoadaptError("a report needs at least one section; pass sections=[Section(...)]")
     return atomic_write_text(target, render_report(title, sections, subtitle))

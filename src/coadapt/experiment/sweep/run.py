@@ -33,6 +33,7 @@ from coadapt.experiment.sweep.store import (
     shard_meta,
 )
 from coadapt.io import atomic_write_bytes, remove_temp_files
+from coadapt.report.html import check_report_file
 
 if TYPE_CHECKING:
     from coadapt.experiment.engines import Engine
@@ -206,6 +207,11 @@ def run_sweep(
             # and checked before anything is written or printed: a refused resume (a damaged
             # or foreign shard result) leaves the folder as it was, its lock file included.
             landed_meta = _landed_shards(root, sweep)
+            for cell in sweep.cells:  # found now, not once the cell's shards have trained
+                check_report_file(
+                    root / cell.cell_id / "report.html",
+                    "remove or rename it, then rerun the sweep with --resume",
+                )
         except BaseException:
             undo_created(root, created, lock)
             raise
@@ -329,16 +335,20 @@ def run_sweep(
                 if progress is not None:
                     progress({"event": "cell", "cell": cell.cell_id})
 
+        # Where the workers write (the driver's own writes clean up after themselves).
+        worker_folders = {(root / s.checkpoint_path).parent for s in pending}
         if jobs:
             if engine.shares_disk:
-                remove_temp_files(root)  # what writers killed mid-write (kill -9) left
+                for folder in worker_folders:  # what workers killed mid-write (kill -9) left
+                    remove_temp_files(folder)
             try:
                 engine.run(jobs, landed)
             finally:
                 if engine.shares_disk:
                     # A worker stopped mid-write (Ctrl-C stops the workers with SIGTERM)
                     # leaves its temp file; the workers are gone, the folder still locked.
-                    remove_temp_files(root)
+                    for folder in worker_folders:
+                        remove_temp_files(folder)
         seconds = time.perf_counter() - start
     finally:
         if lock is not None:
