@@ -203,3 +203,17 @@ def test_a_manager_that_dies_leaves_the_run_without_progress(monkeypatch, death)
         assert events is None
         worker_events.reporter(events)({"started": "vdn/seeds-0", "pid": 1})  # no error
     assert heard == []
+
+
+def test_a_failed_shards_error_names_a_file_only_where_it_has_one() -> None:
+    import errno
+
+    from coadapt.experiment.engines import error_text
+
+    big = OSError(errno.EFBIG, "File too large", "/runs/x/checkpoints/vdn/seeds-0-1.npz")
+    assert error_text(big).startswith("'/runs/x/checkpoints/vdn/seeds-0-1.npz': file too large")
+    assert error_text(BrokenPipeError(errno.EPIPE, "Broken pipe")) == (
+        "BrokenPipeError: [Errno 32] Broken pipe"
+    )
+    assert error_text(OSError("the store refused it")) == "OSError: the store refused it"
+    assert error_text(ValueError("first\nlast line")) == "ValueError: last line"
