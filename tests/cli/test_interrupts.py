@@ -26,7 +26,7 @@ def callback(phase, info):
 gc.callbacks.append(callback)
 try:
     gc.collect()
-    time.sleep(3)
+    time.sleep(0.5)  # the interrupt, raised again 50 ms after the callback, lands here
     print("ran on")
 except KeyboardInterrupt:
     print("interrupted")

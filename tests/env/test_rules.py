@@ -403,30 +403,17 @@ def test_core_step_checks_the_actions_shape_and_dtype_as_it_traces() -> None:
             STEP(jax.random.key(1), state, bad, params)
 
 
-X64_ACTIONS = """
-import jax, jax.numpy as jnp, numpy as np
-from coadapt.env import core, rules
-params = core.make_params()
-_, state = core.reset(jax.random.key(0), params)
-wide = jnp.array([2**32 + rules.RIGHT, 2**32, -(2**40), rules.IDLE], jnp.int64)
-assert wide.dtype == jnp.int64
-_, moved, *_, info = core.step(jax.random.key(1), state, wide, params)
-assert (np.asarray(info["effective_actions"]) == rules.IDLE).all(), info["effective_actions"]
-assert np.array_equal(moved.positions, state.positions)
-print("ok")
-"""
-
-
 def test_wide_integer_actions_out_of_range_act_as_idle_under_x64() -> None:
     """With 64-bit integers on, a value that would wrap into 0..4 at the int32 cast (2**32 + 3
-    is 3, right) still acts as idle: the range is checked before the cast. Its own process,
-    since x64 is a process-wide JAX setting."""
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
-    result = subprocess.run(
-        [sys.executable, "-c", X64_ACTIONS], env=env, capture_output=True, text=True, timeout=300
-    )
-    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]
+    is 3, right) still acts as idle: the range is checked before the cast."""
+    enable_x64 = getattr(jax, "enable_x64", None)
+    if enable_x64 is None:  # older JAX
+        from jax.experimental import enable_x64
+    params = core.make_params()
+    state = start(params)
+    with enable_x64(True):
+        wide = jnp.array([2**32 + rules.RIGHT, 2**32, -(2**40), rules.IDLE], jnp.int64)
+        assert wide.dtype == jnp.int64
+        _, moved, *_, info = core.step(jax.random.key(1), state, wide, params)
+    assert (np.asarray(info["effective_actions"]) == rules.IDLE).all(), info["effective_actions"]
+    np.testing.assert_array_equal(moved.positions, state.positions)
