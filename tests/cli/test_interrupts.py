@@ -99,3 +99,35 @@ def test_main_puts_back_the_signal_handlers_it_replaced(monkeypatch, capsys) -> 
         assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGALRM)) == before
     finally:
         signal.signal(signal.SIGINT, outer)
+
+
+def test_ctrl_c_during_an_extension_import_is_an_interrupt(monkeypatch, capsys) -> None:
+    """Ctrl-C while numpy's C extension is being imported reaches the command as an
+    ImportError raised from the KeyboardInterrupt: still one line and exit 130; any other
+    ImportError is not."""
+    import pytest
+
+    from coadapt.cli import main
+    from coadapt.experiment import jax_cache
+
+    def interrupted_import() -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise ImportError("numpy._core.multiarray failed to import") from exc
+
+    monkeypatch.setattr(jax_cache, "enable", interrupted_import)
+    monkeypatch.setattr(sys, "argv", ["coadapt", "cache", "info"])
+    with pytest.raises(SystemExit) as info:
+        main()
+    assert info.value.code == 130
+    assert capsys.readouterr().err == (
+        "coadapt: interrupted; a run or sweep continues from its checkpoints with --resume\n"
+    )
+
+    def broken_import() -> None:
+        raise ImportError("no module named nowhere")
+
+    monkeypatch.setattr(jax_cache, "enable", broken_import)
+    with pytest.raises(ImportError, match="nowhere"):
+        main()

@@ -134,6 +134,12 @@ def main() -> None:
         # Whatever the file system refuses (a read-only --out, a path below a file, a name too
         # long, a binary file read as text): one line, never a traceback.
         fail(os_error_message(exc))
+    except ImportError as exc:
+        # Ctrl-C while a C extension (numpy's, say) is being imported comes back as an
+        # ImportError raised from the KeyboardInterrupt.
+        if not interrupts.caused_by_an_interrupt(exc):
+            raise
+        status = 130
     except KeyboardInterrupt:
         status = 130  # outside a command (typer turns one inside into Exit(130))
     finally:

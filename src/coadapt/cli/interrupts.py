@@ -34,6 +34,18 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
+def caused_by_an_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was raised while handling, or from, a ``KeyboardInterrupt``."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, KeyboardInterrupt):
+            return True
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return False
+
+
 #: The handlers :func:`install` replaced, put back by :func:`uninstall`.
 _previous: dict[int, Any] = {}
 
