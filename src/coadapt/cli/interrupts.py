@@ -4,6 +4,8 @@ Python raises ``KeyboardInterrupt`` wherever the main thread is when SIGINT arri
 garbage-collector callback (JAX registers one) or a ``__del__`` method the exception is
 printed as "Exception ignored" and dropped, and the command would run on to its end. The
 handler here sees that case and raises the interrupt a moment later, outside the callback.
+And an interrupt during a C extension's import (numpy's) comes back as an ``ImportError``
+raised from it, which :func:`caused_by_an_interrupt` tells apart.
 """
 
 from __future__ import annotations
