@@ -165,3 +165,22 @@ def test_remove_temp_files_takes_only_the_writers_temp_files(tmp_path: Path) -> 
         path.write_bytes(b"half")
     assert sorted(io.remove_temp_files(tmp_path)) == sorted(torn)
     assert sorted(tmp_path.rglob("*")) == sorted([*kept, tmp_path / "vdn"])
+
+
+def test_folder_holder_names_only_a_running_process(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    assert io.folder_holder(tmp_path) is None  # no lock file
+    lock = tmp_path / io.LOCK_FILE
+    running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(f"{running.pid}\n")
+        assert io.folder_holder(tmp_path) == running.pid
+    finally:
+        running.kill()
+        running.wait()
+    assert io.folder_holder(tmp_path) is None  # the last holder's PID, no longer running
+    for text in ("", "unknown", f"{os.getpid()}\n", "-1"):
+        lock.write_text(text)
+        assert io.folder_holder(tmp_path) is None, text

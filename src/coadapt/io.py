@@ -33,6 +33,30 @@ _UMASK = _current_umask()
 
 #: :func:`atomic_write`'s temp files: ``.<target's name>.<mkstemp's 8 characters>.tmp``.
 TEMP_FILE = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
+#: The lock file of a run or sweep folder (``experiment.manifest.RunLock`` holds it).
+LOCK_FILE = ".coadapt.lock"
+
+
+def folder_holder(folder: str | os.PathLike[str]) -> int | None:
+    """The PID in ``folder``'s lock file where that process still runs (the run or sweep
+    training into the folder, most likely; a reused PID reads the same), else None. For the
+    wording of a refusal: it only reads, and never takes the lock, which would refuse a run
+    starting at that moment."""
+    try:
+        pid = int((Path(folder) / LOCK_FILE).read_text().strip())
+    except (OSError, UnicodeError, ValueError):
+        return None
+    if pid <= 0 or pid == os.getpid():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        return pid  # running, as another user
+    except OSError:
+        return None
+    return pid
 
 
 def atomic_write(

@@ -62,3 +62,34 @@ def test_render_shows_evaluation_episode_zero_under_an_erratic_malfunction(tmp_p
     assert any(
         not np.array_equal(returns[("vdn", s)], others[("vdn", s + 2)]) for s in ERRATIC.seed_list
     )
+
+
+def test_a_folder_still_training_is_named_with_its_pid_not_sent_to_resume(tmp_path: Path) -> None:
+    """evaluate, render and the sweep report on a folder that is still being trained: wait for
+    the holder, since the --resume the message would otherwise advise is refused while it runs."""
+    import subprocess
+    import sys
+
+    import pytest
+
+    from coadapt.errors import CoadaptError
+    from coadapt.io import LOCK_FILE
+    from coadapt.report.sweep_report import write_sweep_report
+
+    config = load_config(preset="tiny")
+    (tmp_path / "config.toml").write_text(config_text(config))
+    with pytest.raises(CoadaptError, match=r"no checkpoints of vdn yet; train it first"):
+        load_policies(tmp_path, "vdn", when="after")
+    running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / LOCK_FILE).write_text(f"{running.pid}\n")
+        with pytest.raises(CoadaptError, match=rf"being trained \(PID {running.pid}\): wait"):
+            load_policies(tmp_path, "vdn", when="after")
+        index = {"cells": [{"cell": "a", "status": "pending"}], "shards": []}
+        with pytest.raises(CoadaptError, match=rf"still running \(PID {running.pid}\): wait"):
+            write_sweep_report(tmp_path, index)
+    finally:
+        running.kill()
+        running.wait()
+    with pytest.raises(CoadaptError, match=r"has finished yet; run `coadapt sweep \.\.\. --resume"):
+        write_sweep_report(tmp_path, index)

@@ -29,10 +29,10 @@ from pathlib import Path
 from typing import IO
 
 from coadapt.errors import RunFolderError, os_error_message
-from coadapt.io import TEMP_FILE, atomic_write_text
+from coadapt.io import LOCK_FILE, TEMP_FILE, atomic_write_text
 
 MANIFEST = "manifest.json"
-LOCK = ".coadapt.lock"
+LOCK = LOCK_FILE
 _KIND = "coadapt run manifest"
 # clear_run's staging folders (tempfile.mkdtemp: the prefix and 8 random characters), at the top
 # of a run folder: the old run's entries between their move and their deletion. One left by a

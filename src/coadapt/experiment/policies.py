@@ -26,6 +26,7 @@ from coadapt.experiment.config import ExperimentConfig, state_template
 from coadapt.experiment.provenance import read_run_config
 from coadapt.experiment.schedule import host_schedule
 from coadapt.experiment.shards import shard_name
+from coadapt.io import folder_holder
 
 
 @dataclass
@@ -130,9 +131,15 @@ def load_policies(
     if when not in ("before", "after"):
         raise CoadaptError(f"--when must be 'before' or 'after', got {when!r}")
     shards = existing_shards(out / "checkpoints", algorithm)
+    holder = folder_holder(out)
     if not shards:
         raise CoadaptError(
-            f"{str(out)!r} has no checkpoints of {algorithm}; train it first (or --resume)"
+            f"{str(out)!r} has no checkpoints of {algorithm} yet; "
+            + (
+                f"it is being trained (PID {holder}): wait for its first checkpoint"
+                if holder is not None
+                else "train it first (or --resume)"
+            )
         )
     split = host_schedule(config).first_malfunction()
     policies = []
@@ -156,8 +163,12 @@ def load_policies(
             if policy.episodes_done < config.episodes:
                 raise CoadaptError(
                     f"{algorithm} seeds {shard_name(policy.seeds)} trained only "
-                    f"{policy.episodes_done} of {config.episodes} episodes; finish the run "
-                    "with --resume first"
+                    f"{policy.episodes_done} of {config.episodes} episodes; "
+                    + (
+                        f"the run is still training (PID {holder}): wait for it to finish"
+                        if holder is not None
+                        else "finish the run with --resume first"
+                    )
                 )
             policies.append(policy)
             continue

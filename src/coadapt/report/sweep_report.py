@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from coadapt.errors import CoadaptError
+from coadapt.io import folder_holder
 from coadapt.report.analysis import read_analysis
 from coadapt.report.format import format_duration, format_interval
 from coadapt.report.html import Image, KeyValues, Paragraph, Section, Table, build_report
@@ -245,9 +246,14 @@ def write_sweep_report(
     shards = index.get("shards", [])
     done = [c for c in cells if c.get("status") == "done"]
     if not done:
+        holder = folder_holder(base)
         raise CoadaptError(
-            f"{str(base)!r}: no cell of the sweep has finished yet; run `coadapt sweep ... "
-            "--resume` first"
+            f"{str(base)!r}: no cell of the sweep has finished yet; "
+            + (
+                f"the sweep is still running (PID {holder}): wait for a cell to finish"
+                if holder is not None
+                else "run `coadapt sweep ... --resume` first"
+            )
         )
     reports = [analyse_cell(base, c["cell"]) for c in done]
     scenario_of = {c["cell"]: c.get("scenario") for c in cells}
