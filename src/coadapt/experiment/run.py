@@ -75,8 +75,6 @@ def run_experiment(
         start: dict[tuple[str, tuple[int, ...]], int] = {}
         if resume:
             kept, start = resume_point(out, config, n_workers)
-            # What writers killed mid-write (kill -9) left; the folder is locked: none runs.
-            remove_temp_files(out / "checkpoints")
             if kept != n_workers and show_progress:
                 stderr_console().print(
                     f"resuming with the run's own seed sharding: {kept} worker(s) instead of "
@@ -135,10 +133,9 @@ def run_experiment(
             if started:
                 engine.close()
                 started = False
-            if engine.shares_disk:
-                # A worker stopped mid-write (Ctrl-C stops the workers with SIGTERM) leaves
-                # its temp file; the workers are gone now, and the folder is still locked.
-                remove_temp_files(root)
+            # A worker stopped mid-write (Ctrl-C stops the workers with SIGTERM; kill -9 before
+            # a resume) leaves its temp file; none runs now, and the folder is still locked.
+            remove_temp_files(root)
         results = results_from_checkpoints(out, config)
         if not finished:
             results.wall_seconds = time.perf_counter() - began

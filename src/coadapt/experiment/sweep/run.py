@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -139,6 +138,7 @@ def outputs_whole(folder: Path, cell: Cell) -> bool:
     import pyarrow.parquet as pq
 
     from coadapt.experiment.outputs import run_files
+    from coadapt.experiment.provenance import read_run_config
     from coadapt.report.analysis import read_analysis
 
     # evaluation.csv is `coadapt evaluate`'s, never written with the cell.
@@ -146,10 +146,10 @@ def outputs_whole(folder: Path, cell: Cell) -> bool:
     if not all(path.is_file() for path in expected):
         return False
     try:
-        tomllib.loads((folder / "config.toml").read_text())
+        read_run_config(folder)
         read_analysis(folder)
         pq.read_metadata(folder / "metrics.parquet")
-    except (OSError, ValueError, CoadaptError, pa.ArrowException):  # TOMLDecodeError: ValueError
+    except (OSError, ValueError, CoadaptError, pa.ArrowException):
         return False
     return True
 
@@ -338,17 +338,13 @@ def run_sweep(
         # Where the workers write (the driver's own writes clean up after themselves).
         worker_folders = {(root / s.checkpoint_path).parent for s in pending}
         if jobs:
-            if engine.shares_disk:
-                for folder in worker_folders:  # what workers killed mid-write (kill -9) left
-                    remove_temp_files(folder)
             try:
                 engine.run(jobs, landed)
             finally:
-                if engine.shares_disk:
-                    # A worker stopped mid-write (Ctrl-C stops the workers with SIGTERM)
-                    # leaves its temp file; the workers are gone, the folder still locked.
-                    for folder in worker_folders:
-                        remove_temp_files(folder)
+                # A worker stopped mid-write (Ctrl-C stops the workers with SIGTERM; kill -9
+                # before a resume) leaves its temp file; none runs now, the folder is locked.
+                for folder in worker_folders:
+                    remove_temp_files(folder)
         seconds = time.perf_counter() - start
     finally:
         if lock is not None:
