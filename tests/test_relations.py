@@ -159,6 +159,12 @@ def test_weights_are_read_only_and_copied() -> None:
         net.weights = np.eye(3)  # type: ignore[misc]
 
 
+def test_a_weight_of_zero_is_allowed_and_adds_no_edge() -> None:
+    net = RelationalNetwork.from_edges(2, [[0, 0], [1, 1], [0, 1, 0.0]])
+    assert net == RelationalNetwork.self_interested(2) and net.edges() == [(0, 0, 1.0), (1, 1, 1.0)]
+    assert parse_relations("support:agent_3@0", 4) == RelationalNetwork.self_interested(4)
+
+
 @pytest.mark.parametrize(
     ("build", "message"),
     [
@@ -292,3 +298,24 @@ def test_draw_labels_weights_and_circle_layout() -> None:
     with pytest.raises(CoadaptError, match="2 labels for 6 agents"):
         net.draw(plt.subplots()[1], labels=["a", "b"])
     plt.close("all")
+
+
+@pytest.mark.parametrize("n", [6, 10])
+def test_circle_layout_keeps_adjacent_nodes_apart(n: int) -> None:
+    fig, ax = plt.subplots()
+    RelationalNetwork.self_interested(n).draw(ax)
+    circles = _patches(ax, Circle)
+    centres = np.array([c.center for c in circles])
+    gaps = np.linalg.norm(centres - np.roll(centres, 1, axis=0), axis=1)
+    assert gaps.min() >= 2 * circles[0].radius
+    plt.close(fig)
+
+
+def test_both_arrows_of_a_two_way_pair_are_curved() -> None:
+    net = RelationalNetwork.from_edges(3, [[0, 1], [1, 0], [0, 2]])
+    fig, ax = plt.subplots()
+    net.draw(ax)
+    rads = [a.get_connectionstyle().rad for a in _patches(ax, FancyArrowPatch)]
+    assert [(i, j) for i, j, _ in net.edges()] == [(0, 1), (0, 2), (1, 0)]
+    assert rads[0] != 0.0 and rads[2] != 0.0 and rads[1] == 0.0  # 0 -> 2 is one-way: straight
+    plt.close(fig)

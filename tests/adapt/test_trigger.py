@@ -120,6 +120,16 @@ def test_a_small_drop_does_not_fire() -> None:
     assert firings(fired) and 1000 <= firings(fired)[0] < 1050
 
 
+def test_a_drop_of_exactly_the_threshold_does_not_fire() -> None:
+    """Integer rewards make a drop of exactly the threshold possible; the test is strict."""
+    trigger = MalfunctionTrigger(window=2, reference_window=4, threshold=10.0)
+    for drop, fires in ((10.0, False), (10.5, True)):
+        returns = np.full((trigger.buffer_length, N), 6.0, np.float32)
+        returns[trigger.reference_window :, 3] -= drop
+        _, fired, _, _ = run(trigger, jnp.asarray(returns))
+        assert firings(fired) == ([trigger.buffer_length - 1] if fires else []), drop
+
+
 def square_wave(
     amplitude: float, drop: float, episodes: int = 1000, start: int = 500
 ) -> np.ndarray:
@@ -263,6 +273,12 @@ def test_invalid_settings_raise(kwargs: dict, message: str) -> None:  # type: ig
     assert message in str(info.value)
 
 
+def test_the_smallest_allowed_settings_are_accepted() -> None:
+    trigger = MalfunctionTrigger(window=1, reference_window=2, threshold=0, z=0)
+    assert trigger.buffer_length == 3
+    assert trigger.init(1).buffer.shape == (3, 1)
+
+
 def test_init_state_shapes_and_validation() -> None:
     trigger = MalfunctionTrigger(window=5, reference_window=7, threshold=10.0)
     state = trigger.init(3)
@@ -324,6 +340,15 @@ def test_detection_events_classification() -> None:
     assert detection_events(np.zeros(5, bool), np.zeros((5, N), bool), [(1, {0})]) == []
     with pytest.raises(CoadaptError, match="need fired"):
         detection_events(fired, agents[:10], scheduled)
+
+
+def test_a_firing_at_the_scheduled_episode_is_a_detection_with_no_delay() -> None:
+    """The oracle fires at the malfunction's own episode; that is not a false alarm."""
+    fired = np.zeros(20, bool)
+    agents = np.zeros((20, N), bool)
+    fired[10] = agents[10, 3] = True
+    (event,) = detection_events(fired, agents, [(10, {3})])
+    assert event["kind"] == "detection" and event["delay"] == 0 and event["agents_match"]
 
 
 def test_detects_an_immobile_agent_in_the_paper_grid_world() -> None:

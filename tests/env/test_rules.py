@@ -73,6 +73,7 @@ MOVE_CASES = [
     ("chain of three moves together", "012..\n.....\n*..3*", "RRRI", ".012.\n.....\n*..3*"),
     ("chain of four moves together", "0123.\n.....\n*...*", "RRRR", ".0123\n.....\n*...*"),
     ("chain against the wall stays", "..012\n.....\n*3..*", "RRRI", "..012\n.....\n*3..*"),
+    ("chain of four against the wall stays", ".0123\n.....\n*...*", "RRRR", ".0123\n.....\n*...*"),
     ("chain behind a contested cell stays", "01...\n..2..\n*..3*", "RRUI", "01...\n..2..\n*..3*"),
     ("follow into a vacated cell", "01..*\n.....\n2..3*", "RDII", ".0..*\n.1...\n2..3*"),
     ("occupant stays after an off-grid move", "01...\n.....\n*.23*", "RUII", "01...\n.....\n*.23*"),

@@ -24,6 +24,14 @@ def test_only_valid_rows_are_written_in_order():
     np.testing.assert_array_equal(np.asarray(r.obs[:3, 0]), [1, 2, 0])
 
 
+def test_invalid_rows_leave_every_unwritten_slot_untouched():
+    r = replay_init(10, 3, 2)
+    r = replay_add(r, _batch([1, 2, 3, 4]), jnp.array([False, True, False, False]))
+    assert float(r.obs[0, 0]) == 2 and float(r.next_obs[0, 0]) == 2.5
+    for field in ("obs", "actions", "rewards", "next_obs"):
+        assert not np.asarray(getattr(r, field)[1:]).any(), field
+
+
 def test_wrap_around_overwrites_the_oldest():
     r = replay_init(5, 3, 2)
     r = replay_add(r, _batch([1, 2, 3, 4]), jnp.ones(4, bool))
