@@ -184,3 +184,30 @@ def test_folder_holder_names_only_a_running_process(tmp_path: Path) -> None:
     for text in ("", "unknown", f"{os.getpid()}\n", "-1"):
         lock.write_text(text)
         assert io.folder_holder(tmp_path) is None, text
+
+
+def test_folder_holder_names_a_running_process_of_another_user(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Signalling another user's process is refused (EPERM): it runs, so it holds the folder."""
+    import errno
+
+    pid = os.getpid() + 1
+    (tmp_path / io.LOCK_FILE).write_text(f"{pid}\n")
+
+    def refused(target: int, signal: int) -> None:
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "kill", refused)
+    assert io.folder_holder(tmp_path) == pid
+
+
+def test_an_exclusive_write_refuses_an_existing_file_and_keeps_it(tmp_path: Path) -> None:
+    path = tmp_path / "seeds-0-1.npz"
+    io.write_npz(path, {"x": np.arange(3)}, exclusive=True)  # a new name: written
+    old = path.read_bytes()
+    with pytest.raises(FileExistsError) as info:
+        io.write_npz(path, {"x": np.zeros(5)}, exclusive=True)
+    assert info.value.filename == str(path)
+    assert path.read_bytes() == old
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temp file left
