@@ -42,17 +42,19 @@ def test_no_source_file_is_over_500_lines() -> None:
 #: The dependency rule of docs/architecture.md: what each top-level part of the package may
 #: import (besides itself). ``__init__`` and ``__main__`` are the entry points, above all.
 _BASE = {"errors", "io", "agents"}
+_NUMERICS = _BASE | {"numerics"}
 ALLOWED_IMPORTS = {
     "errors": set(),
+    "numerics": set(),
     "io": _BASE,
     "agents": _BASE,
-    "env": _BASE,
-    "relations": _BASE | {"env"},
-    "adapt": _BASE | {"env", "relations"},
-    "learn": _BASE | {"env", "relations", "adapt"},
+    "env": _NUMERICS,
+    "relations": _NUMERICS | {"env"},
+    "adapt": _NUMERICS | {"env", "relations"},
+    "learn": _NUMERICS | {"env", "relations", "adapt"},
     "report": _BASE,
-    "experiment": _BASE | {"env", "relations", "adapt", "learn", "report"},
-    "cli": _BASE | {"env", "relations", "adapt", "learn", "report", "experiment"},
+    "experiment": _NUMERICS | {"env", "relations", "adapt", "learn", "report"},
+    "cli": _NUMERICS | {"env", "relations", "adapt", "learn", "report", "experiment"},
 }
 
 

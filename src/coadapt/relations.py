@@ -27,6 +27,7 @@ import numpy as np
 
 from coadapt.env.core import agent_color, agent_index
 from coadapt.errors import CoadaptError
+from coadapt.numerics import fixed_order_sum
 
 if TYPE_CHECKING:
     import networkx as nx
@@ -412,7 +413,8 @@ def team_reward(
     r = jnp.asarray(rewards)
     dtype = jnp.result_type(w.dtype, r.dtype, jnp.float32)
     # sum_i w_ij is the coefficient of r_j; contracting it first is one dot per sample.
-    return jnp.einsum("j,...j->...", w.astype(dtype).sum(axis=0), r.astype(dtype))
+    coefficients = fixed_order_sum(w.astype(dtype), axis=0)
+    return jnp.einsum("j,...j->...", coefficients, r.astype(dtype))
 
 
 def support_matrix(mask: jax.Array, weight: jax.Array | float = 1.0) -> jax.Array:

@@ -186,6 +186,20 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
     assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
+def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_run, ca_vdn_45):
+    """How a run's seeds are sharded (``--workers``) changes no bit of a seed's run, the TD
+    loss and the final parameters and optimiser state included: the trainer's sums run in a
+    fixed order (coadapt.numerics). XLA's reduce rounds by the batch around it: summed by it,
+    the head's bias gradient of a seed differs between batches of up to 6 and of 7 or more."""
+    state_2, _ = learn_run("ca-vdn", (0, 1), 45)
+    state_8, eight = learn_run("ca-vdn", tuple(range(8)), 45)
+    _same(ca_vdn_45, {k: v[:, :2] for k, v in eight.items()}, skip=())
+    pairs = zip(jax.tree_util.tree_leaves(state_2), jax.tree_util.tree_leaves(state_8), strict=True)
+    for two, of_eight in pairs:
+        two, of_eight = np.asarray(two), np.asarray(of_eight)
+        np.testing.assert_array_equal(two, of_eight[:2] if of_eight.ndim else of_eight)
+
+
 def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, trainer):
     """Seed by seed, each stopping at its own episode's end, and as one batch (vmap, until
     every episode has ended), acting gives the same rows, including where the seeds' episodes

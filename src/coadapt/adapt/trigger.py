@@ -56,6 +56,7 @@ from flax import struct
 
 from coadapt.env.core import agent_index
 from coadapt.errors import CoadaptError
+from coadapt.numerics import fixed_order_sum
 
 __all__ = ["MODES", "MalfunctionTrigger", "TriggerState", "detection_events"]
 
@@ -151,9 +152,9 @@ class MalfunctionTrigger:
         age = (state.ptr - 1 - jnp.arange(length, dtype=jnp.int32)) % length
         recent = (age < self.window)[:, None]
         values = state.buffer
-        rec_mean = jnp.where(recent, values, 0.0).sum(axis=0) / self.window
-        ref_mean = jnp.where(recent, 0.0, values).sum(axis=0) / self.reference_window
-        ref_var = jnp.where(recent, 0.0, (values - ref_mean) ** 2).sum(axis=0) / (
+        rec_mean = fixed_order_sum(jnp.where(recent, values, 0.0)) / self.window
+        ref_mean = fixed_order_sum(jnp.where(recent, 0.0, values)) / self.reference_window
+        ref_var = fixed_order_sum(jnp.where(recent, 0.0, (values - ref_mean) ** 2)) / (
             self.reference_window - 1
         )
         return ref_mean, jnp.sqrt(ref_var), rec_mean

@@ -14,6 +14,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from coadapt.learn.networks import Dense
+from coadapt.numerics import fixed_order_sum
+
 
 class QMixer(nn.Module):
     """The monotonic QMIX mixer; ``abs`` on the hypernetwork weights enforces monotonicity."""
@@ -24,21 +27,21 @@ class QMixer(nn.Module):
 
     @nn.compact
     def __call__(self, agent_qs: jax.Array, state: jax.Array) -> jax.Array:
-        w1 = nn.Dense(self.n_agents * self.embed_dim, name="hyper_w1_out")(
-            nn.relu(nn.Dense(self.hypernet_hidden, name="hyper_w1_in")(state))
+        w1 = Dense(self.n_agents * self.embed_dim, name="hyper_w1_out")(
+            nn.relu(Dense(self.hypernet_hidden, name="hyper_w1_in")(state))
         )
         w1 = jnp.abs(w1).reshape(*state.shape[:-1], self.n_agents, self.embed_dim)
-        b1 = nn.Dense(self.embed_dim, name="hyper_b1")(state)
+        b1 = Dense(self.embed_dim, name="hyper_b1")(state)
         hidden = nn.elu(jnp.einsum("...n,...ne->...e", agent_qs, w1) + b1)
         w2 = jnp.abs(
-            nn.Dense(self.embed_dim, name="hyper_w2_out")(
-                nn.relu(nn.Dense(self.hypernet_hidden, name="hyper_w2_in")(state))
+            Dense(self.embed_dim, name="hyper_w2_out")(
+                nn.relu(Dense(self.hypernet_hidden, name="hyper_w2_in")(state))
             )
         )
-        b2 = nn.Dense(1, name="hyper_b2_out")(
-            nn.relu(nn.Dense(self.embed_dim, name="hyper_b2_in")(state))
+        b2 = Dense(1, name="hyper_b2_out")(
+            nn.relu(Dense(self.embed_dim, name="hyper_b2_in")(state))
         )
-        return jnp.sum(hidden * w2, axis=-1) + b2[..., 0]
+        return fixed_order_sum(hidden * w2, axis=-1) + b2[..., 0]
 
 
 class Mixer:
@@ -75,5 +78,5 @@ class Mixer:
         if self.kind == "none":
             return agent_qs
         if self.kind == "sum":
-            return agent_qs.sum(axis=-1)
+            return fixed_order_sum(agent_qs, axis=-1)
         return self.qmix.apply(params, agent_qs, state)

@@ -9,6 +9,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from coadapt.numerics import fixed_order_sum
+
 
 @jax.custom_vjp
 def dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
@@ -30,7 +32,9 @@ def _dense_bwd(residuals: tuple, g: jax.Array) -> tuple:
     # runs this contraction about 2.7x faster for the trainer's 40 networks x 32 x 128 x 128
     # (benchmarks/profile_episode.py; README, "Performance").
     rows_t = jax.lax.optimization_barrier(rows.T)
-    return g @ kernel.T, rows_t @ g_rows, g_rows.sum(axis=0)
+    # The bias's gradient sums the batch in a fixed order: XLA's reduce would round it
+    # differently for different numbers of seeds (coadapt.numerics).
+    return g @ kernel.T, rows_t @ g_rows, fixed_order_sum(g_rows, axis=0)
 
 
 dense.defvjp(_dense_fwd, _dense_bwd)

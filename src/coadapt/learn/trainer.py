@@ -45,6 +45,7 @@ from coadapt.learn.replay import (
     replay_init,
     replay_sample,
 )
+from coadapt.numerics import clip_by_global_norm, fixed_order_mean, fixed_order_sum
 
 
 @struct.dataclass
@@ -141,9 +142,7 @@ class Trainer:
         self.mixer = Mixer(s.mixer, s.n_agents, s.obs_dim, s.embed_dim, s.hypernet_hidden)
         self.optimizer = optax.adam(s.lr, eps=s.adam_eps)
         if s.grad_clip_norm is not None:
-            self.optimizer = optax.chain(
-                optax.clip_by_global_norm(s.grad_clip_norm), self.optimizer
-            )
+            self.optimizer = optax.chain(clip_by_global_norm(s.grad_clip_norm), self.optimizer)
         self.trigger = s.trigger
         self.base_weights = jnp.asarray(base_weights, jnp.float32)
         self.schedule = schedule
@@ -248,7 +247,7 @@ class Trainer:
             reward = relations.relational_rewards(weights, batch["rewards"])  # (..., n)
             target = reward + keep[..., None] * q_next
             error = q_taken - jax.lax.stop_gradient(target)
-            per_row = jnp.sum(self._penalty(error), axis=-1)
+            per_row = fixed_order_sum(self._penalty(error), axis=-1)
         else:
             reward = relations.team_reward(weights, batch["rewards"])  # (...)
             q_total = self.mixer.apply(params["mixer"], q_taken, batch["obs"])
@@ -256,9 +255,9 @@ class Trainer:
             target = reward + keep * q_total_next
             per_row = self._penalty(q_total - jax.lax.stop_gradient(target))
         if "valid" not in batch:
-            return jnp.mean(per_row)
+            return fixed_order_mean(per_row.reshape(-1))
         mask = batch["valid"].astype(jnp.float32)
-        return jnp.sum(per_row * mask) / jnp.maximum(mask.sum(), 1.0)
+        return fixed_order_sum((per_row * mask).reshape(-1)) / jnp.maximum(mask.sum(), 1.0)
 
     def _penalty(self, error: jax.Array) -> jax.Array:
         """The paper's squared TD error, or (``loss = "huber"``) twice the Huber loss, which
@@ -291,7 +290,7 @@ class Trainer:
         )
         params, opt_state = carry
         losses: jax.Array = losses_out
-        mean_loss = losses.mean() if s.updates else jnp.float32(0.0)
+        mean_loss = fixed_order_mean(losses) if s.updates else jnp.float32(0.0)
         return dataclasses.replace(state, params=params, opt_state=opt_state), mean_loss
 
     # ----- one episode of Algorithm 1 ----------------------------------------------------
@@ -371,7 +370,7 @@ class Trainer:
         if s.keep_total_weight:
             # A positive rescaling ranks every joint policy as before, and keeps the TD
             # errors (so Adam's steps) at the base network's scale (docs/stability.md).
-            scale = self.base_weights.sum() / adapted.sum()
+            scale = self.base_weights.sum() / fixed_order_sum(adapted.reshape(-1))
             adapted = adapted * jnp.where(supported.any(), scale, 1.0)
         weights = jnp.where(self.ca, adapted, state.weights)
         state = dataclasses.replace(
