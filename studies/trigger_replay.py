@@ -10,8 +10,9 @@ run's own window, reference window and arming episode, and prints:
   healthy noise a threshold must stay above);
 * per threshold, how many episodes after the malfunction the malfunctioning agent's drop
   first exceeds it (the detection delay that threshold would give);
-* the largest drop of each agent after the trigger re-arms following the run's first firing
-  (the re-learning shifts a threshold must also stay above).
+* the largest drop of each agent after the trigger re-arms following the run's first firing,
+  through its next firing if there is one (the re-learning shifts a threshold must also stay
+  above).
 
 The replay is exact up to the run's first firing; after it, exploration resets change the
 returns themselves, so the third figure is what that run's threshold saw, not what another
@@ -73,7 +74,10 @@ def main() -> None:
             delays[t] = int(eps[over[0]] - malfunction) if len(over) else None
         after = None
         if fires:
-            later = windowed_drops(values, fires[0] + 1 + rearm, window, reference)[:, 1:]
+            # Through the next firing, inclusive: after it the trigger re-arms again, and the
+            # drops it would see start over.
+            seen = values[: fires[1] + 1] if len(fires) > 1 else values
+            later = windowed_drops(seen, fires[0] + 1 + rearm, window, reference)[:, 1:]
             after = np.round(later.max(axis=0), 1).tolist() if len(later) else None
         print(
             f"{algorithm:8s} seed {seed}: firings {fires[:4]}; largest drop before the "
