@@ -1,4 +1,4 @@
-"""Helpers of the CLI tests (plain functions; the fixtures are in conftest.py)."""
+"""Helpers of the tests (plain functions; the fixtures are in conftest.py)."""
 
 from __future__ import annotations
 
@@ -70,3 +70,16 @@ def exit_at_once(*_: object) -> None:
     import os
 
     os._exit(1)
+
+
+def assert_optimum_unknown(config: object, reason: str) -> dict:
+    """``config``'s exact optimum is past the solver's budget: the run's note names ``reason``,
+    there are no optimal returns, and Table I gets an unknown row for both phases."""
+    from coadapt.experiment import optimum
+
+    note = optimum.solver_note(config)  # type: ignore[arg-type]
+    assert note is not None and reason in note
+    assert optimum.optimal_returns(config) is None  # type: ignore[arg-type]
+    rows = optimum.unknown_optimum(config)  # type: ignore[arg-type]
+    assert rows is not None and set(rows) == {"before", "after"}
+    return rows

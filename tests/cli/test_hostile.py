@@ -40,7 +40,7 @@ from coadapt.experiment.checkpoints import load_checkpoint
 from coadapt.experiment.config import load_config, preset_text
 from coadapt.experiment.shards import check_finite
 from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
-from tests.helpers import assert_refused, ended_within, run_main
+from tests.helpers import assert_optimum_unknown, assert_refused, ended_within, run_main
 
 #: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10 (one compile).
 SMALL = [
@@ -318,11 +318,7 @@ def test_the_solver_budget_marks_the_optimum_unknown(monkeypatch: pytest.MonkeyP
     monkeypatch.setattr(optimum, "MAX_STATES", 10)
     optimum._solve_cached.cache_clear()
     try:
-        note = optimum.solver_note(config)
-        assert note is not None and "max_states=10" in note
-        assert optimum.optimal_returns(config) is None
-        rows = optimum.unknown_optimum(config)
-        assert rows is not None and set(rows) == {"before", "after"}
+        rows = assert_optimum_unknown(config, "max_states=10")
     finally:
         optimum._solve_cached.cache_clear()
         optimum._UNKNOWN.clear()

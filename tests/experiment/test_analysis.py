@@ -18,6 +18,7 @@ from coadapt.report.analysis import read_analysis, write_analysis
 from coadapt.report.detections import detection_summary
 from coadapt.report.stats import DEFAULT_REPS
 from coadapt.report.summaries import recovery_table, robust_summary
+from tests.helpers import assert_optimum_unknown
 
 EPISODES = 400
 #: Two agents fail, staggered: orange (agent_2) at 200, green (agent_3) at 300.
@@ -170,11 +171,7 @@ def test_an_optimum_past_the_budget_only_after_the_malfunction_is_unknown_in_bot
     monkeypatch.setattr(optimum, "_UNKNOWN", {})
     optimum._solve_cached.cache_clear()
     try:
-        note = optimum.solver_note(STAGGERED)
-        assert note is not None and "max_states=10" in note
-        assert optimum.optimal_returns(STAGGERED) is None
-        rows = optimum.unknown_optimum(STAGGERED)
-        assert rows is not None and set(rows) == {"before", "after"}
+        rows = assert_optimum_unknown(STAGGERED, "max_states=10")
         assert all(math.isnan(v) for phase in rows.values() for v in phase.values())
     finally:
         optimum._solve_cached.cache_clear()  # no faked solve outlives the test
