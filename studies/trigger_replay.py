@@ -12,10 +12,12 @@ run's own window, reference window and arming episode, and prints:
   first exceeds it (the detection delay that threshold would give);
 * the largest drop of each agent after the trigger re-arms following the run's first firing,
   through its next firing if there is one (the re-learning shifts a threshold must also stay
-  above).
+  above);
+* for every later firing, each agent's drop and the team's (their sum) in the windows that
+  fired, and the largest drops after re-arming from the last firing.
 
 The replay is exact up to the run's first firing; after it, exploration resets change the
-returns themselves, so the third figure is what that run's threshold saw, not what another
+returns themselves, so the later figures are what that run's threshold saw, not what another
 would.
 """
 
@@ -72,18 +74,27 @@ def main() -> None:
         for t in thresholds:
             over = np.nonzero((eps >= malfunction) & (d[:, hit].max(axis=1) > t))[0]
             delays[t] = int(eps[over[0]] - malfunction) if len(over) else None
-        after = None
-        if fires:
-            # Through the next firing, inclusive: after it the trigger re-arms again, and the
-            # drops it would see start over.
-            seen = values[: fires[1] + 1] if len(fires) > 1 else values
-            later = windowed_drops(seen, fires[0] + 1 + rearm, window, reference)[:, 1:]
-            after = np.round(later.max(axis=0), 1).tolist() if len(later) else None
+        # Between firings: each one resets exploration, and the trigger re-arms ``rearm``
+        # episodes later; its windows then hold only returns after the re-arming, so a plain
+        # window over the returns is what it saw, through the next firing inclusive.
+        spans = []
+        for k, fired in enumerate(fires):
+            seen = values[: fires[k + 1] + 1] if k + 1 < len(fires) else values
+            later = windowed_drops(seen, fired + 1 + rearm, window, reference)[:, 1:]
+            spans.append(np.round(later.max(axis=0), 1).tolist() if len(later) else None)
         print(
-            f"{algorithm:8s} seed {seed}: firings {fires[:4]}; largest drop before the "
+            f"{algorithm:8s} seed {seed}: firings {fires}; largest drop before the "
             f"malfunction {healthy}; delay by threshold {delays}; largest drop after "
-            f"re-arming {after}"
+            f"re-arming {spans[0] if spans else None}"
         )
+        for fired in fires[1:]:
+            drop = windowed_drops(values[: fired + 1], 0, window, reference)[-1, 1:]
+            print(
+                f"    firing at {fired}: drops {np.round(drop, 2).tolist()}, team drop "
+                f"{drop.sum():.1f}"
+            )
+        if len(fires) > 1:
+            print(f"    largest drop after re-arming from the last firing: {spans[-1]}")
 
 
 if __name__ == "__main__":

@@ -179,25 +179,51 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
         state, part = tr.run_chunk(state, start, 15)
         parts.append(part)
     chunked = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in whole}
-    _same(whole, chunked)
+    _same(whole, chunked, skip=())
+    # A one-seed batch compiles to another program, whose TD loss may differ in its last bits
+    # (docs/configuration.md); everything else is exact at these sizes.
     _, alone = learn_run("ca-vdn", (1,), 45)  # the one-seed batch of the tests above
     _same({k: v[:, 1] for k, v in whole.items()}, {k: v[:, 0] for k, v in alone.items()})
     # Different seeds really differ.
     assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
-def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_run, ca_vdn_45):
+#: CA-QMIX with the detecting trigger (short windows, so that it fires in 45 episodes), the
+#: support network rescaled, gradient clipping and the Huber loss: every fixed-order sum.
+EVERY_SUM = (
+    "trigger.mode='detect'",
+    "trigger.window=3",
+    "trigger.reference_window=6",
+    "trigger.settle_episodes=0",
+    "trigger.threshold=0.5",
+    "trigger.z=0.0",
+    "relations.keep_total_weight=true",
+    "learning.grad_clip_norm=1.0",
+    "learning.loss='huber'",
+)
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "overrides"),
+    [("ca-vdn", ()), ("ca-qmix", EVERY_SUM)],
+    ids=["ca-vdn", "every-sum"],
+)
+def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(
+    learn_run, algorithm, overrides
+):
     """How a run's seeds are sharded (``--workers``) changes no bit of a seed's run, the TD
     loss and the final parameters and optimiser state included: the trainer's sums run in a
     fixed order (coadapt.numerics). XLA's reduce rounds by the batch around it: summed by it,
     the head's bias gradient of a seed differs between batches of up to 6 and of 7 or more."""
-    state_2, _ = learn_run("ca-vdn", (0, 1), 45)
-    state_8, eight = learn_run("ca-vdn", tuple(range(8)), 45)
-    _same(ca_vdn_45, {k: v[:, :2] for k, v in eight.items()}, skip=())
+    state_2, two = learn_run(algorithm, (0, 1), 45, *overrides)
+    state_8, eight = learn_run(algorithm, tuple(range(8)), 45, *overrides)
+    if overrides:
+        assert two["trigger_fired"].any()  # the detecting trigger's sums ran
+    _same(two, {k: v[:, :2] for k, v in eight.items()}, skip=())
     pairs = zip(jax.tree_util.tree_leaves(state_2), jax.tree_util.tree_leaves(state_8), strict=True)
-    for two, of_eight in pairs:
-        two, of_eight = np.asarray(two), np.asarray(of_eight)
-        np.testing.assert_array_equal(two, of_eight[:2] if of_eight.ndim else of_eight)
+    for a, of_eight in pairs:
+        a, of_eight = np.asarray(a), np.asarray(of_eight)
+        np.testing.assert_array_equal(a, of_eight[:2] if of_eight.ndim else of_eight)
 
 
 def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, trainer):

@@ -22,6 +22,7 @@ import numpy as np
 from flax import struct
 
 from coadapt.env import core, rules
+from coadapt.numerics import fixed_order_sum
 
 #: ``policy(keys, obs, state) -> actions``: ``keys`` are the step's two policy keys (shape
 #: ``(2, ...)``), ``obs`` the shared observation, ``state`` the environment state (a plan
@@ -46,7 +47,9 @@ class Trajectory:
 
     def returns(self) -> jax.Array:
         """Per-agent undiscounted return over the valid steps: ``(..., n)``."""
-        return jnp.sum(self.rewards * self.valid[..., None], axis=-2)
+        # Fixed-order: a batch of episodes gives each one the bits it gets alone, for
+        # rewards that are not whole numbers too (coadapt.numerics).
+        return fixed_order_sum(self.rewards * self.valid[..., None], axis=-2)
 
     def length(self) -> jax.Array:
         """Steps taken: ``(...)`` int32."""

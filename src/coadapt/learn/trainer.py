@@ -389,7 +389,7 @@ class Trainer:
             "test_reward": test_returns,
             "epsilon": eps,
             "episode_length": valid.sum().astype(jnp.int32),
-            "team_reward": returns.sum(),
+            "team_reward": fixed_order_sum(returns),
             "relational_team_reward": relations.team_reward(weights_used, returns),
             "loss": loss,
             "malfunctioning": env_params.malfunctions.kind != rules.HEALTHY,
