@@ -49,3 +49,16 @@ def test_clipping_by_the_global_norm_matches_optax() -> None:
     clipped, _ = clip_by_global_norm(1.0).update(grads, optax.EmptyState())
     assert np.sqrt(sum(float((v**2).sum()) for v in clipped.values())) == pytest.approx(1.0)
     assert norm > 1.0
+
+
+def test_clipping_leaves_zero_and_small_gradients_exactly_as_they_are() -> None:
+    """Under the limit the updates pass through bit for bit; all-zero gradients too, without
+    a 0/0 in the branch that is not taken (it would be a NaN under jax_debug_nans)."""
+    small = {"w": jnp.array([0.3, -0.4], jnp.float32)}
+    zeros = {"w": jnp.zeros(3, jnp.float32)}
+    clip = clip_by_global_norm(1.0)
+    for grads in (small, zeros):
+        out, _ = jax.jit(clip.update)(grads, optax.EmptyState())
+        np.testing.assert_array_equal(out["w"], grads["w"])
+    grad_of_norm = jax.grad(lambda g: clip.update({"w": g}, optax.EmptyState())[0]["w"].sum())
+    assert np.isfinite(np.asarray(grad_of_norm(zeros["w"]))).all()

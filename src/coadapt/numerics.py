@@ -48,10 +48,11 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
         if not leaves:
             return updates, state
         squares = [fixed_order_sum(jnp.ravel(u * u)) for u in leaves]
-        norm = jnp.sqrt(fixed_order_sum(jnp.stack(squares)))
-        within = norm < max_norm
-        # As optax does: the branch that is not taken never divides by a zero norm.
-        divisor = jnp.where(within, 1.0, norm)
+        squared = fixed_order_sum(jnp.stack(squares))
+        within = jnp.sqrt(squared) < max_norm
+        # As optax does: the branch that is not taken never divides by a zero norm, nor
+        # differentiates the square root at zero.
+        divisor = jnp.sqrt(jnp.where(within, 1.0, squared))
         clipped = jax.tree_util.tree_map(
             lambda u: jax.lax.select(within, u, (u / divisor.astype(u.dtype)) * max_norm), updates
         )
