@@ -188,8 +188,10 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
     assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
-#: CA-QMIX with the detecting trigger (short windows, so that it fires in 45 episodes), the
-#: support network rescaled, gradient clipping and the Huber loss: every fixed-order sum.
+#: The detecting trigger (short windows, so that it fires in 45 episodes), the support network
+#: rescaled, gradient clipping and the Huber loss: with VDN's sum, every fixed-order sum of the
+#: trainer but QMIX's (checked at the paper's sizes, docs/configuration.md; one more compile
+#: pair here would cost the suite 20 s).
 EVERY_SUM = (
     "trigger.mode='detect'",
     "trigger.window=3",
@@ -203,22 +205,14 @@ EVERY_SUM = (
 )
 
 
-@pytest.mark.parametrize(
-    ("algorithm", "overrides"),
-    [("ca-vdn", ()), ("ca-qmix", EVERY_SUM)],
-    ids=["ca-vdn", "every-sum"],
-)
-def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(
-    learn_run, algorithm, overrides
-):
+def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_run):
     """How a run's seeds are sharded (``--workers``) changes no bit of a seed's run, the TD
     loss and the final parameters and optimiser state included: the trainer's sums run in a
     fixed order (coadapt.numerics). XLA's reduce rounds by the batch around it: summed by it,
     the head's bias gradient of a seed differs between batches of up to 6 and of 7 or more."""
-    state_2, two = learn_run(algorithm, (0, 1), 45, *overrides)
-    state_8, eight = learn_run(algorithm, tuple(range(8)), 45, *overrides)
-    if overrides:
-        assert two["trigger_fired"].any()  # the detecting trigger's sums ran
+    state_2, two = learn_run("ca-vdn", (0, 1), 45, *EVERY_SUM)
+    state_8, eight = learn_run("ca-vdn", tuple(range(8)), 45, *EVERY_SUM)
+    assert two["trigger_fired"].any()  # the detecting trigger's sums ran
     _same(two, {k: v[:, :2] for k, v in eight.items()}, skip=())
     pairs = zip(jax.tree_util.tree_leaves(state_2), jax.tree_util.tree_leaves(state_8), strict=True)
     for a, of_eight in pairs:
