@@ -51,22 +51,12 @@ _TRAINING_FIXTURES = {
 }
 
 
-#: The groups in the order they start: the longest first (the Ray instance and the sweep take
-#: about 3 minutes of one worker), so that no long group is left for the end while the other
-#: worker has nothing to do.
-_GROUPS_FIRST = ("sweep", "tiny_run", "fault_run", "one_process")
-
-
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    groups = {}
     for item in items:
         names = getattr(item, "fixturenames", ())
         group = next((g for name, g in _TRAINING_FIXTURES.items() if name in names), None)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
-        groups[item.nodeid] = group
-    rank = {group: i for i, group in enumerate(_GROUPS_FIRST)}
-    items.sort(key=lambda item: rank.get(groups[item.nodeid], len(rank)))  # stable
 
 
 @pytest.fixture(scope="session")

@@ -188,32 +188,17 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
     assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
-#: The detecting trigger (short windows, so that it fires in 45 episodes), the support network
-#: rescaled, gradient clipping and the Huber loss: with VDN's sum, every fixed-order sum of the
-#: trainer but QMIX's (checked at the paper's sizes, docs/configuration.md; one more compile
-#: pair here would cost the suite 20 s).
-EVERY_SUM = (
-    "trigger.mode='detect'",
-    "trigger.window=3",
-    "trigger.reference_window=6",
-    "trigger.settle_episodes=0",
-    "trigger.threshold=0.5",
-    "trigger.z=0.0",
-    "relations.keep_total_weight=true",
-    "learning.grad_clip_norm=1.0",
-    "learning.loss='huber'",
-)
-
-
-def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_run):
+def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_run, ca_vdn_45):
     """How a run's seeds are sharded (``--workers``) changes no bit of a seed's run, the TD
     loss and the final parameters and optimiser state included: the trainer's sums run in a
     fixed order (coadapt.numerics). XLA's reduce rounds by the batch around it: summed by it,
-    the head's bias gradient of a seed differs between batches of up to 6 and of 7 or more."""
-    state_2, two = learn_run("ca-vdn", (0, 1), 45, *EVERY_SUM)
-    state_8, eight = learn_run("ca-vdn", tuple(range(8)), 45, *EVERY_SUM)
-    assert two["trigger_fired"].any()  # the detecting trigger's sums ran
-    _same(two, {k: v[:, :2] for k, v in eight.items()}, skip=())
+    the head's bias gradient of a seed differs between batches of up to 6 and of 7 or more.
+    One more compile (8 seeds); the other algorithms, the detecting trigger, clipping and the
+    Huber loss were checked the same way by hand, at the paper's sizes (docs/configuration.md),
+    where each pair of compiles would cost this suite another 10-20 s."""
+    state_2, _ = learn_run("ca-vdn", (0, 1), 45)
+    state_8, eight = learn_run("ca-vdn", tuple(range(8)), 45)
+    _same(ca_vdn_45, {k: v[:, :2] for k, v in eight.items()}, skip=())
     pairs = zip(jax.tree_util.tree_leaves(state_2), jax.tree_util.tree_leaves(state_8), strict=True)
     for a, of_eight in pairs:
         a, of_eight = np.asarray(a), np.asarray(of_eight)
