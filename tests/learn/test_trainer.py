@@ -193,9 +193,10 @@ def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_r
     loss and the final parameters and optimiser state included: the trainer's sums run in a
     fixed order (coadapt.numerics). XLA's reduce rounds by the batch around it: summed by it,
     the head's bias gradient of a seed differs between batches of up to 6 and of 7 or more.
-    One more compile (8 seeds); the other algorithms, the detecting trigger, clipping and the
-    Huber loss were checked the same way by hand, at the paper's sizes (docs/configuration.md),
-    where each pair of compiles would cost this suite another 10-20 s."""
+    One more compile (8 seeds). CA-QMIX and CA-IQL with the detecting trigger (at the paper's
+    sizes), and clipping, the Huber loss and the rescaled support network (tiny config), were
+    checked the same way by hand (docs/configuration.md): each pair of compiles would cost
+    this suite another 10-20 s."""
     state_2, _ = learn_run("ca-vdn", (0, 1), 45)
     state_8, eight = learn_run("ca-vdn", tuple(range(8)), 45)
     _same(ca_vdn_45, {k: v[:, :2] for k, v in eight.items()}, skip=())
