@@ -21,7 +21,7 @@ def fixed_order_sum(x: jax.Array, axis: int = 0) -> jax.Array:
     reorders nor vectorises across the kept axes. Like ``jnp.sum``, it counts booleans in
     int32, widens small integers to int32 and accumulates low-precision floats in float32."""
     x = jnp.moveaxis(jnp.asarray(x), axis, 0)
-    out_dtype = jnp.sum(jnp.zeros((0,), x.dtype)).dtype
+    out_dtype = jax.eval_shape(jnp.sum, jax.ShapeDtypeStruct((0,), x.dtype)).dtype
     acc_dtype = jnp.float32 if jnp.issubdtype(out_dtype, jnp.floating) else out_dtype
     x = x.astype(jnp.promote_types(acc_dtype, out_dtype))
     if x.shape[0] == 0:
