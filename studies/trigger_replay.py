@@ -42,6 +42,18 @@ def windowed_drops(returns: np.ndarray, start: int, window: int, reference: int)
     return np.column_stack([ends, ref - recent])
 
 
+def largest_after(
+    values: np.ndarray, fires: list[int], k: int, rearm: int, window: int, reference: int
+) -> list[float] | None:
+    """Each agent's largest drop after the trigger re-arms from firing ``k``, through the next
+    firing inclusive. A firing resets exploration, and the trigger re-arms ``rearm`` episodes
+    later; its windows then hold only returns after the re-arming, so a plain window over the
+    returns is what it saw."""
+    seen = values[: fires[k + 1] + 1] if k + 1 < len(fires) else values
+    later = windowed_drops(seen, fires[k] + 1 + rearm, window, reference)[:, 1:]
+    return np.round(later.max(axis=0), 1).tolist() if len(later) else None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run", type=Path)
@@ -74,27 +86,22 @@ def main() -> None:
         for t in thresholds:
             over = np.nonzero((eps >= malfunction) & (d[:, hit].max(axis=1) > t))[0]
             delays[t] = int(eps[over[0]] - malfunction) if len(over) else None
-        # Between firings: each one resets exploration, and the trigger re-arms ``rearm``
-        # episodes later; its windows then hold only returns after the re-arming, so a plain
-        # window over the returns is what it saw, through the next firing inclusive.
-        spans = []
-        for k, fired in enumerate(fires):
-            seen = values[: fires[k + 1] + 1] if k + 1 < len(fires) else values
-            later = windowed_drops(seen, fired + 1 + rearm, window, reference)[:, 1:]
-            spans.append(np.round(later.max(axis=0), 1).tolist() if len(later) else None)
         print(
             f"{algorithm:8s} seed {seed}: firings {fires}; largest drop before the "
             f"malfunction {healthy}; delay by threshold {delays}; largest drop after "
-            f"re-arming {spans[0] if spans else None}"
+            f"re-arming {largest_after(values, fires, 0, rearm, window, reference) if fires else None}"
         )
         for fired in fires[1:]:
-            drop = windowed_drops(values[: fired + 1], 0, window, reference)[-1, 1:]
+            # The one window pair that ends at the firing episode.
+            start = fired + 1 - window - reference
+            drop = windowed_drops(values[: fired + 1], start, window, reference)[-1, 1:]
             print(
                 f"    firing at {fired}: drops {np.round(drop, 2).tolist()}, team drop "
                 f"{drop.sum():.1f}"
             )
         if len(fires) > 1:
-            print(f"    largest drop after re-arming from the last firing: {spans[-1]}")
+            last = largest_after(values, fires, len(fires) - 1, rearm, window, reference)
+            print(f"    largest drop after re-arming from the last firing: {last}")
 
 
 if __name__ == "__main__":
