@@ -32,10 +32,10 @@ def _fired(trigger: MalfunctionTrigger, returns: jax.Array) -> jax.Array:
 
     def body(state, inputs):  # type: ignore[no-untyped-def]
         ret, episode = inputs
-        state, fired, _ = trigger.update(
+        state, firing = trigger.update(
             state, ret, episode, jnp.bool_(True), False, jnp.zeros(n, bool)
         )
-        return state, fired
+        return state, firing.fired
 
     xs = (returns, jnp.arange(steps, dtype=jnp.int32))
     return jax.lax.scan(body, trigger.init(n), xs)[1]

@@ -48,8 +48,8 @@ def scan_trigger(
 
     def body(state, inputs):  # type: ignore[no-untyped-def]
         ret, episode, arm, fire, hit = inputs
-        state, fired, agents = trigger.update(state, ret, episode, arm, fire, hit)
-        return state, (fired, agents, state.count)
+        state, firing = trigger.update(state, ret, episode, arm, fire, hit)
+        return state, (firing.fired, firing.named, state.count)
 
     episodes = jnp.arange(steps, dtype=jnp.int32)
     xs = (returns, episodes, armed, oracle_fire, oracle_agents)
@@ -173,15 +173,15 @@ def test_rearming_after_a_firing_allows_a_second_detection() -> None:
     returns = with_drop(healthy_returns(6, 5000), agent=3, start=1000, level=-20.0, seed=6)
     returns = with_drop(returns, agent=1, start=3000, level=-22.0, seed=7)
     reset_episodes = 400
-    trigger = DEFAULT
+    trigger = dataclasses.replace(DEFAULT, rearm="clock")
 
     def body(state, inputs):  # type: ignore[no-untyped-def]
         ret, episode = inputs
         armed = (state.last_episode < 0) | (episode - state.last_episode > reset_episodes)
-        state, fired, agents = trigger.update(
+        state, firing = trigger.update(
             state, ret, episode, armed, jnp.bool_(False), jnp.zeros(N, bool)
         )
-        return state, (fired, agents)
+        return state, (firing.fired, firing.named)
 
     scan = jax.jit(lambda xs: jax.lax.scan(body, trigger.init(N), xs))
     state, (fired, agents) = scan((jnp.asarray(returns), jnp.arange(5000, dtype=jnp.int32)))
@@ -295,7 +295,7 @@ def test_drop_statistics_follow_the_ring_order() -> None:
     update = jax.jit(trigger.update)
     # Seven samples into a ring of five: the last five are 3, 4, 5, 6, 7 (slots wrap around).
     for value in range(1, 8):
-        state, _, _ = update(
+        state, _ = update(
             state, jnp.array([float(value)]), jnp.int32(value), True, False, jnp.zeros(1, bool)
         )
     ref_mean, ref_std, rec_mean = trigger.drop_statistics(state)
@@ -405,7 +405,7 @@ def test_the_trigger_defaults_are_the_configs() -> None:
     for name in ("window", "reference_window", "threshold"):
         assert fields[name].default is dataclasses.MISSING, name
     defaulted = {n for n, f in fields.items() if f.default is not dataclasses.MISSING}
-    assert defaulted == {"z", "name_fraction", "mode"}
+    assert defaulted == {"z", "name_fraction", "mode", "rearm", "converge_delta", "converge_lambda"}
     for name in defaulted:
         assert fields[name].default == getattr(config, name), name
 
@@ -430,3 +430,115 @@ def test_the_shipped_defaults_fire_after_the_delay_the_docs_predict() -> None:
         assert len(times) == 1 and abs(times[0] - start - predicted) <= 4, (times, predicted)
         returns[start:, 3] -= 11.0
         assert not bool(run(shipped, jnp.asarray(returns))[1].any())
+
+
+# -- acting on a firing: the re-arming rules -------------------------------------------------
+
+RESET_EPISODES = 300  # the trainer's exploration reset, as the trigger sees it: unarmed a while
+
+
+def act_like_the_trainer(
+    trigger: MalfunctionTrigger, returns: np.ndarray, ca: bool = True
+) -> tuple[TriggerState, dict[str, np.ndarray]]:
+    """Run ``trigger`` as the trainer does: a firing that acts disarms it for
+    ``RESET_EPISODES`` (exploration decays again) and adds its agents to the supported set,
+    whose other agents become supporters under CA. Returns the final state and, per episode,
+    ``fired, named, acted, acts, supported, adapting``."""
+    steps, n = returns.shape
+
+    def body(carry, inputs):  # type: ignore[no-untyped-def]
+        state, supported, reset_at = carry
+        ret, episode = inputs
+        count = supported.astype(jnp.int32)
+        supporters = ca & (count.sum() - count > 0)
+        armed = episode - reset_at > RESET_EPISODES
+        state, firing = trigger.update(
+            state, ret, episode, armed, False, jnp.zeros(n, bool), supported, supporters
+        )
+        supported = supported | firing.acted
+        reset_at = jnp.where(firing.acts, episode, reset_at)
+        out = {
+            "fired": firing.fired,
+            "named": firing.named,
+            "acted": firing.acted,
+            "acts": firing.acts,
+            "supported": supported,
+            "adapting": state.adapting,
+        }
+        return (state, supported, reset_at), out
+
+    init = (trigger.init(n), jnp.zeros(n, bool), jnp.int32(-RESET_EPISODES - 1))
+    xs = (jnp.asarray(returns, jnp.float32), jnp.arange(steps, dtype=jnp.int32))
+    (state, _, _), out = jax.jit(lambda xs: jax.lax.scan(body, init, xs))(xs)
+    return state, {k: np.asarray(v) for k, v in out.items()}
+
+
+def relearning_dip(returns: np.ndarray, agents: list[int], start: int, seed: int) -> np.ndarray:
+    """Healthy agents that, while learning to help, lose about 15 for 400 episodes from
+    ``start``, then recover (the re-learning dips of docs/adaptation.md)."""
+    out = returns.copy()
+    rng = np.random.default_rng(seed + 2000)
+    out[start : start + 400, agents] = rng.normal(6.0 - 15.0, 3.0, (400, len(agents)))
+    return out
+
+
+def test_the_clock_rule_acts_on_every_firing_healthy_agents_included() -> None:
+    returns = with_drop(healthy_returns(20, 4000), agent=3, start=1000, level=-20.0, seed=20)
+    returns = relearning_dip(returns, [1], start=1900, seed=20)
+    _, out = act_like_the_trainer(dataclasses.replace(DEFAULT, rearm="clock"), returns)
+    times = firings(out["fired"])
+    assert len(times) == 2 and 1000 <= times[0] < 1050 and 1900 <= times[1] < 1950
+    assert firings(out["acted"][times[1]]) == [1]  # a healthy supporter gains support
+    np.testing.assert_array_equal(out["supported"][-1], [False, True, False, True])
+
+
+def test_per_agent_a_firing_on_supporters_only_is_logged_and_changes_nothing() -> None:
+    returns = with_drop(healthy_returns(20, 4000), agent=3, start=1000, level=-20.0, seed=20)
+    returns = relearning_dip(returns, [1], start=1900, seed=20)
+    trigger = dataclasses.replace(DEFAULT, rearm="per-agent")
+    _, out = act_like_the_trainer(trigger, returns)
+    times = firings(out["fired"])
+    # The same two firings as the clock rule: the second names the supporter agent_1...
+    assert len(times) == 2 and 1900 <= times[1] < 1950
+    assert firings(out["named"][times[1]]) == [1]
+    # ... and acts on nobody: no exploration reset, no support for it.
+    assert not out["acted"][times[1]].any() and not bool(out["acts"][times[1]])
+    assert bool(out["acts"][times[0]])
+    np.testing.assert_array_equal(out["supported"][-1], [False, False, False, True])
+    # Without CA nobody is a supporter, so the same firing acts (a base learner's reset).
+    _, base = act_like_the_trainer(trigger, returns, ca=False)
+    assert firings(base["acts"]) == times
+
+
+def test_per_agent_an_agent_acted_on_is_never_named_again() -> None:
+    returns = with_drop(healthy_returns(21, 4000), agent=3, start=1000, level=-20.0, seed=21)
+    # Green drops once more, deeper, long after its detection.
+    returns[2500:, 3] -= 30.0
+    trigger = dataclasses.replace(DEFAULT, rearm="per-agent")
+    _, out = act_like_the_trainer(trigger, returns)
+    assert len(firings(out["fired"])) == 1
+    # The clock rule names it again.
+    _, clock = act_like_the_trainer(dataclasses.replace(DEFAULT, rearm="clock"), returns)
+    assert len(firings(clock["fired"])) == 2
+
+
+def test_page_hinkley_alarms_on_a_rise_and_a_fall_and_is_quiet_on_noise() -> None:
+    trigger = dataclasses.replace(DEFAULT, rearm="converged")
+
+    def quiet_run(returns: np.ndarray) -> np.ndarray:
+        def body(state, ret):  # type: ignore[no-untyped-def]
+            fields, alarm = trigger._page_hinkley(state, ret, jnp.bool_(True))
+            return dataclasses.replace(state, **fields), alarm
+
+        _, alarms = jax.jit(lambda r: jax.lax.scan(body, trigger.init(N), r))(
+            jnp.asarray(returns, jnp.float32)
+        )
+        return np.asarray(alarms)
+
+    noise = healthy_returns(24, 5000)
+    assert not quiet_run(noise).any()
+    for shift in (+8.0, -8.0):
+        shifted = noise.copy()
+        shifted[2000:, 2] += shift
+        alarms = np.nonzero(quiet_run(shifted))[0]
+        assert alarms.size and 2000 <= alarms[0] < 2100, (shift, alarms[:3])

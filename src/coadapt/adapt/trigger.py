@@ -36,9 +36,34 @@ about ``e + ceil(window * threshold / D) - 1``: never later than ``e + window - 
 then the recent window holds only post-drop returns. Drops smaller than ``threshold`` never
 fire.
 
+**Acting on a firing** (``rearm``). The paper switches Fig. 1(b) to 1(c) *once*, toward the
+malfunctioning agent, and assumes a malfunction strikes after convergence. A firing *acts*
+(the trainer resets exploration and, for the CA- variants, adds support edges toward the
+``acted`` agents) according to the re-arming rule:
+
+* ``clock`` (v0.2): every firing acts on every agent it names; the trigger re-arms as soon as
+  the trainer's ``armed`` clock allows (exploration decayed plus ``settle_episodes``).
+* ``per-agent``: an agent already acted on is never named again, and a firing acts only on
+  the newly named agents that are not *supporters* (agents with a support edge toward an
+  agent acted on, ``supporters``). A firing with no such agent changes nothing: it is logged
+  (``fired``, ``named``) and, like any firing, empties the buffer.
+* ``converged``: after a firing that acts, the trigger stays silent until the team has
+  converged again: every agent's returns, collected while ``armed``, pass a two-sided
+  Page-Hinkley test (below) without an alarm for ``buffer_length`` episodes in a row, so the
+  whole ring then holds stationary returns. Agents already acted on are never named again.
+  Once the team has re-converged, a drop of any other agent, a supporter included, is a new
+  malfunction and acts.
+
+The Page-Hinkley test (Page 1954; Hinkley 1971), per agent ``k``, restarted after every alarm
+and whenever ``armed`` is False: with ``m`` the running mean of the returns since the restart,
+``U_t = sum (x - m - delta)`` and ``D_t = sum (m - x - delta)``, it alarms when ``U_t - min U``
+or ``D_t - min D`` exceeds ``converge_lambda`` (a rise or a fall of the mean by more than
+``delta`` per episode, accumulated). Re-learning after an exploration reset raises the returns
+and re-learning dips lower them; both alarm, so neither re-arms the trigger.
+
 ``oracle`` mode fires exactly when the trainer's ``oracle_fire`` is True (the scheduled
-malfunction episodes), naming ``oracle_agents``; it ignores returns and ``armed``. ``off``
-never fires. Every mode counts its firings in the state the same way.
+malfunction episodes), naming ``oracle_agents``, and always acts; it ignores returns, ``armed``
+and ``rearm``. ``off`` never fires. Every mode counts its firings in the state the same way.
 """
 
 from __future__ import annotations
@@ -58,9 +83,18 @@ from coadapt.env.core import agent_index
 from coadapt.errors import CoadaptError
 from coadapt.numerics import fixed_order_sum
 
-__all__ = ["MODES", "MalfunctionTrigger", "TriggerState", "detection_events"]
+__all__ = [
+    "MODES",
+    "REARM_RULES",
+    "Firing",
+    "MalfunctionTrigger",
+    "TriggerState",
+    "detection_events",
+]
 
 MODES = ("detect", "oracle", "off")
+#: How a firing acts and when the trigger re-arms (module docstring, "Acting on a firing").
+REARM_RULES = ("clock", "per-agent", "converged")
 
 
 @struct.dataclass
@@ -73,14 +107,35 @@ class TriggerState:
     detections: jax.Array  # () int32, how many times it fired
     last_episode: jax.Array  # () int32, episode of the last firing, -1 if none
     last_agents: jax.Array  # (n,) bool, agents named at the last firing
+    # ``converged`` only: adapting since a firing acted, until the team has re-converged.
+    adapting: jax.Array  # () bool
+    quiet: jax.Array  # () int32, armed episodes in a row without a Page-Hinkley alarm
+    ph_count: jax.Array  # () int32, samples since the Page-Hinkley test last restarted
+    ph_mean: jax.Array  # (n,) float32, their running mean
+    ph_rise: jax.Array  # (n,) float32, U_t (a rise of the mean)
+    ph_rise_min: jax.Array  # (n,) float32, min U
+    ph_fall: jax.Array  # (n,) float32, D_t (a fall of the mean)
+    ph_fall_min: jax.Array  # (n,) float32, min D
+
+
+@struct.dataclass
+class Firing:
+    """What one episode's :meth:`MalfunctionTrigger.update` decided."""
+
+    fired: jax.Array  # () bool: the detector fired (logged, whether or not it acts)
+    named: jax.Array  # (n,) bool: the agents it names (all False unless fired)
+    acted: jax.Array  # (n,) bool: the named agents it acts on (support goes to these)
+    acts: jax.Array  # () bool: the firing acts (the trainer resets exploration)
+    drop: jax.Array  # (n,) float32: reference minus recent mean, NaN until the ring is full
 
 
 @dataclass(frozen=True, kw_only=True)
 class MalfunctionTrigger:
-    """Decides *that* a malfunction happened and *which* agents it hit (module docstring).
+    """Decides *that* a malfunction happened, *which* agents it hit, and whether to act
+    (module docstring).
 
-    ``mode`` is static (a Python string): changing it recompiles. The other fields are
-    Python numbers baked into the traced computation. The shipped defaults are
+    ``mode`` and ``rearm`` are static (Python strings): changing them recompiles. The other
+    fields are Python numbers baked into the traced computation. The shipped defaults are
     ``coadapt.experiment.config.TriggerConfig``'s (``make_trainer`` builds this from it).
     """
 
@@ -92,11 +147,19 @@ class MalfunctionTrigger:
     z: float = 4.0
     name_fraction: float = 0.5
     mode: str = "detect"
+    rearm: str = "converged"
+    converge_delta: float = 1.0
+    converge_lambda: float = 100.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise CoadaptError(
                 f"malfunction trigger: unknown mode {self.mode!r}; use detect, oracle or off"
+            )
+        if self.rearm not in REARM_RULES:
+            raise CoadaptError(
+                f"malfunction trigger: unknown rearm rule {self.rearm!r}; use "
+                + ", ".join(REARM_RULES)
             )
         # The reference needs two samples for a standard deviation.
         sizes = (("window", self.window, 1), ("reference_window", self.reference_window, 2))
@@ -105,7 +168,13 @@ class MalfunctionTrigger:
                 raise CoadaptError(
                     f"malfunction trigger: {name} must be an integer >= {least}, got {value!r}"
                 )
-        for name, number in (("threshold", self.threshold), ("z", self.z)):
+        numbers = (
+            ("threshold", self.threshold),
+            ("z", self.z),
+            ("converge_delta", self.converge_delta),
+            ("converge_lambda", self.converge_lambda),
+        )
+        for name, number in numbers:
             if (
                 isinstance(number, bool)
                 or not isinstance(number, (int, float))
@@ -133,6 +202,7 @@ class MalfunctionTrigger:
         """An empty state for ``n_agents`` agents."""
         if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
             raise CoadaptError(f"malfunction trigger: n_agents must be >= 1, got {n_agents!r}")
+        zeros = jnp.zeros(n_agents, jnp.float32)
         return TriggerState(
             buffer=jnp.zeros((self.buffer_length, n_agents), jnp.float32),
             count=jnp.int32(0),
@@ -140,6 +210,14 @@ class MalfunctionTrigger:
             detections=jnp.int32(0),
             last_episode=jnp.int32(-1),
             last_agents=jnp.zeros(n_agents, bool),
+            adapting=jnp.bool_(False),
+            quiet=jnp.int32(0),
+            ph_count=jnp.int32(0),
+            ph_mean=zeros,
+            ph_rise=zeros,
+            ph_rise_min=zeros,
+            ph_fall=zeros,
+            ph_fall_min=zeros,
         )
 
     def drop_statistics(self, state: TriggerState) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -162,13 +240,48 @@ class MalfunctionTrigger:
     def flagged(self, state: TriggerState) -> tuple[jax.Array, jax.Array]:
         """``(passes, named)``, each ``(n,)`` bool: agents whose drop passes both tests at the
         full and at the naming threshold (all False unless the buffer is full)."""
+        passes, named, _ = self._tests(state)
+        return passes, named
+
+    def _tests(self, state: TriggerState) -> tuple[jax.Array, jax.Array, jax.Array]:
         ref_mean, ref_std, rec_mean = self.drop_statistics(state)
         drop = ref_mean - rec_mean
         stderr = ref_std / math.sqrt(self.window)
-        significant = (state.count >= self.buffer_length) & (drop > self.z * stderr)
+        full = state.count >= self.buffer_length
+        significant = full & (drop > self.z * stderr)
         passes = significant & (drop > self.threshold)
         named = significant & (drop > self.name_fraction * self.threshold)
-        return passes, named
+        return passes, named, jnp.where(full, drop, jnp.nan)
+
+    def _page_hinkley(self, state: TriggerState, returns: jax.Array, armed: jax.Array) -> Any:
+        """One armed sample into the two-sided Page-Hinkley test (module docstring):
+        ``(its new fields, alarm: () bool)``; unarmed, the test restarts."""
+        # A count of 0 means a restart: the sums start again from this sample.
+        fresh = state.ph_count == 0
+        count = state.ph_count + 1
+        mean = jnp.where(fresh, 0.0, state.ph_mean)
+        mean = mean + (returns - mean) / count
+        rise = jnp.where(fresh, 0.0, state.ph_rise) + returns - mean - self.converge_delta
+        fall = jnp.where(fresh, 0.0, state.ph_fall) + mean - returns - self.converge_delta
+        rise_min = jnp.minimum(jnp.where(fresh, 0.0, state.ph_rise_min), rise)
+        fall_min = jnp.minimum(jnp.where(fresh, 0.0, state.ph_fall_min), fall)
+        alarm = (
+            armed
+            & (
+                (rise - rise_min > self.converge_lambda) | (fall - fall_min > self.converge_lambda)
+            ).any()
+        )
+        restart = alarm | ~armed
+        fields = {
+            "ph_count": jnp.where(restart, 0, count).astype(jnp.int32),
+            "ph_mean": mean,
+            "ph_rise": rise,
+            "ph_rise_min": rise_min,
+            "ph_fall": fall,
+            "ph_fall_min": fall_min,
+            "quiet": jnp.where(restart, 0, state.quiet + 1).astype(jnp.int32),
+        }
+        return fields, alarm
 
     def update(
         self,
@@ -178,15 +291,23 @@ class MalfunctionTrigger:
         armed: jax.Array,
         oracle_fire: jax.Array,
         oracle_agents: jax.Array,
-    ) -> tuple[TriggerState, jax.Array, jax.Array]:
-        """Feed one episode's ``(n,)`` returns -> ``(new_state, fired: () bool, agents: (n,) bool)``.
+        supported: jax.Array | None = None,
+        supporters: jax.Array | None = None,
+    ) -> tuple[TriggerState, Firing]:
+        """Feed one episode's ``(n,)`` returns -> ``(new_state, Firing)``.
 
         ``oracle_fire``/``oracle_agents`` come from the malfunction schedule (True at a
         scheduled malfunction episode, with the agents it hits); only ``oracle`` mode reads
-        them. ``armed`` is only read by ``detect`` mode.
+        them. ``armed`` is only read by ``detect`` mode. ``supported`` (agents already acted
+        on) and ``supporters`` (agents with a support edge toward one of them), both ``(n,)``
+        bool, default to none; the ``clock`` rule reads neither.
         """
         returns = jnp.asarray(agent_returns, jnp.float32)
         n = state.last_agents.shape[-1]
+        supported = jnp.zeros(n, bool) if supported is None else jnp.asarray(supported, bool)
+        supporters = jnp.zeros(n, bool) if supporters is None else jnp.asarray(supporters, bool)
+        drop = jnp.full(n, jnp.nan, jnp.float32)
+        collected = state
         if self.mode == "detect":
             armed = jnp.asarray(armed, bool)
             length = self.buffer_length
@@ -197,9 +318,37 @@ class MalfunctionTrigger:
                 count=jnp.where(armed, jnp.minimum(state.count + 1, length), 0).astype(jnp.int32),
                 ptr=jnp.where(armed, (state.ptr + 1) % length, 0).astype(jnp.int32),
             )
-            passes, named = self.flagged(collected)
-            fired = passes.any()
-            agents = named & fired
+            passes, named, drop = self._tests(collected)
+            if self.rearm == "clock":
+                fired = passes.any()
+                named = named & fired
+                acted = named
+                acts = fired
+            else:
+                # An agent already acted on is never named again.
+                eligible = ~supported
+                if self.rearm == "converged":
+                    fields, _ = self._page_hinkley(collected, returns, armed)
+                    settled = collected.adapting & (fields["quiet"] >= length)
+                    adapting = collected.adapting & ~settled
+                    collected = dataclasses.replace(collected, adapting=adapting, **fields)
+                    eligible = eligible & ~adapting
+                    fired = (passes & eligible).any()
+                    named = named & eligible & fired
+                    acted = named
+                else:  # per-agent
+                    fired = (passes & eligible).any()
+                    named = named & eligible & fired
+                    acted = named & ~supporters
+                acts = acted.any()
+                if self.rearm == "converged":
+                    # A firing that acts starts an adaptation: silent until re-converged.
+                    collected = dataclasses.replace(
+                        collected,
+                        adapting=collected.adapting | acts,
+                        quiet=jnp.where(acts, 0, collected.quiet).astype(jnp.int32),
+                        ph_count=jnp.where(acts, 0, collected.ph_count).astype(jnp.int32),
+                    )
             # Empty the ring after a firing so the next decision rests on fresh samples only.
             collected = dataclasses.replace(
                 collected,
@@ -208,19 +357,21 @@ class MalfunctionTrigger:
             )
         elif self.mode == "oracle":
             fired = jnp.asarray(oracle_fire, bool)
-            agents = jnp.asarray(oracle_agents, bool) & fired
-            collected = state
+            named = jnp.asarray(oracle_agents, bool) & fired
+            acted = named
+            acts = fired
         else:
             fired = jnp.zeros((), bool)
-            agents = jnp.zeros(n, bool)
-            collected = state
+            named = jnp.zeros(n, bool)
+            acted = named
+            acts = fired
         new_state = dataclasses.replace(
             collected,
             detections=(collected.detections + fired.astype(jnp.int32)).astype(jnp.int32),
             last_episode=jnp.where(fired, jnp.asarray(episode, jnp.int32), collected.last_episode),
-            last_agents=jnp.where(fired, agents, collected.last_agents),
+            last_agents=jnp.where(fired, named, collected.last_agents),
         )
-        return new_state, fired, agents
+        return new_state, Firing(fired=fired, named=named, acted=acted, acts=acts, drop=drop)
 
 
 def detection_events(

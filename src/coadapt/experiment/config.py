@@ -123,6 +123,13 @@ class TriggerConfig(_Section):
     name_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
     # Episodes after epsilon reaches its floor before the trigger arms ("after converging").
     settle_episodes: int = Field(default=500, ge=0)
+    # Not in the paper, which switches the network once: how a firing acts and when the
+    # trigger re-arms (clock: v0.2; docs/adaptation.md measures the three).
+    rearm: Literal["clock", "per-agent", "converged"] = "converged"
+    # The two-sided Page-Hinkley test of ``converged``: a drift allowance per episode and the
+    # alarm threshold, in reward units (docs/adaptation.md).
+    converge_delta: float = Field(default=1.0, ge=0.0)
+    converge_lambda: float = Field(default=100.0, ge=0.0)
 
 
 class RelationsConfig(_Section):
@@ -350,6 +357,12 @@ PAPER_OPEN: dict[str, tuple[Any, str]] = {
     "learning.truncation": ("bootstrap", "a timeout is not a terminal state of the world"),
     "learning.sample_unit": ("transition", "the paper samples b transitions"),
     "exploration.unit": ("episodes", "the paper: epsilon linearly decreasing"),
+    "trigger.rearm": (
+        "clock",
+        "the paper switches Fig. 1(b) to 1(c) once and leaves re-arming open; v0.2 re-armed on "
+        "a clock and acted on every later firing, healthy agents' re-learning dips included, "
+        "which piled up support and collapsed 4 of 10 CA-VDN runs (docs/adaptation.md)",
+    ),
     "relations.keep_total_weight": (
         False,
         "Fig. 1(c) adds support weight, which scales the team reward up after a detection; "
@@ -445,6 +458,9 @@ def make_trainer(config: ExperimentConfig, algorithm: str) -> Any:
             threshold=t.threshold,
             z=t.z,
             name_fraction=t.name_fraction,
+            rearm=t.rearm,
+            converge_delta=t.converge_delta,
+            converge_lambda=t.converge_lambda,
         ),
     )
     before = config.relations.before

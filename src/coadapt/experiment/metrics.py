@@ -26,6 +26,8 @@ COLUMNS = [
     "malfunctioning",
     "trigger_fired",
     "trigger_named",
+    "trigger_acted",
+    "trigger_drop",
     "relation_row",
 ]
 
@@ -66,6 +68,8 @@ def algorithm_frame(
             "malfunctioning": per_agent("malfunctioning"),
             "trigger_fired": per_episode("trigger_fired"),
             "trigger_named": per_agent("trigger_named"),
+            "trigger_acted": per_agent("trigger_acted"),
+            "trigger_drop": per_agent("trigger_drop"),
             "relation_row": list(rows.astype(np.float32)),
         }
     )

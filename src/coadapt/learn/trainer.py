@@ -358,11 +358,22 @@ class Trainer:
         at_floor = state.episodes_at_floor + decayed.astype(jnp.int32)
         armed = at_floor > s.settle_episodes
         oracle_fire, oracle_agents = self.schedule.fires_at(episode, s.n_agents)
-        trigger, fired, named = self.trigger.update(
-            state.trigger, returns, episode, armed, oracle_fire, oracle_agents
+        # Supporters: agents with a support edge toward an agent acted on (support_matrix
+        # gives every other agent one); a base learner's network gains no edges.
+        count = state.supported.astype(jnp.int32)  # integer sums are exact in any order
+        supporters = self.ca & (count.sum() - count > 0)
+        trigger, firing = self.trigger.update(
+            state.trigger,
+            returns,
+            episode,
+            armed,
+            oracle_fire,
+            oracle_agents,
+            supported=state.supported,
+            supporters=supporters,
         )
         weights_used = state.weights
-        supported = state.supported | (named & fired)
+        supported = state.supported | firing.acted
         # CA (Fig. 1c): edges toward the detected agents, kept on top of the base network;
         # ``self.ca`` is data, so a base algorithm and its CA- variant share one program.
         support = relations.support_matrix(supported, s.support_weight)
@@ -373,14 +384,15 @@ class Trainer:
             scale = self.base_weights.sum() / fixed_order_sum(adapted.reshape(-1))
             adapted = adapted * jnp.where(supported.any(), scale, 1.0)
         weights = jnp.where(self.ca, adapted, state.weights)
+        acts = firing.acts
         state = dataclasses.replace(
             state,
             trigger=trigger,
-            eps_anchor=jnp.where(fired, episode + 1, state.eps_anchor).astype(jnp.int32),
+            eps_anchor=jnp.where(acts, episode + 1, state.eps_anchor).astype(jnp.int32),
             steps_since_anchor=jnp.where(
-                fired, 0, state.steps_since_anchor + valid.sum().astype(jnp.int32)
+                acts, 0, state.steps_since_anchor + valid.sum().astype(jnp.int32)
             ).astype(jnp.int32),
-            episodes_at_floor=jnp.where(fired, 0, at_floor).astype(jnp.int32),
+            episodes_at_floor=jnp.where(acts, 0, at_floor).astype(jnp.int32),
             supported=supported,
             weights=weights.astype(jnp.float32),
         )
@@ -393,8 +405,10 @@ class Trainer:
             "relational_team_reward": relations.team_reward(weights_used, returns),
             "loss": loss,
             "malfunctioning": env_params.malfunctions.kind != rules.HEALTHY,
-            "trigger_fired": fired,
-            "trigger_named": named & fired,
+            "trigger_fired": firing.fired,
+            "trigger_named": firing.named,
+            "trigger_acted": firing.acted,
+            "trigger_drop": firing.drop,
             "relation_weights": weights_used,
         }
         return state, metrics
