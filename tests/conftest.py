@@ -31,11 +31,15 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # every entry under a lock on each write, and the session's one cache gathers every test's
 # programs, many more than a user's folder.
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", "-1")
+# Solved weighted optima (experiment/optimum.py) in the session's folder, not the user's.
+_OPTIMA = _CACHE.with_name(_CACHE.name + "-optima")
+os.environ.setdefault("COADAPT_OPTIMA_CACHE", str(_OPTIMA))
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     if _OWNS_CACHE:
         shutil.rmtree(_CACHE, ignore_errors=True)
+        shutil.rmtree(_OPTIMA, ignore_errors=True)
 
 
 # Under pytest-xdist (``make test``'s ``-n 2 --dist loadgroup``), the tests that share one of

@@ -77,6 +77,8 @@ def _frame(
         "malfunctioning": broken,
         "trigger_fired": fired,
         "trigger_named": named,
+        "trigger_acted": named,
+        "trigger_drop": np.full(shape, np.nan),
         "relation_weights": np.broadcast_to(np.eye(4), (*shape, 4)).copy(),
     }
     return algorithm_frame("ca-vdn", list(seeds), metrics)

@@ -53,6 +53,8 @@ def _frame() -> object:
             "malfunctioning": np.zeros(shape, bool),
             "trigger_fired": np.zeros(shape[:2], bool),
             "trigger_named": np.zeros(shape, bool),
+            "trigger_acted": np.zeros(shape, bool),
+            "trigger_drop": np.full(shape, np.nan),
             "relation_weights": np.broadcast_to(np.eye(4), (*shape, 4)).copy(),
         }
         parts.append(algorithm_frame(algorithm, CONFIG.seed_list, metrics))

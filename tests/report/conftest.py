@@ -79,6 +79,8 @@ def synthetic_metrics(
                             "malfunctioning": malfunctioning,
                             "trigger_fired": fired,
                             "trigger_named": fired & (k == n_agents - 1),
+                            "trigger_acted": fired & (k == n_agents - 1),
+                            "trigger_drop": np.nan,
                             "relation_row": [[float(j == k) for j in range(n_agents)]] * n_episodes,
                         }
                     )

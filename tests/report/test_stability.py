@@ -30,6 +30,8 @@ def _frame(team_by_seed, fired_at=()):
         "malfunctioning": np.zeros((episodes, seeds, n), bool),
         "trigger_fired": fired,
         "trigger_named": np.zeros((episodes, seeds, n), bool),
+        "trigger_acted": np.zeros((episodes, seeds, n), bool),
+        "trigger_drop": np.full((episodes, seeds, n), np.nan, np.float32),
         "relation_weights": np.broadcast_to(np.eye(n), (episodes, seeds, n, n)),
     }
     return algorithm_frame("vdn", [0, 1], metrics)
@@ -69,8 +71,8 @@ def test_fidelity_verdicts_judge_stability_false_alarms_and_delay():
 
     frame = _frame([[24, 24, 24, 24], [24, 24, 24, 10]])
     nothing = _detections([])
-    hit = [("vdn", 0, 35, ["green"], "detection", 5.0, 30.0, True, False)]
-    slow = [("vdn", 1, 39, ["green"], "detection", 150.0, 30.0, True, False)]
+    hit = [("vdn", 0, 35, ["green"], "detection", 5.0, 30.0, True, False, ["green"])]
+    slow = [("vdn", 1, 39, ["green"], "detection", 150.0, 30.0, True, False, ["green"])]
     verdicts = fidelity_verdicts(frame, _detections(hit + slow), 24.0, 0, 30)
     stable, alarms, detected = verdicts
     # Tests at 0, 10, 20 before the malfunction at 30: all optimal in both seeds.
@@ -79,7 +81,7 @@ def test_fidelity_verdicts_judge_stability_false_alarms_and_delay():
     assert detected.holds is False and "in 1 of 2 runs" in detected.evidence
     late = fidelity_verdicts(frame, nothing, 24.0, 0, 40)[0]  # the test at 30 scores 10
     assert late.holds is False and late.numbers["worst_seed"] == pytest.approx(0.75)
-    alarm = [("vdn", 0, 12, ["red"], "false_alarm", float("nan"), float("nan"), False, False)]
+    alarm = [("vdn", 0, 12, ["red"], "false_alarm", float("nan"), float("nan"), False, False, [])]
     assert fidelity_verdicts(frame, _detections(alarm + hit), 24.0, 0, 30)[1].holds is False
     assert fidelity_verdicts(frame, nothing, 24.0, 0, None) == []
     assert fidelity_verdicts(frame, nothing, None, 0, 30)[0].holds is None

@@ -2,17 +2,26 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import contextlib
+import hashlib
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
 from functools import lru_cache
+from pathlib import Path
 
 from coadapt.agents import agent_label
 from coadapt.errors import CoadaptError
 from coadapt.experiment.config import ExperimentConfig
 from coadapt.experiment.schedule import host_schedule
+from coadapt.io import atomic_write_text
 
 #: The exact optimum's budget in a run (both instances together): expanded states, seconds.
 MAX_STATES = 2_000_000
 MAX_SECONDS = 120.0
+#: The budget of one weighted solve (a relational network a run trained under).
+WEIGHTED_MAX_STATES = 1_000_000
+WEIGHTED_MAX_SECONDS = 300.0
 #: Why the optimum of an instance is unknown, by instance (filled when its solve gives up).
 _UNKNOWN: dict[tuple[object, ...], str] = {}
 #: Where a solve in progress reports (states, seconds); set by :func:`solver_note`.
@@ -136,3 +145,104 @@ def optimal_returns(config: ExperimentConfig) -> dict[str, dict[str, float]] | N
             return None
         result["after"] = after
     return result
+
+
+#: Environment variable: the folder of solved weighted optima, or ``off``.
+OPTIMA_CACHE_ENV = "COADAPT_OPTIMA_CACHE"
+#: Bump when the solver's answers could change: older entries are then ignored.
+OPTIMA_CACHE_VERSION = 1
+
+
+def optima_cache_dir() -> Path | None:
+    """Where solved weighted optima are kept between processes (a weighted search takes about
+    15 CPU-seconds on the paper's world, and every run of a preset repeats it):
+    ``COADAPT_OPTIMA_CACHE`` (a folder, or ``off``), else ``$XDG_CACHE_HOME/coadapt/optima``.
+    A JSON file per instance: the answer is a pure function of the key, so no lock is needed."""
+    raw = (os.environ.get(OPTIMA_CACHE_ENV) or "").strip()
+    if raw.lower() in ("off", "0", "none", "false", "no"):
+        return None
+    if raw:
+        return Path(raw).expanduser()
+    try:
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    except RuntimeError:  # no home directory
+        return None
+    return Path(base) / "coadapt" / "optima"
+
+
+@lru_cache(maxsize=256)
+def _solve_weighted_cached(
+    layout: str,
+    max_steps: int | None,
+    resource_reward: float,
+    step_penalty: float,
+    malfunctions: tuple[tuple[str, str], ...],
+    weights: tuple[tuple[float, ...], ...],
+) -> tuple[float, tuple[float, ...], int] | str:
+    """``(weighted return, per-agent returns, steps)`` of the best plan under ``weights``, or
+    the reason it is unknown (past the budget; not kept on disk)."""
+    import numpy as np
+
+    from coadapt.env import core, solver
+
+    key = json.dumps(
+        [OPTIMA_CACHE_VERSION, layout, max_steps, resource_reward, step_penalty,
+         malfunctions, weights]
+    )  # fmt: skip
+    folder = optima_cache_dir()
+    path = folder / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}.json" if folder else None
+    if path is not None:
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            entry = json.loads(path.read_text())
+            if entry["key"] == key:
+                return float(entry["weighted"]), tuple(entry["returns"]), int(entry["steps"])
+    params = core.make_params(layout, max_steps, dict(malfunctions), resource_reward, step_penalty)
+    try:
+        solution = solver.solve(
+            params,
+            weights=np.asarray(weights, np.float64),
+            max_states=WEIGHTED_MAX_STATES,
+            max_seconds=WEIGHTED_MAX_SECONDS,
+        )
+    except CoadaptError as exc:
+        return str(exc)
+    found = (solution.weighted_return, tuple(solution.agent_returns), solution.length)
+    if path is not None:
+        # A cache that cannot be written only costs the next run the search again.
+        with contextlib.suppress(OSError, CoadaptError):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(
+                path,
+                json.dumps(
+                    {"key": key, "weighted": found[0], "returns": found[1], "steps": found[2]}
+                ),
+            )
+    return found
+
+
+def weighted_optimum(
+    config: ExperimentConfig, weights: Sequence[Sequence[float]]
+) -> dict[str, object] | None:
+    """The exact best plan under a relational network ``weights`` (eq. 2) in the world at the
+    end of training: ``{"weighted": its weighted return, "team": its team return, "agents":
+    {label: return}, "steps": n}``, ``{"unknown": reason}`` past the solver's budget, or None
+    for a stochastic world."""
+    from coadapt.env.malfunctions import is_stochastic
+
+    env = config.env
+    final = host_schedule(config).at_end()
+    if is_stochastic(final):
+        return None
+    found = _solve_weighted_cached(
+        env.layout, env.max_steps, float(env.resource_reward), float(env.step_penalty),
+        tuple(sorted(final.items())), tuple(tuple(float(w) for w in row) for row in weights),
+    )  # fmt: skip
+    if isinstance(found, str):
+        return {"unknown": found}
+    weighted, returns, steps = found
+    return {
+        "weighted": float(weighted),
+        "team": float(sum(returns)),
+        "agents": {agent_label(k): float(v) for k, v in enumerate(returns)},
+        "steps": int(steps),
+    }

@@ -24,9 +24,17 @@ from coadapt.io import atomic_write_text
 from coadapt.report.html import Verdict
 
 ANALYSIS_FILE = "analysis.json"
-ANALYSIS_VERSION = 1
+ANALYSIS_VERSION = 2
 #: The frames of an analysis, in file order.
-FRAMES = ("table", "scores", "detections", "recovery", "recovery_summary", "robust")
+FRAMES = (
+    "table",
+    "scores",
+    "detections",
+    "recovery",
+    "recovery_summary",
+    "robust",
+    "objectives",
+)
 
 
 @dataclass
@@ -36,7 +44,9 @@ class Analysis:
     ``malfunction_episode`` splits Table I (None: no malfunction during training, the split is
     then the end of training); ``window`` is Table I's W; ``optimum`` is the exact solver's
     ``{"before": {label: return}, "after": ...}`` or None; ``robust`` and ``recovery*`` are
-    empty when there are too few runs or points for them.
+    empty when there are too few runs or points for them. ``objectives`` has one row per
+    relational network a run trained under after a firing acted (its own objective, judged
+    against the exact optimum under those weights; empty when no firing acted).
     """
 
     window: int
@@ -49,6 +59,7 @@ class Analysis:
     recovery: pd.DataFrame
     recovery_summary: pd.DataFrame
     robust: pd.DataFrame
+    objectives: pd.DataFrame = field(default_factory=pd.DataFrame)
     verdicts: list[Verdict] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:

@@ -67,6 +67,7 @@ def verdicts_vs_paper(
     method: str = "ca-vdn",
     margin: float = 1.5,
     recovery_fraction: float = 0.8,
+    failed: Sequence[str] = (),
 ) -> list[Verdict]:
     """Check the paper's claims ("Results & Discussion", Table I) against ``table``.
 
@@ -78,6 +79,9 @@ def verdicts_vs_paper(
        a positive ``ref``), where ``ref`` is the team's after-optimum, or, without one, that
        algorithm's own team level before the malfunction.
     4. After it, ``method`` beats ``baseline`` with non-overlapping team 95% CIs.
+    5. (with ``failed``, the labels of the agents malfunctioning at the end) After it, the
+       failed agents fare better under ``method`` than under ``baseline``: each one's after
+       score has non-overlapping 95% CIs, ``method``'s above (the rescue of Fig. 1c).
 
     Each verdict quotes the measured numbers and the paper's (``paper``, default
     :func:`~.tables.paper_table_one`).
@@ -102,12 +106,43 @@ def verdicts_vs_paper(
         ]
         return [Verdict(claim, None, note) for claim in claims]
     labels = _labels(table[table["algorithm"].isin([baseline, method])])
-    return [
+    verdicts = [
         _claim_near_optimum(table, optimal, paper, labels, baseline, method, margin),
         _claim_comparable(table, paper, baseline, method),
         _claim_recovers(table, optimal, paper, baseline, method, recovery_fraction),
         _claim_beats(table, paper, labels, baseline, method),
     ]
+    if failed:
+        verdicts.append(_claim_rescues(table, failed, baseline, method))
+    return verdicts
+
+
+def _claim_rescues(
+    table: pd.DataFrame, failed: Sequence[str], baseline: str, method: str
+) -> Verdict:
+    base, meth = algorithm_name(baseline), algorithm_name(method)
+    who = " and ".join(failed)
+    claim = f"After the malfunction, {meth} rescues the failed {who} and {base} abandons it"
+    numbers: dict[str, float] = {}
+    parts = []
+    holds: bool | None = True
+    for label in failed:
+        b_mean, b_low, b_high = _interval(_cell(table, baseline, label, "after"))
+        m_mean, m_low, m_high = _interval(_cell(table, method, label, "after"))
+        numbers[f"{baseline}.{label}"] = b_mean
+        numbers[f"{method}.{label}"] = m_mean
+        if not (math.isfinite(m_low) and math.isfinite(b_high)):
+            holds = None
+            parts.append(f"{label}: an interval is undefined (fewer than 2 runs)")
+            continue
+        separated = m_low > b_high
+        holds = holds and separated if holds is not None else None
+        parts.append(
+            f"{label}: {meth} {_fmt(m_mean)} [{_fmt(m_low)}, {_fmt(m_high)}] "
+            f"{'>' if separated else 'not above'} {base} {_fmt(b_mean)} [{_fmt(b_low)}, "
+            f"{_fmt(b_high)}]"
+        )
+    return Verdict(claim, holds, "; ".join(parts), numbers)
 
 
 def _paper_team(paper: pd.DataFrame, algorithm: str, phase: str) -> float:
@@ -267,10 +302,14 @@ def run_verdicts(
     table: pd.DataFrame,
     optimum: Mapping[str, Mapping[str, float]] | None,
     algorithms: Sequence[str],
+    failed: Sequence[str] = (),
 ) -> list[Verdict]:
-    """The verdicts of every (base, ``ca-`` variant) pair among ``algorithms``."""
+    """The verdicts of every (base, ``ca-`` variant) pair among ``algorithms``; ``failed``:
+    the labels of the agents malfunctioning at the end of training."""
     verdicts: list[Verdict] = []
     for pair in algorithm_pairs(algorithms):
         if len(pair) == 2:
-            verdicts += verdicts_vs_paper(table, optimum, baseline=pair[0], method=pair[1])
+            verdicts += verdicts_vs_paper(
+                table, optimum, baseline=pair[0], method=pair[1], failed=failed
+            )
     return verdicts

@@ -20,7 +20,8 @@ from coadapt.report.stats import mean_ci
 #: The columns of a detections frame: the firing's episode, the labels it named, its kind
 #: (``detection`` or ``false_alarm``), and for a detection the scheduled malfunction it is
 #: attributed to, the delay since it, whether the named agents equal that malfunction's, and
-#: whether an earlier firing already detected it.
+#: whether an earlier firing already detected it; ``acted`` lists the labels the firing acted
+#: on (empty: it changed neither exploration nor the relational network).
 DETECTION_COLUMNS = (
     "algorithm",
     "seed",
@@ -31,6 +32,7 @@ DETECTION_COLUMNS = (
     "scheduled_episode",
     "agents_match",
     "repeat",
+    "acted",
 )
 
 

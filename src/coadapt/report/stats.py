@@ -304,6 +304,7 @@ class RecoveryMetrics:
     recovery_target: float
     recovery_episode: float
     episodes_to_recovery: float
+    episodes_to_target: float
     post_auc: float
     detection_delay: float
 
@@ -331,6 +332,7 @@ def recovery_metrics(
     tolerance: float = 0.1,
     sustain: int = 3,
     detection_episode: float | None = None,
+    target: float | None = None,
 ) -> RecoveryMetrics:
     """Recovery of one run's greedy test-reward curve from the malfunction.
 
@@ -342,12 +344,15 @@ def recovery_metrics(
     * ``post_min``: the lowest post point; ``drop_depth = pre_level - post_min``.
     * ``early_drop``: ``pre_level`` minus the mean of the first ``early_points`` post points
       (the immediate drop, less sensitive to one bad test than ``drop_depth``).
-    * ``recovery_target = pre_level - tolerance * |pre_level|``: "90% of the pre level" for
-      ``tolerance = 0.1``, written so that it is below the pre level for negative levels too.
+    * ``recovery_target``: ``target`` where given (a run's exact optimum after the
+      malfunction, which a malfunction can put below the pre level), else ``pre_level -
+      tolerance * |pre_level|``: "90% of the pre level" for ``tolerance = 0.1``, written so
+      that it is below the pre level for negative levels too.
     * ``recovery_episode``: the first post test episode from which ``sustain`` consecutive post
       points are all ``>= recovery_target`` (all of them, if fewer); ``episodes_to_recovery``
       is that minus ``malfunction_episode`` (0 when the curve never dropped). NaN if it never
-      recovers.
+      recovers. ``episodes_to_target``: the same for the first single post point at the
+      target (the recovery speed: episodes to the first greedy test at the optimum).
     * ``post_auc``: the trapezoidal area under the post curve divided by the episodes it spans,
       i.e. the curve's time-average after the malfunction (the single value for one point).
     * ``detection_delay``: :func:`detection_delay` of ``detection_episode``.
@@ -378,7 +383,7 @@ def recovery_metrics(
     nan = math.nan
     if post_y.size == 0:
         return RecoveryMetrics(
-            pre_level, nan, nan, nan, nan, nan, nan, nan,
+            pre_level, nan, nan, nan, nan, nan, nan, nan, nan,
             detection_delay(detection_episode, malfunction_episode),
         )  # fmt: skip
     post_min = float(post_y.min())
@@ -388,22 +393,27 @@ def recovery_metrics(
     else:
         post_auc = float(np.trapezoid(post_y, post_x) / (post_x[-1] - post_x[0]))
 
-    target = pre_level - tolerance * abs(pre_level) if math.isfinite(pre_level) else nan
-    recovery_episode = nan
-    if math.isfinite(target):
+    if target is None:
+        target = pre_level - tolerance * abs(pre_level) if math.isfinite(pre_level) else nan
+    target = float(target)
+
+    def first_run_at_target(length: int) -> float:
+        """The episode that starts the first ``length`` consecutive post points at the
+        target (all of them, if fewer), NaN if none."""
+        if not math.isfinite(target):
+            return nan
         meets = post_y >= target
-        # A curve shorter than `sustain` recovers if all of its points do.
-        needed = min(sustain, meets.size)
+        needed = min(length, meets.size)
         # `needed` consecutive points: a moving window sum over the boolean series.
         runs = np.convolve(meets.astype(np.int64), np.ones(needed, np.int64), "valid")
         hits = np.flatnonzero(runs == needed)
-        if hits.size:
-            recovery_episode = float(post_x[hits[0]])
-    episodes_to_recovery = (
-        max(0.0, recovery_episode - float(malfunction_episode))
-        if math.isfinite(recovery_episode)
-        else nan
-    )
+        return float(post_x[hits[0]]) if hits.size else nan
+
+    def since_malfunction(episode: float) -> float:
+        return max(0.0, episode - float(malfunction_episode)) if math.isfinite(episode) else nan
+
+    recovery_episode = first_run_at_target(sustain)
+    episodes_to_recovery = since_malfunction(recovery_episode)
     return RecoveryMetrics(
         pre_level=pre_level,
         post_min=post_min,
@@ -412,6 +422,7 @@ def recovery_metrics(
         recovery_target=target,
         recovery_episode=recovery_episode,
         episodes_to_recovery=episodes_to_recovery,
+        episodes_to_target=since_malfunction(first_run_at_target(1)),
         post_auc=post_auc,
         detection_delay=detection_delay(detection_episode, malfunction_episode),
     )

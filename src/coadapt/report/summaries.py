@@ -35,13 +35,16 @@ def recovery_table(
     tolerance: float = 0.1,
     sustain: int = 3,
     detections: pd.DataFrame | None = None,
+    targets: dict[str, float] | None = None,
 ) -> pd.DataFrame:
     """:func:`~.stats.recovery_metrics` of every run's test curve, per label and ``team``.
 
     Columns: ``algorithm, seed, agent`` and the fields of :class:`~.stats.RecoveryMetrics`.
     ``detections`` supplies each run's first true detection for ``detection_delay``: its delay
     since the scheduled malfunction it detected (schedule-aware, see
-    :mod:`coadapt.report.detections`).
+    :mod:`coadapt.report.detections`). ``targets`` (label or ``team`` -> value; the exact
+    optimum after the malfunction) sets each curve's recovery target; a curve without one
+    recovers at ``1 - tolerance`` of its pre level.
     """
     wide = wide_test_rewards(metrics)
     delays = first_detection_delays(detections) if detections is not None else {}
@@ -60,6 +63,7 @@ def recovery_table(
                 detection_episode=_detection_episode(
                     delays.get((str(algorithm), int(seed))), malfunction_episode
                 ),
+                target=(targets or {}).get(str(agent)),
             )
             rows.append(
                 {"algorithm": algorithm, "seed": int(seed), "agent": agent, **result.as_dict()}
@@ -73,6 +77,7 @@ RECOVERY_METRICS = (
     "drop_depth",
     "early_drop",
     "episodes_to_recovery",
+    "episodes_to_target",
     "post_auc",
     "detection_delay",
 )
@@ -82,8 +87,8 @@ def recovery_summary(recovery: pd.DataFrame, confidence: float = 0.95) -> pd.Dat
     """Mean and Student-t CI over runs of each recovery metric, per algorithm and agent.
 
     Columns: ``algorithm, agent, metric, mean, ci95_low, ci95_high, n, runs``: ``n`` counts the
-    runs where the metric is defined (for ``episodes_to_recovery``: the runs that recovered),
-    ``runs`` all runs.
+    runs where the metric is defined (for ``episodes_to_recovery`` and ``episodes_to_target``:
+    the runs that reached the target), ``runs`` all runs.
     """
     rows = []
     for (algorithm, agent), group in recovery.groupby(["algorithm", "agent"], sort=False):
