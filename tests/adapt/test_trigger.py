@@ -405,7 +405,15 @@ def test_the_trigger_defaults_are_the_configs() -> None:
     for name in ("window", "reference_window", "threshold"):
         assert fields[name].default is dataclasses.MISSING, name
     defaulted = {n for n, f in fields.items() if f.default is not dataclasses.MISSING}
-    assert defaulted == {"z", "name_fraction", "mode", "rearm", "converge_delta", "converge_lambda"}
+    assert defaulted == {
+        "z",
+        "name_fraction",
+        "mode",
+        "rearm",
+        "converge_delta",
+        "converge_lambda",
+        "confirm_episodes",
+    }
     for name in defaulted:
         assert fields[name].default == getattr(config, name), name
 
@@ -520,6 +528,43 @@ def test_per_agent_an_agent_acted_on_is_never_named_again() -> None:
     # The clock rule names it again.
     _, clock = act_like_the_trainer(dataclasses.replace(DEFAULT, rearm="clock"), returns)
     assert len(firings(clock["fired"])) == 2
+
+
+def test_converged_is_silent_while_adapting_and_acts_on_a_later_drop_once_it_persists() -> None:
+    """Green breaks at 1000. Red then dips for 400 episodes at 1900 (re-learning), loses its
+    policy for 600 episodes at 3500 (a transient the team recovers from), and breaks for real
+    at 6000: only the detection and the persistent drop act."""
+    returns = with_drop(healthy_returns(22, 10_000), agent=3, start=1000, level=-20.0, seed=22)
+    returns = relearning_dip(returns, [1], start=1900, seed=22)
+    rng = np.random.default_rng(25)
+    returns[3500:4100, 1] = rng.normal(-20.0, 3.0, 600)
+    returns = with_drop(returns, agent=1, start=6000, level=-22.0, seed=23)
+    trigger = dataclasses.replace(DEFAULT, rearm="converged", confirm_episodes=1000)
+    state, out = act_like_the_trainer(trigger, returns)
+    times, acting = firings(out["fired"]), firings(out["acts"])
+    assert len(acting) == 2, (times, acting)
+    detection = acting[0]
+    assert 1000 <= detection < 1050 and firings(out["acted"][detection]) == [3]
+    # Silent from the detection until a full buffer of stationary returns after the reset.
+    adapting = out["adapting"]
+    settled = detection + RESET_EPISODES + trigger.buffer_length
+    assert adapting[detection] and adapting[settled - 1] and not adapting[1850]
+    assert not any(detection < t < 1900 for t in times)
+    # The dip, the transient and the real drop each fire, acting on nobody ...
+    dip, transient, real = (
+        next(t for t in times if lo <= t < lo + 100) for lo in (1900, 3500, 6000)
+    )
+    assert not out["acts"][[dip, transient, real]].any()
+    # ... and the real drop acts 1000 episodes later, because it persisted.
+    assert acting[1] == real + 1000 and firings(out["acted"][acting[1]]) == [1]
+    np.testing.assert_array_equal(out["supported"][-1], [False, True, False, True])
+    assert int(state.detections) == len(times)
+    # The clock rule acts on the dip and on the transient; converged without its
+    # confirmation (confirm_episodes = 0) acts on the dip, once re-armed.
+    _, clock = act_like_the_trainer(dataclasses.replace(DEFAULT, rearm="clock"), returns)
+    assert {dip, transient} <= set(firings(clock["acts"]))
+    _, eager = act_like_the_trainer(dataclasses.replace(trigger, confirm_episodes=0), returns)
+    assert dip in firings(eager["acts"])
 
 
 def test_page_hinkley_alarms_on_a_rise_and_a_fall_and_is_quiet_on_noise() -> None:

@@ -299,3 +299,92 @@ def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algori
     for other in others:
         other.run_chunk(other.init_batch([0, 1]), 0, 3)
     assert program._cache_size() == compiled
+
+
+# -- what a firing does to the learner (adapt/trigger.py, "Acting on a firing") -------------
+
+
+def _after_a_detection(trainer, buffer_recent: float, **trigger_fields):
+    """One seed's state after green (agent_3) was detected and supported long ago: epsilon at
+    its floor, the trigger armed, its ring full of returns of 6 but for red (agent_1), whose
+    recent window holds ``buffer_recent``."""
+    import dataclasses
+
+    state = trainer.init(0)
+    support = RelationalNetwork.support(4, ["agent_3"]).weights
+    t = trainer.trigger
+    buffer = np.full((t.buffer_length, 4), 6.0, np.float32)
+    buffer[t.reference_window :, 1] = buffer_recent
+    trigger = dataclasses.replace(
+        state.trigger,
+        buffer=jnp.asarray(buffer),
+        count=jnp.int32(t.buffer_length),
+        ptr=jnp.int32(0),
+        **trigger_fields,
+    )
+    return dataclasses.replace(
+        state,
+        supported=jnp.asarray([False, False, False, True]),
+        weights=jnp.asarray(support),
+        eps_anchor=jnp.int32(0),
+        episodes_at_floor=jnp.int32(10_000),
+        trigger=trigger,
+    )
+
+
+EPISODE = 20_000  # long after the detection: epsilon at its floor, the trigger armed
+SMALL_TRIGGER = [
+    "trigger.mode='detect'",
+    # A recent window of 20: this episode's own return (of an untrained policy) moves its mean
+    # by at most about 5, so the crafted ring decides.
+    "trigger.window=20",
+    "trigger.reference_window=4",
+    "trigger.threshold=10.0",
+    "trigger.z=0.0",
+]
+
+
+def test_a_firing_on_supporters_only_changes_neither_exploration_nor_the_weights():
+    """per-agent: red, a supporter of green, drops; the trigger fires, names it, and acts on
+    nobody (a false alarm under this rule): epsilon and the network stay as they were."""
+    tr = make_trainer(tiny_config(*SMALL_TRIGGER, "trigger.rearm='per-agent'"), "ca-vdn")
+    state = _after_a_detection(tr, -60.0)
+    after, m = jax.jit(tr.episode)(state, jnp.int32(EPISODE))
+    assert bool(m["trigger_fired"]) and bool(m["trigger_named"][1])
+    assert not bool(m["trigger_named"][3])  # green, already supported, is never named again
+    assert not np.asarray(m["trigger_acted"]).any()
+    assert int(after.eps_anchor) == 0 and int(after.episodes_at_floor) > 0
+    np.testing.assert_array_equal(after.weights, state.weights)
+    np.testing.assert_array_equal(after.supported, state.supported)
+    # The clock rule acts on the same firing: exploration restarts, red gains support.
+    clock = make_trainer(tiny_config(*SMALL_TRIGGER, "trigger.rearm='clock'"), "ca-vdn")
+    after, m = jax.jit(clock.episode)(_after_a_detection(clock, -60.0), jnp.int32(EPISODE))
+    assert bool(np.asarray(m["trigger_acted"])[1]) and int(after.eps_anchor) == EPISODE + 1
+    assert bool(np.asarray(after.supported)[1])
+
+
+def test_a_confirmed_later_malfunction_is_supported_and_resets_exploration():
+    """converged: red's drop fired 1,000 episodes ago (pending) and persists: the trigger
+    acts on red. The network supports red and green, and epsilon restarts."""
+    tr = make_trainer(
+        tiny_config(*SMALL_TRIGGER, "trigger.rearm='converged'", "trigger.confirm_episodes=1000"),
+        "ca-vdn",
+    )
+    pending = {
+        "pending": jnp.asarray([False, True, False, False]),
+        "pending_ref": jnp.full(4, 6.0, jnp.float32),
+        "pending_at": jnp.int32(EPISODE - 1000),
+    }
+    episode = jax.jit(tr.episode)
+    after, m = episode(_after_a_detection(tr, -60.0, **pending), jnp.int32(EPISODE))
+    assert bool(m["trigger_fired"])
+    np.testing.assert_array_equal(m["trigger_acted"], [False, True, False, False])
+    np.testing.assert_array_equal(after.supported, [False, True, False, True])
+    np.testing.assert_array_equal(
+        after.weights, RelationalNetwork.support(4, ["agent_1", "agent_3"]).weights
+    )
+    assert int(after.eps_anchor) == EPISODE + 1 and bool(after.trigger.adapting)
+    # Had red recovered (recent returns back at 6), the pending drop lapses: nothing acts.
+    after, m = episode(_after_a_detection(tr, 6.0, **pending), jnp.int32(EPISODE))
+    assert not np.asarray(m["trigger_acted"]).any() and int(after.eps_anchor) == 0
+    assert not np.asarray(after.trigger.pending).any()

@@ -51,8 +51,12 @@ malfunctioning agent, and assumes a malfunction strikes after convergence. A fir
   converged again: every agent's returns, collected while ``armed``, pass a two-sided
   Page-Hinkley test (below) without an alarm for ``buffer_length`` episodes in a row, so the
   whole ring then holds stationary returns. Agents already acted on are never named again.
-  Once the team has re-converged, a drop of any other agent, a supporter included, is a new
-  malfunction and acts.
+  Once the team has re-converged, a drop of any other agent, a supporter included, may be a
+  new malfunction, but a converged team can also lose a policy for a while and find it again
+  (docs/adaptation.md measured such dips lasting up to about 1,500 episodes). So a firing after
+  the first action is *pending*: it changes nothing, and ``confirm_episodes`` later the
+  trigger fires again and acts on those of its agents whose recent mean is still more than
+  ``threshold`` below their reference at the pending firing (a malfunction persists).
 
 The Page-Hinkley test (Page 1954; Hinkley 1971), per agent ``k``, restarted after every alarm
 and whenever ``armed`` is False: with ``m`` the running mean of the returns since the restart,
@@ -116,6 +120,10 @@ class TriggerState:
     ph_rise_min: jax.Array  # (n,) float32, min U
     ph_fall: jax.Array  # (n,) float32, D_t (a fall of the mean)
     ph_fall_min: jax.Array  # (n,) float32, min D
+    # ``converged`` only: a later firing's drop, waiting to be confirmed by its persistence.
+    pending: jax.Array  # (n,) bool, the agents it named
+    pending_ref: jax.Array  # (n,) float32, their reference means at that firing
+    pending_at: jax.Array  # () int32, its episode
 
 
 @struct.dataclass
@@ -150,6 +158,7 @@ class MalfunctionTrigger:
     rearm: str = "converged"
     converge_delta: float = 1.0
     converge_lambda: float = 100.0
+    confirm_episodes: int = 2000
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -162,7 +171,11 @@ class MalfunctionTrigger:
                 + ", ".join(REARM_RULES)
             )
         # The reference needs two samples for a standard deviation.
-        sizes = (("window", self.window, 1), ("reference_window", self.reference_window, 2))
+        sizes = (
+            ("window", self.window, 1),
+            ("reference_window", self.reference_window, 2),
+            ("confirm_episodes", self.confirm_episodes, 0),
+        )
         for name, value, least in sizes:
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise CoadaptError(
@@ -218,6 +231,9 @@ class MalfunctionTrigger:
             ph_rise_min=zeros,
             ph_fall=zeros,
             ph_fall_min=zeros,
+            pending=jnp.zeros(n_agents, bool),
+            pending_ref=zeros,
+            pending_at=jnp.int32(-1),
         )
 
     def drop_statistics(self, state: TriggerState) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -283,6 +299,48 @@ class MalfunctionTrigger:
         }
         return fields, alarm
 
+    def _converged(
+        self,
+        state: TriggerState,
+        returns: jax.Array,
+        episode: jax.Array,
+        armed: jax.Array,
+        passes: jax.Array,
+        named: jax.Array,
+        eligible: jax.Array,
+        supported: jax.Array,
+    ) -> tuple[TriggerState, jax.Array, jax.Array, jax.Array]:
+        """The ``converged`` rule (module docstring): ``(state, fired, named, acted)``."""
+        fields, _ = self._page_hinkley(state, returns, armed)
+        settled = state.adapting & (fields["quiet"] >= self.buffer_length)
+        adapting = state.adapting & ~settled
+        state = dataclasses.replace(state, adapting=adapting, **fields)
+        # A drop that a firing left pending: confirmed if it persists `confirm_episodes`.
+        pending = state.pending
+        ref_mean, _, rec_mean = self.drop_statistics(state)
+        due = (
+            pending.any()
+            & (episode - state.pending_at >= self.confirm_episodes)
+            & (state.count >= self.window)
+        )
+        confirmed = pending & due & (rec_mean < state.pending_ref - self.threshold)
+        # New firings: not while adapting, nor while a drop waits for its confirmation.
+        eligible = eligible & ~adapting & ~pending.any()
+        first = (passes & eligible).any()
+        named_now = named & eligible & first
+        # The first action acts at once (the paper's detection); a later one waits.
+        tentative = first & supported.any() & (self.confirm_episodes > 0)
+        acted = jnp.where(tentative, False, named_now) | confirmed
+        fired = first | confirmed.any()
+        named = named_now | confirmed
+        state = dataclasses.replace(
+            state,
+            pending=jnp.where(due, False, pending) | (named_now & tentative),
+            pending_ref=jnp.where(tentative, ref_mean, state.pending_ref),
+            pending_at=jnp.where(tentative, episode, state.pending_at).astype(jnp.int32),
+        )
+        return state, fired, named, acted
+
     def update(
         self,
         state: TriggerState,
@@ -328,14 +386,9 @@ class MalfunctionTrigger:
                 # An agent already acted on is never named again.
                 eligible = ~supported
                 if self.rearm == "converged":
-                    fields, _ = self._page_hinkley(collected, returns, armed)
-                    settled = collected.adapting & (fields["quiet"] >= length)
-                    adapting = collected.adapting & ~settled
-                    collected = dataclasses.replace(collected, adapting=adapting, **fields)
-                    eligible = eligible & ~adapting
-                    fired = (passes & eligible).any()
-                    named = named & eligible & fired
-                    acted = named
+                    collected, fired, named, acted = self._converged(
+                        collected, returns, episode, armed, passes, named, eligible, supported
+                    )
                 else:  # per-agent
                     fired = (passes & eligible).any()
                     named = named & eligible & fired

@@ -130,6 +130,8 @@ class TriggerConfig(_Section):
     # alarm threshold, in reward units (docs/adaptation.md).
     converge_delta: float = Field(default=1.0, ge=0.0)
     converge_lambda: float = Field(default=100.0, ge=0.0)
+    # ``converged``: how long a later drop must persist before the trigger acts on it.
+    confirm_episodes: int = Field(default=2000, ge=0)
 
 
 class RelationsConfig(_Section):
@@ -461,6 +463,7 @@ def make_trainer(config: ExperimentConfig, algorithm: str) -> Any:
             rearm=t.rearm,
             converge_delta=t.converge_delta,
             converge_lambda=t.converge_lambda,
+            confirm_episodes=t.confirm_episodes,
         ),
     )
     before = config.relations.before
