@@ -206,3 +206,20 @@ def test_recovery_metrics_edge_cases() -> None:
         stats.recovery_metrics([0, 1], [1.0], 1)
     with pytest.raises(CoadaptError, match="at least 1"):
         stats.recovery_metrics([0, 1], [1.0, 2.0], 1, window=0)
+
+
+def test_recovery_against_a_target_below_the_pre_level() -> None:
+    """The paper's world: 24 before, an exact optimum of 20 after the malfunction. 90% of the
+    pre level (21.6) is out of reach; the target is the new optimum, so VDN's 19 never
+    recovers and a run that reaches 20 does, at its first test there."""
+    pre = [24.0] * 10
+    vdn = stats.recovery_metrics(*_curve(pre, [-30.0, 10.0, 19.0, 19.0, 19.0]), 1000, target=20.0)
+    assert vdn.recovery_target == 20.0
+    assert math.isnan(vdn.episodes_to_recovery) and math.isnan(vdn.episodes_to_target)
+    ca = stats.recovery_metrics(
+        *_curve(pre, [-30.0, 10.0, 20.0, 18.0, 20.0, 20.0, 20.0]), 1000, target=20.0
+    )
+    assert ca.episodes_to_target == 100.0  # the first single test at 20
+    assert ca.episodes_to_recovery == 200.0  # the first of three in a row
+    old = stats.recovery_metrics(*_curve(pre, [-30.0, 10.0, 20.0, 18.0, 20.0, 20.0, 20.0]), 1000)
+    assert old.recovery_target == pytest.approx(21.6) and math.isnan(old.episodes_to_target)

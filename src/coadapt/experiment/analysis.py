@@ -8,6 +8,7 @@ result is a :class:`coadapt.report.analysis.Analysis`: plain frames the reports 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -236,6 +237,29 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
             summary = recovery_summary(recovery)
         except (CoadaptError, ValueError):
             pass  # too few runs or points for these statistics
+    verdicts = run_verdicts(table, optimum, config.algorithms, failed_labels(config))
+    verdicts += fidelity_verdicts(
+        metrics,
+        found,
+        sum(optimum["before"].values()) if optimum else None,
+        exploration_floor_episode(metrics, config),
+        split,
+        after_optimum_team=sum(optimum["after"].values())
+        if optimum and "after" in optimum
+        else None,
+        scores=scores,
+    )
+    need = config.evaluation.min_after_episodes
+    if split is not None and config.episodes - split < need:
+        reason = (
+            f"not judged: this run trains {config.episodes - split:,} episodes after the "
+            f"malfunction, and its config asks for {need:,} before judging the strategy learned "
+            "by the end (evaluation.min_after_episodes)"
+        )
+        verdicts = [
+            dataclasses.replace(v, holds=None, judged=False, evidence=reason) if v.at_end else v
+            for v in verdicts
+        ]
     return Analysis(
         window=TABLE_WINDOW,
         malfunction_episode=split,
@@ -248,18 +272,7 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
         recovery_summary=summary,
         robust=robust,
         objectives=objectives(metrics, config, scores),
-        verdicts=run_verdicts(table, optimum, config.algorithms, failed_labels(config))
-        + fidelity_verdicts(
-            metrics,
-            found,
-            sum(optimum["before"].values()) if optimum else None,
-            exploration_floor_episode(metrics, config),
-            split,
-            after_optimum_team=sum(optimum["after"].values())
-            if optimum and "after" in optimum
-            else None,
-            scores=scores,
-        ),
+        verdicts=verdicts,
     )
 
 

@@ -146,6 +146,10 @@ class RelationsConfig(_Section):
 
 class EvaluationConfig(_Section):
     test_every: int = Field(default=50, ge=1)
+    # Claims about the strategy learned by the end of training are judged only when the
+    # phase after the (first) malfunction is at least this long (0: always); a preset too
+    # short to learn the rescue says so instead of printing a verdict (docs/results.md).
+    min_after_episodes: int = Field(default=0, ge=0)
 
 
 class RunConfig(_Section):

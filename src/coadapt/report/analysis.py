@@ -79,7 +79,8 @@ class Analysis:
             }
         data["verdicts"] = [
             {"claim": v.claim, "holds": v.holds, "evidence": v.evidence,
-             "numbers": {k: _plain(x) for k, x in v.numbers.items()}}
+             "numbers": {k: _plain(x) for k, x in v.numbers.items()}, "judged": v.judged,
+             "at_end": v.at_end}
             for v in self.verdicts
         ]  # fmt: skip
         return data
@@ -105,6 +106,8 @@ class Analysis:
                     v["holds"],
                     v["evidence"],
                     {k: _restore(x) for k, x in v["numbers"].items()},
+                    bool(v.get("judged", True)),
+                    bool(v.get("at_end", False)),
                 )
                 for v in data["verdicts"]
             ],  # fmt: skip

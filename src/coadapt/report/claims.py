@@ -54,8 +54,10 @@ def _interval(row: pd.Series | None) -> tuple[float, float, float]:
     return (float(row["mean"]), float(row["ci95_low"]), float(row["ci95_high"]))
 
 
-def _recovered(value: float, reference: float, fraction: float) -> bool:
-    return value >= reference - (1.0 - fraction) * abs(reference)
+#: How close to the exact after-malfunction optimum a team's Table I score must come to count
+#: as recovered: half a reward unit (greedy tests score whole numbers in the paper's world, so
+#: a run's mean of 10 tests is within 0.5 of 20 only if most of them score 20).
+AT_OPTIMUM = 0.5
 
 
 def verdicts_vs_paper(
@@ -74,10 +76,11 @@ def verdicts_vs_paper(
     1. Before the malfunction both algorithms are near the optimum: every agent's mean within
        ``margin`` reward of its before-optimum (``optimal``, else the table's optimal rows).
     2. Before the malfunction they perform comparably: their team 95% CIs overlap.
-    3. After it, ``method`` recovers and ``baseline`` does not. Recovered means the team mean
-       reaches ``ref - (1 - recovery_fraction) * |ref|`` (``recovery_fraction`` of ``ref`` for
-       a positive ``ref``), where ``ref`` is the team's after-optimum, or, without one, that
-       algorithm's own team level before the malfunction.
+    3. After it, ``method`` recovers and ``baseline`` does not. With an exact after-optimum,
+       recovered means the team mean reaches it (within :data:`AT_OPTIMUM`: Table I's team at
+       least 19.5 for the paper's 20); without one, it means reaching ``ref - (1 -
+       recovery_fraction) * |ref|``, ``ref`` that algorithm's own team level before the
+       malfunction.
     4. After it, ``method`` beats ``baseline`` with non-overlapping team 95% CIs.
     5. (with ``failed``, the labels of the agents malfunctioning at the end) After it, the
        failed agents fare better under ``method`` than under ``baseline``: each one's after
@@ -239,20 +242,21 @@ def _claim_recovers(
     outcome = {}
     for algorithm in (baseline, method):
         after = _interval(_cell(table, algorithm, TEAM, "after"))[0]
-        if after_optimum is not None:
-            reference, what = after_optimum, "the after-malfunction optimum"
+        if after_optimum is not None and math.isfinite(after_optimum):
+            reference = after_optimum
+            threshold = after_optimum - AT_OPTIMUM
+            what = f"the exact after-malfunction optimum {_fmt(reference)}, within {AT_OPTIMUM:g}"
         else:
             reference = _interval(_cell(table, algorithm, TEAM, "before"))[0]
-            what = "its own team level before the malfunction"
+            threshold = reference - (1.0 - fraction) * abs(reference)
+            what = f"{fraction:.0%} of its own team level before the malfunction"
         numbers[f"{algorithm}.team_after"] = after
         numbers[f"{algorithm}.reference"] = reference
         if not (math.isfinite(after) and math.isfinite(reference)):
             return Verdict(claim, None, f"{algorithm_name(algorithm)} lacks team numbers", numbers)
-        outcome[algorithm] = _recovered(after, reference, fraction)
-        threshold = reference - (1.0 - fraction) * abs(reference)
+        outcome[algorithm] = after >= threshold
         parts.append(
-            f"{algorithm_name(algorithm)} team {_fmt(after)} vs threshold {_fmt(threshold)} "
-            f"({fraction:.0%} of {what}, {_fmt(reference)}): "
+            f"{algorithm_name(algorithm)} team {_fmt(after)} vs {_fmt(threshold)} ({what}): "
             f"{'recovered' if outcome[algorithm] else 'not recovered'}"
         )
     holds = outcome[method] and not outcome[baseline]
@@ -260,7 +264,7 @@ def _claim_recovers(
         f"; paper: {base} {_fmt(_paper_team(paper, baseline, 'after'))}, "
         f"{meth} {_fmt(_paper_team(paper, method, 'after'))}"
     )
-    return Verdict(claim, holds, "; ".join(parts) + paper_text, numbers)
+    return Verdict(claim, holds, "; ".join(parts) + paper_text, numbers, at_end=True)
 
 
 def _claim_beats(
@@ -287,7 +291,11 @@ def _claim_beats(
     paper_text = f"; paper: {paper_agents} of {len(labels)} agents separated"
     if not (math.isfinite(b_high) and math.isfinite(m_low)):
         return Verdict(
-            claim, None, f"an interval is undefined (fewer than 2 runs){paper_text}", numbers
+            claim,
+            None,
+            f"an interval is undefined (fewer than 2 runs){paper_text}",
+            numbers,
+            at_end=True,
         )
     holds = m_low > b_high
     evidence = (
@@ -295,7 +303,7 @@ def _claim_beats(
         f"{_fmt(b_high)} (means {_fmt(m_mean)} vs {_fmt(b_mean)}); {separated} of {len(labels)} "
         f"agents separated{paper_text}"
     )
-    return Verdict(claim, holds, evidence, numbers)
+    return Verdict(claim, holds, evidence, numbers, at_end=True)
 
 
 def run_verdicts(

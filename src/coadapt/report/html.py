@@ -85,9 +85,16 @@ class Verdict:
     holds: bool | None
     evidence: str
     numbers: Mapping[str, float] = field(default_factory=dict)
+    #: False: the run cannot test the claim (too short an after phase); ``evidence`` says why.
+    judged: bool = True
+    #: True for a claim about the learned strategy at the end of training, which a run judges
+    #: only when its after phase is long enough (``evaluation.min_after_episodes``).
+    at_end: bool = False
 
     @property
     def verdict(self) -> str:
+        if not self.judged:
+            return "not judged"
         return {True: "yes", False: "no", None: "cannot tell"}[self.holds]
 
 

@@ -179,6 +179,7 @@ def fidelity_verdicts(
                     f"{min_recovered:.0%}); per run: "
                     + ", ".join(format_number(v, 1) for v in sorted(teams.tolist())),
                     {"recovered": float(good), "runs": float(len(teams))},
+                    at_end=True,
                 )
             )
     return verdicts
