@@ -18,6 +18,7 @@ Then per run folder and algorithm: the mean and Student-t 95% interval of each f
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -48,13 +49,25 @@ def final_states(run: Path, config, algorithm: str) -> dict[int, tuple]:
         seeds = list(range(first, last + 1))
         _, leaves, _ = load_checkpoint(path, with_metrics=False)
         template = trainer.init_batch(seeds)
-        state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
+        # Only the fields before the trigger's are read, so that a checkpoint written before
+        # the trigger's state grew (an older run) still loads.
+        flat = jax.tree_util.tree_leaves
+        n_params = len(flat(template.params))
+        at_weights = sum(
+            len(flat(getattr(template, f.name)))
+            for f in dataclasses.fields(template)
+            if f.name not in ("weights", "trigger", "key")
+        )
+        params_all = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(template.params), leaves[:n_params]
+        )
+        weights_all = np.asarray(leaves[at_weights])
         for i, seed in enumerate(seeds):
-            params = jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x)[i], state.params)
+            params = jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x)[i], params_all)
             q = trainer.networks.apply(params["agents"], obs0)  # (n, A)
             q_taken = q.max(-1)
             q_total = trainer.mixer.apply(params["mixer"], q_taken, obs0)
-            out[seed] = (np.asarray(state.weights)[i], float(np.asarray(q_total)))
+            out[seed] = (weights_all[i], float(np.asarray(q_total)))
     return out
 
 
