@@ -223,6 +223,27 @@ def test_local_spaces() -> None:
     assert not bool(box.contains(jnp.array([0.5, 1.5, 0.5])))
 
 
+def test_make_names_the_env_with_the_gymnasium_ids() -> None:
+    env = jaxmarl_env.make("coadapt/GridWorld-Paper-Immobile-v0")
+    assert type(env) is GridWorldJaxMARL and env.params.max_steps == 25
+    assert np.asarray(env.params.malfunctions.kind).tolist() == [0, 0, 0, rules.IMMOBILE]
+    # kwargs override the id's settings, as in gymnasium.make.
+    env = jaxmarl_env.make("coadapt/GridWorld-Paper-v0", max_steps=7)
+    assert (env.params.max_steps, env.num_agents) == (7, 4)
+    assert not np.asarray(env.params.malfunctions.kind).any()
+    env = jaxmarl_env.make(layout="wide6", malfunctions={"agent_1": "immobile"})
+    assert env.params.width == 6 and int(env.params.malfunctions.kind[1]) == rules.IMMOBILE
+    with pytest.raises(CoadaptError, match="unknown env id 'coadapt/Nowhere-v0': coadapt's are "):
+        jaxmarl_env.make("coadapt/Nowhere-v0")
+
+
+def test_make_without_jaxmarl_names_only_coadapt_ids(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(jaxmarl_env, "HAVE_JAXMARL", False)
+    assert type(jaxmarl_env.make("coadapt/GridWorld-v0")) is GridWorldJaxMARL
+    with pytest.raises(CoadaptError, match="jaxmarl is not installed"):
+        jaxmarl_env.make("MPE_simple_spread_v3")
+
+
 ROLLOUT = """
 import jax, jax.numpy as jnp
 from coadapt.env import jaxmarl_env
@@ -353,3 +374,29 @@ def test_ct_rollout_manager_of_the_q_learning_baselines() -> None:
     state = manager.set_malfunctions(state, None)
     _, (_, _, effective, _) = run(state, jax.random.key(2))
     assert (np.asarray(effective[..., 3]) != rules.IDLE).any()
+
+
+def test_make_passes_jaxmarl_ids_to_jaxmarl_make() -> None:
+    jaxmarl = pytest.importorskip("jaxmarl")
+    env = jaxmarl_env.make("MPE_simple_spread_v3", max_steps=7)
+    assert type(env) is type(jaxmarl.make("MPE_simple_spread_v3")) and env.max_steps == 7
+    with pytest.raises(CoadaptError, match="JaxMARL's are listed in jaxmarl.registered_envs"):
+        jaxmarl_env.make("MPE_nowhere_v3")
+
+
+def test_jaxmarl_make_cannot_be_taught_a_new_id(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Documents jaxmarl 0.2's registration (docs/interop.md): ``jaxmarl.make`` is a fixed chain
+    of ids behind the ``registered_envs`` list, with no registry to add to. Listing an id only
+    gets it past the guard, to an unbound ``env``. If this fails, JaxMARL can register envs:
+    register coadapt's ids there and update the docs."""
+    jaxmarl = pytest.importorskip("jaxmarl")
+    from jaxmarl import registration
+
+    with pytest.raises(ValueError, match="not in registered jaxmarl environments"):
+        jaxmarl.make("coadapt/GridWorld-Paper-v0")
+    assert not hasattr(registration, "register")
+    monkeypatch.setattr(
+        registration, "registered_envs", [*registration.registered_envs, "coadapt/GridWorld-v0"]
+    )
+    with pytest.raises(UnboundLocalError):
+        jaxmarl.make("coadapt/GridWorld-v0")

@@ -14,6 +14,10 @@ automatic reset keeps it, as a broken robot stays broken.
 With ``jaxmarl`` installed (``pip install coadapt[jaxmarl]``) the class subclasses its
 ``MultiAgentEnv`` and uses its spaces, which its wrappers check for; without it the class keeps
 the same API with small local spaces, so nothing here needs jaxmarl.
+
+:func:`make` names the env as ``jaxmarl.make`` names its own, with the Gymnasium ids
+(:data:`coadapt.GYM_IDS`), and passes every other id on to ``jaxmarl.make``: JaxMARL 0.2's
+``make`` is a fixed chain of names, so it cannot be taught a new one (docs/interop.md).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from coadapt import GYM_IDS
 from coadapt.env import core, rules
 from coadapt.errors import CoadaptError
 
@@ -300,3 +305,30 @@ class GridWorldJaxMARL(_Base):
 
     def _per_agent(self, obs: jax.Array) -> dict[str, jax.Array]:
         return {a: obs for a in self.agents}
+
+
+def make(env_id: str = "coadapt/GridWorld-v0", **kwargs: Any) -> Any:
+    """``jaxmarl.make`` for the grid world, and a stand-in for it.
+
+    One of coadapt's ids (:data:`coadapt.GYM_IDS`: ``coadapt/GridWorld-v0``,
+    ``coadapt/GridWorld-Paper-v0``, ``coadapt/GridWorld-Paper-Immobile-v0``) builds a
+    :class:`GridWorldJaxMARL` with that id's settings, which ``kwargs`` override. Any other id
+    goes to ``jaxmarl.make`` with ``kwargs``, so a JaxMARL baseline that imports this ``make``
+    in place of ``jaxmarl.make`` still builds every env it built before.
+    """
+    if env_id in GYM_IDS:
+        return GridWorldJaxMARL(**{**GYM_IDS[env_id], **kwargs})
+    ours = ", ".join(GYM_IDS)
+    if not HAVE_JAXMARL:
+        raise CoadaptError(
+            f"unknown env id {env_id!r}: coadapt's are {ours}; other ids go to jaxmarl.make, "
+            "and jaxmarl is not installed (pip install 'coadapt[jaxmarl]')"
+        )
+    import jaxmarl
+
+    if env_id not in jaxmarl.registered_envs:
+        raise CoadaptError(
+            f"unknown env id {env_id!r}: coadapt's are {ours}, JaxMARL's are listed in "
+            "jaxmarl.registered_envs"
+        )
+    return jaxmarl.make(env_id, **kwargs)
