@@ -116,10 +116,12 @@ class GridWorldJaxMARL(_Base):
     """The grid world as a JaxMARL ``MultiAgentEnv``.
 
     Every agent observes the same ``2 n + R`` float32 vector (:func:`coadapt.env.core.observe`),
-    which is also the global state: with JaxMARL's ``CTRolloutManager`` set
-    ``manager.global_state = lambda obs, state: obs["agent_0"]`` to give the mixer the state
-    once (its default concatenates all the observations). Rewards are per agent, as in the
-    paper; ``CTRolloutManager`` adds their sum as ``rewards["__all__"]``.
+    which is also the global state. For JaxMARL's Q-learning baselines use
+    :class:`coadapt.env.jaxmarl_baselines.GridWorldRolloutManager` in place of their
+    ``CTRolloutManager``: it gives the mixer this state once (the stock manager concatenates all
+    the observations) and keeps the first observation of every auto-reset episode (the stock
+    manager zeroes it). Rewards are per agent, as in the paper; the manager adds their sum as
+    ``rewards["__all__"]``.
 
     ``dones[a]`` is ``terminated | truncated`` (JaxMARL's convention); ``infos["truncated"]``
     tells the two apart for learners that bootstrap on a timeout. Every info value has shape
