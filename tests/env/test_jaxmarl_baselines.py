@@ -1,8 +1,12 @@
 """JaxMARL's Q-learning baselines on the grid world: the stock ``CTRolloutManager``'s zeroed
-reset observation, and ``GridWorldRolloutManager`` that mends it."""
+reset observation, ``GridWorldRolloutManager`` that mends it, and the baseline recipe of
+docs/interop.md (JaxMARL's baselines are scripts in its repository, so the recipe is run here the
+way ``baselines/QLearning/vdn_ff.py`` calls the manager)."""
 
 from __future__ import annotations
 
+import shlex
+import tomllib
 from typing import Any
 
 import jax
@@ -11,6 +15,7 @@ import numpy as np
 import pytest
 
 from coadapt.env.jaxmarl_env import GridWorldJaxMARL, make
+from tests.env.test_interop_docs import DOC, _blocks
 
 pytest.importorskip("jaxmarl")
 
@@ -146,3 +151,76 @@ def test_other_envs_get_the_stock_manager() -> None:
     expected, _ = stock.batch_reset(jax.random.key(0))
     assert obs["__all__"].shape == (2, 3 * 18)  # the stock concatenation
     np.testing.assert_array_equal(obs["__all__"], expected["__all__"])
+
+
+# --- the recipe of docs/interop.md ------------------------------------------------------------
+
+
+def _baseline_command() -> dict[str, str]:
+    """The hydra overrides of the docs' baseline command, and the script it runs."""
+    (block,) = _blocks("jaxmarl-baselines-command")
+    lines = [shlex.split(x, comments=True) for x in block.splitlines()]
+    assert ["pip", "install", "coadapt[jaxmarl-baselines]"] in lines
+    (run,) = [w for w in lines if w[:1] == ["python"]]
+    assert run[1].startswith("baselines/QLearning/") and run[2].startswith("+alg=")
+    return {"script": run[1], **dict(w.split("=", 1) for w in run[2:])}
+
+
+def test_the_baselines_extra_is_what_their_scripts_import_and_not_in_dev() -> None:
+    extras = tomllib.loads((DOC.parents[1] / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    names = {r.split(">")[0].split("<")[0].split("[")[0] for r in extras["jaxmarl-baselines"]}
+    assert names == {"coadapt", "flashbax", "hydra-core", "omegaconf", "wandb"}
+    assert "coadapt[jaxmarl]" in extras["jaxmarl-baselines"]
+    assert not any("jaxmarl-baselines" in r for r in extras["dev"])
+
+
+def test_a_baseline_with_the_recipe_runs_the_grid_world(reset_obs: np.ndarray) -> None:
+    """The docs' two imports, added after a baseline script's own, and the script's calls:
+    ``env_from_config`` (its LogWrapper branch) and ``make_train``'s managers and sampling."""
+    command = _baseline_command()
+    (imports,) = _blocks("jaxmarl-baselines-imports")
+    script: dict[str, Any] = {}
+    exec(  # the script's own imports of make and CTRolloutManager, then the recipe's
+        "from jaxmarl import make\n"
+        "from jaxmarl.wrappers.baselines import CTRolloutManager, LogWrapper\n" + imports,
+        script,
+    )
+    assert script["make"] is make and script["CTRolloutManager"] is GridWorldRolloutManager
+    config = {"ENV_NAME": command["alg.ENV_NAME"], "ENV_KWARGS": {}, "NUM_ENVS": 4}
+    # env_from_config sends names with smax, overcooked or mpe to their own wrappers.
+    assert not any(k in config["ENV_NAME"].lower() for k in ("smax", "overcooked", "mpe"))
+    env = script["LogWrapper"](script["make"](config["ENV_NAME"], **config["ENV_KWARGS"]))
+    assert isinstance(env._env, GridWorldJaxMARL) and env._env.params.max_steps == 25
+    wrapped_env = script["CTRolloutManager"](env, batch_size=config["NUM_ENVS"])
+    assert wrapped_env.obs_size == 16 and wrapped_env.max_action_space == 5
+
+    def _step_env(carry, _):  # vdn_ff.py's sampling step, with random actions for its network
+        last_obs, env_state, rng = carry
+        rng, rng_a, rng_s = jax.random.split(rng, 3)
+        keys = jax.random.split(rng_a, env.num_agents)
+        new_action = {
+            a: wrapped_env.batch_sample(k, a) for a, k in zip(env.agents, keys, strict=True)
+        }
+        new_obs, new_env_state, reward, new_done, info = wrapped_env.batch_step(
+            rng_s, env_state, new_action
+        )
+        return (new_obs, new_env_state, rng), (last_obs, new_done, info)
+
+    @jax.jit
+    def run(key):
+        obs, env_state = wrapped_env.batch_reset(key)
+        return jax.lax.scan(_step_env, (obs, env_state, key), None, 26)[1]
+
+    obs, dones, infos = jax.device_get(run(jax.random.key(0)))
+    assert obs["__all__"].shape == (26, 4, 12)
+    # What the network sees at step t (the buffer's first.obs): after the step that ended an
+    # episode (all resources consumed, or the timeout at t = 24), the next one's real first
+    # observation and state. The buffer stores either end as terminal (dones).
+    for e in range(4):
+        end = int(np.flatnonzero(dones["__all__"][:, e])[0])
+        timed_out = bool(infos["truncated"][end, e].all())
+        assert timed_out == (end == 24) and timed_out != (infos["resources_left"][end, e, 0] == 0)
+        np.testing.assert_array_equal(obs["agent_2"][end + 1, e], [*reset_obs, 0, 0, 1, 0])
+        np.testing.assert_array_equal(obs["__all__"][end + 1, e], reset_obs)
