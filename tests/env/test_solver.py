@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections import deque
 
 import jax
 import jax.numpy as jnp
@@ -239,3 +240,56 @@ def test_max_states_is_enforced() -> None:
     params = core.make_params(malfunctions={"agent_3": "immobile"})
     with pytest.raises(CoadaptError, match="max_states=5"):
         solver.solve(params, max_states=5)
+
+
+def reference_tour_table(params: core.EnvParams) -> np.ndarray:
+    """The tour bound's table as first written: a search from every cell, a loop over starts."""
+    height, width, n_res = params.height, params.width, params.n_resources
+    n_cells, horizon = height * width, params.max_steps + 1
+    resources = [int(r) * width + int(c) for r, c in np.asarray(params.resources).tolist()]
+    is_resource = np.zeros(n_cells, bool)
+    is_resource[resources] = True
+    rows, cols = np.divmod(np.arange(n_cells), width)
+    manhattan = np.abs(rows[:, None] - rows[None, :]) + np.abs(cols[:, None] - cols[None, :])
+    off = np.full((n_cells, n_cells), np.inf)
+    for source in range(n_cells):
+        dist = off[source]
+        dist[source] = 0.0
+        frontier = deque([source])
+        while frontier:
+            cell = frontier.popleft()
+            r, c = divmod(cell, width)
+            for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+                if 0 <= nr < height and 0 <= nc < width:
+                    nxt = nr * width + nc
+                    step = 0.0 if is_resource[nxt] else 1.0
+                    if dist[cell] + step < dist[nxt]:
+                        dist[nxt] = dist[cell] + step
+                        frontier.appendleft(nxt) if step == 0.0 else frontier.append(nxt)
+    table = np.full((n_cells, 2**n_res, n_res + 1, horizon), np.inf)
+    table[:, :, 0, :] = 0.0
+    for mask in range(2**n_res):
+        left = [i for i in range(n_res) if not (mask >> i) & 1]
+        for k in range(1, len(left) + 1):
+            for order in itertools.permutations(left, k):
+                for start in range(n_cells):
+                    length, cost, here = 0, 0.0, start
+                    for i, cell in enumerate(resources[j] for j in order):
+                        length += int(manhattan[here, cell])
+                        cost += off[here, cell] * (k - i)
+                        here = cell
+                    if length < horizon:
+                        slot = table[start, mask, k, length:]
+                        np.minimum(slot, cost, out=slot)
+    return table
+
+
+@pytest.mark.parametrize(
+    "layout, max_steps",
+    [("paper", 25), ("*..*.\n.01..\n..2.*\n*...3", 12), ("*.*.*\n.0.1.\n*...*", 9), ("big6x6", 9)],
+)
+def test_tour_table_matches_a_search_from_every_cell(layout: str, max_steps: int) -> None:
+    """One search per resource (paths reversed) gives the table a search per cell gave."""
+    params = core.make_params(layout, max_steps=max_steps)
+    table = solver._TourBound._tour_table(params)
+    assert np.array_equal(table, reference_tour_table(params))

@@ -132,7 +132,9 @@ class _TourBound:
     The bound is the least total over ``m`` and over the top agents' shares of ``m``.
     """
 
-    def __init__(self, inst: _Instance, coeff: np.ndarray) -> None:
+    def __init__(
+        self, inst: _Instance, coeff: np.ndarray, tick: Callable[[], None] | None = None
+    ) -> None:
         params = inst.params
         self.inst = inst
         self.rho = float(params.resource_reward)
@@ -141,50 +143,75 @@ class _TourBound:
         self.top = np.flatnonzero(coeff >= c_max)
         self.top_coeff = coeff[self.top]
         self.consume_gap = self.rho * (c_max - float(coeff[coeff < c_max].max()))
-        self.table = self._tour_table(params)  # [cell, mask, k, steps left] -> weighted offs
+        # [cell, mask, k, steps left] -> weighted offs
+        self.table = self._tour_table(params, tick)
 
     @staticmethod
-    def _tour_table(params: core.EnvParams) -> np.ndarray:
+    def _off_from(source: int, is_resource: np.ndarray, height: int, width: int) -> np.ndarray:
+        """``off[source, b]`` for every cell ``b``: the fewest non-resource cells entered on a
+        4-neighbour path from ``source`` to ``b`` (a 0-1 breadth-first search)."""
+        dist = np.full(height * width, np.inf)
+        dist[source] = 0.0
+        frontier = deque([source])
+        while frontier:
+            cell = frontier.popleft()
+            r, c = divmod(cell, width)
+            for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+                if 0 <= nr < height and 0 <= nc < width:
+                    nxt = nr * width + nc
+                    step = 0.0 if is_resource[nxt] else 1.0
+                    if dist[cell] + step < dist[nxt]:
+                        dist[nxt] = dist[cell] + step
+                        # 0-1 BFS: free steps go first.
+                        frontier.appendleft(nxt) if step == 0.0 else frontier.append(nxt)
+        return dist
+
+    @staticmethod
+    def _tour_table(params: core.EnvParams, tick: Callable[[], None] | None = None) -> np.ndarray:
+        """``[start cell, consumed mask, k, steps left]``: the least ``sum_i off(r_{i-1}, r_i)
+        * (k - i + 1)`` over the orders of ``k`` resources left whose Manhattan tour from the
+        start fits in the steps left (``inf`` where none fits); ``tick`` is called often."""
         height, width, n_res = params.height, params.width, params.n_resources
         n_cells, horizon = height * width, params.max_steps + 1
+        check = tick if tick is not None else (lambda: None)
         resources = [int(r) * width + int(c) for r, c in np.asarray(params.resources).tolist()]
         is_resource = np.zeros(n_cells, bool)
         is_resource[resources] = True
         rows, cols = np.divmod(np.arange(n_cells), width)
-        manhattan = np.abs(rows[:, None] - rows[None, :]) + np.abs(cols[:, None] - cols[None, :])
-        # off[a, b]: the fewest non-resource cells entered on a 4-neighbour path (0-1 costs).
-        off = np.full((n_cells, n_cells), np.inf)
-        for source in range(n_cells):
-            dist = off[source]
-            dist[source] = 0.0
-            frontier = deque([source])
-            while frontier:
-                cell = frontier.popleft()
-                r, c = divmod(cell, width)
-                for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
-                    if 0 <= nr < height and 0 <= nc < width:
-                        nxt = nr * width + nc
-                        step = 0.0 if is_resource[nxt] else 1.0
-                        if dist[cell] + step < dist[nxt]:
-                            dist[nxt] = dist[cell] + step
-                            # 0-1 BFS: free steps go first.
-                            frontier.appendleft(nxt) if step == 0.0 else frontier.append(nxt)
+        res_rows, res_cols = rows[resources], cols[resources]
+        # [cell, i]: Manhattan distance from a cell to resource i.
+        to_res = np.abs(rows[:, None] - res_rows[None, :]) + np.abs(cols[:, None] - res_cols)
+        # Only legs that end on a resource are needed. Reversing a path swaps which end is
+        # entered, so off(a, r) = off(r, a) - [a is no resource]: one search per resource.
+        from_res = np.empty((n_res, n_cells))
+        for i, cell in enumerate(resources):
+            from_res[i] = _TourBound._off_from(cell, is_resource, height, width)
+            check()
+        off_to = from_res.T - (~is_resource)[:, None]  # [cell, i] = off(cell, resource i)
+        between = from_res[:, resources]  # [i, j] = off(resource i, resource j)
+        starts = np.arange(n_cells)
         table = np.full((n_cells, 2**n_res, n_res + 1, horizon), np.inf)
         table[:, :, 0, :] = 0.0
         for mask in range(2**n_res):
             left = [i for i in range(n_res) if not (mask >> i) & 1]
             for k in range(1, len(left) + 1):
+                # [start, length]: the least cost of a visit of k resources in that many steps.
+                exact = np.full((n_cells, horizon), np.inf)
                 for order in itertools.permutations(left, k):
-                    cells = [resources[i] for i in order]
-                    for start in range(n_cells):
-                        length, cost, here = 0, 0.0, start
-                        for i, cell in enumerate(cells):
-                            length += int(manhattan[here, cell])
-                            cost += off[here, cell] * (k - i)
-                            here = cell
-                        if length < horizon:
-                            slot = table[start, mask, k, length:]
-                            np.minimum(slot, cost, out=slot)
+                    length = to_res[:, order[0]].copy()
+                    cost = off_to[:, order[0]] * k
+                    for i in range(1, k):
+                        a, b = order[i - 1], order[i]
+                        length += abs(int(res_rows[a] - res_rows[b])) + abs(
+                            int(res_cols[a] - res_cols[b])
+                        )
+                        cost = cost + between[a, b] * (k - i)
+                    fits = length < horizon
+                    where = (starts[fits], length[fits])
+                    exact[where] = np.minimum(exact[where], cost[fits])
+                # A visit that fits in t steps fits in every longer horizon too.
+                table[:, mask, k, :] = np.minimum.accumulate(exact, axis=1)
+                check()
         return table
 
     def __call__(self, codes: np.ndarray, times: np.ndarray) -> np.ndarray:
