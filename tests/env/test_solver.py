@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import time
 from collections import deque
 
 import jax
@@ -10,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coadapt.env import core, rules, solver
-from coadapt.errors import CoadaptError
+from coadapt.env import core, rules, solver, solver_instance
+from coadapt.errors import CoadaptError, SolverBudgetError
 from coadapt.relations import RelationalNetwork, parse_relations
 
 KEY = jax.random.PRNGKey(0)
@@ -240,6 +241,113 @@ def test_max_states_is_enforced() -> None:
     params = core.make_params(malfunctions={"agent_3": "immobile"})
     with pytest.raises(CoadaptError, match="max_states=5"):
         solver.solve(params, max_states=5)
+
+
+def open_grid(size: int = 50) -> str:
+    """A size x size grid, the paper's four agents in the middle and resources in the corners:
+    none is in reach in 25 steps, so the search must go through every level, and its third
+    level (18,569 states, 11.6M transitions) outlasts any budget of a few seconds."""
+    rows = [["."] * size for _ in range(size)]
+    for r, c in ((0, 0), (0, size - 1), (size - 1, 0), (size - 1, size - 1)):
+        rows[r][c] = "*"
+    middle = size // 2
+    for k, (r, c) in enumerate(itertools.product((middle - 1, middle), repeat=2)):
+        rows[r][c] = str(k)
+    return "\n".join("".join(row) for row in rows)
+
+
+BIG = open_grid()
+#: Seconds a refusal may come past ``budget * 1.1`` once building and compiling are done: the
+#: search checks the clock at least once per device call (64 states x 625 joint actions,
+#: about 20 ms of CPU) and twice in its host work (under 0.1 s). Measured overruns of 3 s
+#: budgets were 0.01-0.05 s on a 2-core machine at load 12; the rest is room for a stall.
+TIME_SLACK = 1.0
+
+
+def warm_up(params: core.EnvParams) -> float:
+    """Build and compile all that a solve of ``params`` needs (a refusal after the first level)
+    and return the seconds it took: what no clock check can cut short in a fresh process."""
+    began = time.perf_counter()
+    with pytest.raises(SolverBudgetError, match=r"state budget \(max_states=1 expanded"):
+        solver.solve(params, max_states=1)
+    return time.perf_counter() - began
+
+
+def test_the_time_budget_is_kept_on_a_50x50_grid() -> None:
+    """Refused within the budget plus 10%; in a fresh process building and compiling the
+    50x50 instance come on top (a few seconds on a CPU: ``warm_up``), as no check can cut
+    a compilation short."""
+    params = core.make_params(BIG)
+    setup = warm_up(params)
+    budget = 3.0
+    began = time.perf_counter()
+    with pytest.raises(SolverBudgetError) as refused:
+        solver.solve(params, max_seconds=budget)
+    elapsed = time.perf_counter() - began
+    assert elapsed <= budget * 1.1 + TIME_SLACK, (elapsed, setup)
+    message = str(refused.value)
+    assert message.startswith("the exact solver hit its time budget (3 s budget, max_seconds=3)")
+    assert " while searching, after " in message
+    assert message.endswith("raise max_seconds (--max-seconds)")
+    assert "\n" not in message
+
+
+def test_the_state_budget_is_named_and_refused_before_the_level() -> None:
+    params = core.make_params(BIG)
+    with pytest.raises(SolverBudgetError) as refused:
+        solver.solve(params, max_states=1000)
+    message = str(refused.value)
+    # Levels of 1 and 323 states are expanded; the third (18,569 states) would pass the budget.
+    assert message.startswith(
+        "the exact solver hit its state budget (max_states=1000 expanded states): 324 expanded"
+    )
+    assert "its next level has 18569 more" in message
+    assert message.endswith("raise max_states (--max-states)")
+    assert "time budget" not in message
+
+
+def test_progress_names_every_phase(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(solver_instance, "PROGRESS_EVERY", 0.0)  # report at every check
+    monkeypatch.setattr(solver_instance, "_COMPILE_SECONDS", {})  # every shape is new again
+    params = core.make_params(SMALL_FOUR, max_steps=4)
+    network = parse_relations("support:agent_3", 4)
+    seen: list[tuple[str, int, float]] = []
+    solver.solve(params, network, progress=lambda s, t, phase: seen.append((phase, s, t)))
+    phases = [phase for phase, _, _ in seen]
+    assert set(phases) == {"building", "compiling", "searching", "replaying", "bounding"}
+    assert phases[0] == "building" and phases[-1] == "replaying"
+    assert phases.index("bounding") > phases.index("searching")
+    states, seconds = [s for _, s, _ in seen], [t for _, _, t in seen]
+    assert states == sorted(states) and seconds == sorted(seconds) and states[-1] > 0
+    # A callback of (states, seconds) only, as before phases were named, is still served.
+    two: list[tuple[int, float]] = []
+    solver.solve(params, progress=lambda s, t: two.append((s, t)))
+    assert two and two[-1][0] > 0
+
+
+def test_smaller_device_calls_give_the_same_solution(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Blocks of joint actions and shrunken calls change the device calls, not the host's units
+    of work: the same order, so the same plan among ties and the same count of states."""
+    params = core.make_params()
+    expected = solver.solve(params)
+    monkeypatch.setattr(solver_instance, "MAX_TRANSITIONS_PER_CALL", 256)
+    assert solver._Instance(params).n_blocks == 3  # 625 joint actions, one state per call
+    assert solver.solve(params) == expected
+    monkeypatch.undo()
+    monkeypatch.setattr(solver_instance, "CALL_SHARE", 0.0)  # every call takes too long
+    shrunk: list[int] = []
+    shrink = solver_instance._Instance.shrink
+
+    def spy(inst: solver_instance._Instance) -> None:
+        shrink(inst)
+        shrunk.append(inst.rows_per_call)
+
+    monkeypatch.setattr(solver_instance._Instance, "shrink", spy)
+    assert solver.solve(params, max_seconds=1e6) == expected
+    assert shrunk and set(shrunk) == {4}  # 64 states per call, then 4
+    small = core.make_params(SMALL_FOUR, max_steps=4, malfunctions={"agent_3": "immobile"})
+    weighted = parse_relations("support:agent_3", 4)
+    assert solver.solve(small, weighted, max_seconds=1e6) == solver.solve(small, weighted)
 
 
 def reference_tour_table(params: core.EnvParams) -> np.ndarray:

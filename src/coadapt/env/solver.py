@@ -33,6 +33,7 @@ part of a node because truncation at ``max_steps`` depends on it.
 
 from __future__ import annotations
 
+import time as clock
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -40,11 +41,15 @@ from typing import Any
 import numpy as np
 
 from coadapt.env import core, rules
-from coadapt.env.solver_instance import MAX_TRANSITIONS_PER_CALL, _Instance, distinct_joint_actions
+from coadapt.env.solver_instance import (
+    MAX_TRANSITIONS_PER_CALL,
+    Budget,
+    _Instance,
+    distinct_joint_actions,
+)
 from coadapt.env.solver_search import (
     _COST_DECIMALS,
     MAX_RESOURCES_FOR_TOUR_BOUND,
-    Budget,
     _Plan,
     _search,
     _TourBound,
@@ -52,6 +57,7 @@ from coadapt.env.solver_search import (
 from coadapt.errors import CoadaptError
 
 __all__ = [
+    "DEFAULT_MAX_SECONDS",
     "DEFAULT_MAX_STATES",
     "MAX_RESOURCES_FOR_TOUR_BOUND",
     "MAX_TRANSITIONS_PER_CALL",
@@ -67,6 +73,8 @@ __all__ = [
 
 #: Default limit on expanded states (all runs together); the paper's instances need far fewer.
 DEFAULT_MAX_STATES = 2_000_000
+#: The default time budget of ``coadapt env solve``, in seconds.
+DEFAULT_MAX_SECONDS = 120.0
 
 
 @dataclass(frozen=True)
@@ -123,44 +131,60 @@ def solve(
     weights: Any = None,
     max_states: int = DEFAULT_MAX_STATES,
     max_seconds: float | None = None,
-    progress: Callable[[int, float], None] | None = None,
+    progress: Callable[..., None] | None = None,
+    started: float | None = None,
 ) -> Solution:
     """The joint plan with the best (weighted) team return, by exact uniform-cost search.
 
     ``weights`` is ``None`` (every agent's reward counts once, as in VDN), an ``(n, n)`` matrix
     ``w_ij`` or a :class:`coadapt.relations.RelationalNetwork` (paper eq. 2: agent ``j``'s
     reward counts ``sum_i w_ij`` times). ``max_states`` bounds the expanded states and
-    ``max_seconds`` the wall time; past either a :class:`~coadapt.errors.SolverBudgetError` (a
-    CoadaptError) is raised. ``progress(states, seconds)`` is called every ten seconds or so.
+    ``max_seconds`` the wall time of every phase together (building the instance, compiling,
+    searching, bounding, replaying), counted from ``started`` (a ``time.perf_counter()``;
+    default: the call); past either a :class:`~coadapt.errors.SolverBudgetError` (a
+    CoadaptError) naming the limit is raised, the time checked at least once per device call.
+    ``progress(states, seconds, phase)`` (or ``progress(states, seconds)``) is called about
+    every ten seconds in every phase (see :class:`~coadapt.env.solver_instance.Budget`).
     Erratic malfunctions are refused (not deterministic).
 
     Sizes on the paper's world (25 steps): 324 expanded states without malfunction, 156 with
     ``agent_3`` immobile (a few seconds, mostly compilation); under ``support:agent_3`` about
     100k with ``agent_3`` immobile (about 15 s of CPU) and far more with every agent healthy.
     """
+    if max_seconds is not None and not max_seconds > 0:
+        raise CoadaptError(f"max_seconds must be a positive number, got {max_seconds}")
+    budget = Budget(
+        max_states,
+        max_seconds,
+        progress,
+        began=clock.perf_counter() if started is None else started,
+    )
+    budget.enter("building")
     check_deterministic(params)
     coeff = reward_coefficients(weights, params.n_agents)
     if float(params.resource_reward) < 0 or float(params.step_penalty) < 0:
         raise CoadaptError("the exact solver needs a nonnegative resource reward and step penalty")
-    inst = _Instance(params)
+    inst = _Instance(params, budget)
     ones = np.ones(params.n_agents)
-    budget = Budget(max_states, max_seconds, progress)
+    budget.enter("searching")
     plan, visited = _search(inst, ones, None, budget)
     assert plan is not None  # every episode ends by max_steps
     if not np.allclose(coeff, 1.0):
         # The unweighted optimum, valued under the weights, bounds the weighted search.
+        budget.enter("replaying")
         returns = inst.replay_returns(plan.indices)
         plan = _Plan(float(coeff @ returns), plan.plain, plan.length, plan.indices)
         if not np.allclose(coeff, coeff[0]):
-            bound = (
-                _TourBound(inst, coeff)
-                if params.n_resources <= MAX_RESOURCES_FOR_TOUR_BOUND
-                else None
-            )
+            bound: _TourBound | None = None
+            if params.n_resources <= MAX_RESOURCES_FOR_TOUR_BOUND:
+                budget.enter("bounding")
+                bound = _TourBound(inst, coeff, budget.tick)
+            budget.enter("searching")
             found, count = _search(inst, coeff, plan, budget, bound)
             visited += count
             if found is not None and found.beats(plan):
                 plan = found
+    budget.enter("replaying")
     returns = inst.replay_returns(plan.indices)
     weighted = float(coeff @ returns)
     if abs(weighted - plan.weighted) > 1e-3 * max(1.0, abs(weighted)):

@@ -7,15 +7,14 @@ from __future__ import annotations
 import itertools
 import time as clock
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from coadapt.env import core
-from coadapt.env.solver_instance import _Instance
-from coadapt.errors import SolverBudgetError
+from coadapt.env.solver_instance import Budget, _Instance
 
 # Costs are rounded to this many decimals so that equal-cost paths compare equal despite
 # floating-point summation order (weights need not be integers).
@@ -24,42 +23,6 @@ _COST_DECIMALS = 9
 _NEGATIVE_COST_TOLERANCE = 1e-4
 # Device calls in flight while the host processes the previous results.
 _LOOKAHEAD = 2
-
-
-@dataclass
-class Budget:
-    """What one solve may spend, over all its searches: expanded states and wall seconds;
-    ``progress(states, seconds)`` is called about every ``every`` seconds (first after
-    ``every``: a quick solve says nothing)."""
-
-    max_states: int
-    max_seconds: float | None = None
-    progress: Callable[[int, float], None] | None = None
-    every: float = 10.0
-    visited: int = 0
-    began: float = field(default_factory=clock.perf_counter)
-    last_report: float = 0.0
-
-    def spend(self, states: int) -> None:
-        self.visited += states
-        if self.visited > self.max_states:
-            raise SolverBudgetError(
-                f"the exact search passed max_states={self.max_states} expanded states; use a "
-                "smaller layout or max_steps, or raise max_states (--max-states)"
-            )
-        self.tick()
-
-    def tick(self) -> None:
-        elapsed = clock.perf_counter() - self.began
-        if self.max_seconds is not None and elapsed > self.max_seconds:
-            raise SolverBudgetError(
-                f"the exact search ran out of its {self.max_seconds:g} s budget after "
-                f"{self.visited} expanded states; use a smaller layout or max_steps, or raise "
-                "the budget (--max-seconds)"
-            )
-        if self.progress is not None and elapsed - self.last_report >= self.every:
-            self.last_report = elapsed
-            self.progress(self.visited, elapsed)
 
 
 class _Table:
@@ -242,6 +205,53 @@ class _TourBound:
         return np.round(total.min(axis=1), _COST_DECIMALS)
 
 
+def _device_calls(
+    inst: _Instance, size: int, unit: int
+) -> Iterator[tuple[int, int, int, int, int]]:
+    """The device calls of a level of ``size`` states, in order: ``(unit lo, unit hi, lo, hi,
+    block)``, each of at most ``inst.rows_per_call`` states (read as each call is made, so a
+    shrink takes effect at once) times one block of joint actions."""
+    for lo in range(0, size, unit):
+        hi = min(lo + unit, size)
+        sub_lo = lo
+        while sub_lo < hi:
+            sub_hi = min(sub_lo + inst.rows_per_call, hi)
+            for block in range(inst.n_blocks):
+                yield lo, hi, sub_lo, sub_hi, block
+            sub_lo = sub_hi
+
+
+_Pending = deque[tuple[tuple[int, int, int, int, int], tuple[Any, ...]]]
+
+
+def _dispatch(
+    inst: _Instance,
+    pending: _Pending,
+    calls: Iterator[tuple[int, int, int, int, int]],
+    codes: np.ndarray,
+    times: np.ndarray,
+) -> None:
+    """Keep ``_LOOKAHEAD`` device calls in flight: JAX dispatch is asynchronous, so the device
+    works on the next calls while the host processes a unit."""
+    while len(pending) < _LOOKAHEAD:
+        call = next(calls, None)
+        if call is None:
+            return
+        states = slice(call[2], call[3])
+        pending.append((call, inst.expand(codes[states], times[states], call[4])))
+
+
+def _join(parts: list[tuple[np.ndarray, ...]], n_blocks: int) -> list[np.ndarray]:
+    """One unit's outputs ``(states, joint actions, ...)`` from its calls' (in call order)."""
+    if len(parts) == 1:
+        return list(parts[0])
+    groups = [parts[i : i + n_blocks] for i in range(0, len(parts), n_blocks)]
+    return [
+        np.concatenate([np.concatenate([p[f] for p in g], axis=1) for g in groups], axis=0)
+        for f in range(len(parts[0]))
+    ]
+
+
 def _search(
     inst: _Instance,
     coeff: np.ndarray,
@@ -311,28 +321,37 @@ def _search(
         budget.spend(b_code.size)
         b_left = n_res - inst.decode(b_code)[1].sum(axis=1)
 
-        chunk = inst.batch_sizes[-1]
-        chunk_starts = list(range(0, b_code.size, chunk))
-        pending: deque[tuple[int, tuple[Any, ...]]] = deque()
-        dispatched = 0
-        while dispatched < len(chunk_starts) or pending:
-            # JAX dispatch is asynchronous: the device works on the next chunks meanwhile.
-            while dispatched < len(chunk_starts) and len(pending) < _LOOKAHEAD:
-                start = chunk_starts[dispatched]
-                stop = start + chunk
-                pending.append((start, inst.expand(b_code[start:stop], b_time[start:stop])))
-                dispatched += 1
-            budget.tick()  # a level of the search can be large: check the clock per batch
-            lo, outputs = pending.popleft()
-            hi = min(lo + chunk, b_code.size)
+        # The host takes the states in units of inst.batch_sizes[-1] states times every joint
+        # action, whatever the device calls (fewer states, or a block of the joint actions,
+        # each call checked against the clock): the same units, so the same order and ties.
+        unit = inst.batch_sizes[-1]
+        calls = _device_calls(inst, b_code.size, unit)
+        pending: _Pending = deque()
+        parts: list[tuple[np.ndarray, ...]] = []
+
+        _dispatch(inst, pending, calls, b_code, b_time)
+        while pending:
+            budget.tick()  # a level of the search can be large: check the clock per call
+            (lo, hi, sub_lo, sub_hi, block), outputs = pending.popleft()
+            waited = clock.perf_counter()
+            n_act = min(inst.block, n_joint - block * inst.block)  # the last block is padded
+            parts.append(tuple(np.asarray(x)[: sub_hi - sub_lo, :n_act] for x in outputs))
+            if clock.perf_counter() - waited > budget.call_allowance():
+                inst.shrink()  # one call took too long a share of the time
+            _dispatch(inst, pending, calls, b_code, b_time)
+            if sub_hi < hi or block < inst.n_blocks - 1:
+                continue  # the unit is not complete yet
+            budget.tick()  # and again between the device's work and the host's
+            cells_d, mask_d, rewards_d, term_d, trunc_d, left_d = _join(parts, inst.n_blocks)
+            parts = []
             rows = hi - lo
-            cells_d, mask_d, rewards_d, term_d, trunc_d, left_d = outputs
-            cells = np.asarray(cells_d)[:rows].reshape(rows * n_joint, n)
-            mask = np.asarray(mask_d)[:rows].reshape(-1)
-            rewards = np.asarray(rewards_d, dtype=np.float64)[:rows].reshape(rows * n_joint, n)
-            terminated = np.asarray(term_d)[:rows].reshape(-1)
-            truncated = np.asarray(trunc_d)[:rows].reshape(-1)
-            left = np.asarray(left_d)[:rows].reshape(-1).astype(np.int64)
+            budget.advance(rows)
+            cells = cells_d.reshape(rows * n_joint, n)
+            mask = mask_d.reshape(-1)
+            rewards = rewards_d.astype(np.float64).reshape(rows * n_joint, n)
+            terminated = term_d.reshape(-1)
+            truncated = trunc_d.reshape(-1)
+            left = left_d.reshape(-1).astype(np.int64)
             slot = np.repeat(np.arange(lo, hi), n_joint)  # the parent's index in the batch
             action = np.tile(np.arange(n_joint, dtype=np.int64), rows)
             phi = rho * c_max * left
@@ -387,6 +406,7 @@ def _search(
                     pick, key_pick = pick[promising], key_pick[promising]
             if pick.size == 0:
                 continue
+            budget.tick()  # storing grows with the table: a check before it
             exact.store(key[pick], np.stack([cost[pick], plain[pick]], axis=1))
             node_parent.append(b_id[slot[pick]])
             node_action.append(action[pick])
