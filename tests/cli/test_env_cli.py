@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from coadapt import cli
-from coadapt.env import core
+from coadapt.env import core, solver_instance
 from coadapt.relations import parse_relations
 from tests.helpers import assert_refused
 
@@ -107,6 +108,62 @@ def test_solve_prints_frames_and_returns(
     assert "Team return " in out and "length " in out
 
 
+def big_layout(size: int = 50) -> str:
+    """A size x size layout as '/'-separated rows: four agents in the middle, resources in the
+    corners, out of reach in 25 steps (the search must go through every level)."""
+    rows = [["."] * size for _ in range(size)]
+    for r, c in ((0, 0), (0, size - 1), (size - 1, 0), (size - 1, size - 1)):
+        rows[r][c] = "*"
+    middle = size // 2
+    for k, (r, c) in enumerate(
+        [(middle - 1, middle - 1), (middle - 1, middle), (middle, middle - 1), (middle, middle)]
+    ):
+        rows[r][c] = str(k)
+    return "/".join("".join(row) for row in rows)
+
+
+def test_solve_refuses_within_its_time_budget(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The issue's case, shortened: a 50x50 grid with four agents and a 3 s budget."""
+    from tests.env.test_solver import TIME_SLACK, warm_up
+
+    layout = big_layout()
+    warm_up(core.make_params(layout.replace("/", "\n")))  # building and compiling, not timed
+    began = time.perf_counter()
+    args = ("env", "solve", "--layout", layout, "--max-seconds", "3")
+    status, out, err = run_cli(monkeypatch, capsys, *args)
+    elapsed = time.perf_counter() - began
+    assert status == 2 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("coadapt: error: the exact solver hit its time budget (3 s budget")
+    assert lines[0].endswith("raise max_seconds (--max-seconds)")
+    assert elapsed <= 3 * 1.1 + TIME_SLACK, elapsed
+
+
+def test_solve_progress_names_the_phase_and_the_budget(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(solver_instance, "PROGRESS_EVERY", 0.0)  # report at every check
+    status, out, err = run_cli(monkeypatch, capsys, "env", "solve", "--layout", TINY, "--json")
+    assert status == 0, err
+    json.loads(out)  # progress goes to stderr only
+    lines = err.strip().splitlines()
+    line = r"(building|compiling|searching|replaying): \d+ states expanded in \d+ s"
+    # The default budgets are stated: 2,000,000 states and 120 s.
+    assert lines and all(
+        re.fullmatch(line + r" \(budget 2000000 states, 120 s\)", text) for text in lines
+    ), err
+    assert {"building", "searching", "replaying"} <= {text.split(":")[0] for text in lines}
+    status, _, err = run_cli(
+        monkeypatch, capsys, "env", "solve", "--layout", TINY, "--max-seconds", "inf",
+        "--max-states", "100000", "--json",
+    )  # fmt: skip
+    assert status == 0, err
+    assert "(budget 100000 states, inf s)" in err
+
+
 def test_show_prints_the_layout(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -141,6 +198,9 @@ def test_demo_runs_on_a_small_layout(
         (["--weights", "support:agent_7"], "agent_7"),
         (["--weights", "friends"], "unknown relational network"),
         (["--max-steps", "0"], "max_steps"),
+        (["--max-seconds", "0"], "--max-seconds must be a positive number, got 0"),
+        (["--max-seconds", "nan"], "--max-seconds must be a positive number, got nan"),
+        (["--max-states", "0"], "--max-states must be at least 1, got 0"),
     ],
 )
 def test_bad_input_is_one_line_and_status_2(

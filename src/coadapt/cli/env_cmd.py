@@ -182,10 +182,15 @@ def solve(
         "support:agent_3 or support:agent_1,agent_3.",
     ),
     max_states: int | None = typer.Option(
-        None, "--max-states", help="Give up past this many expanded states."
+        None,
+        "--max-states",
+        help="Give up past this many expanded states (default 2,000,000).",
     ),
     max_seconds: float | None = typer.Option(
-        None, "--max-seconds", help="Give up after this many seconds of search."
+        None,
+        "--max-seconds",
+        help="Give up after this many seconds from the command's start: building, compiling "
+        "and searching (default 120; inf for no limit).",
     ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
     color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
@@ -195,6 +200,7 @@ def solve(
     Team and per-agent returns are the plan's plain (unweighted) rewards; with --weights the
     plan maximizes the relational team reward instead.
     """
+    began = time.perf_counter()  # the time budget counts from here
     from coadapt.env import solver
     from coadapt.relations import parse_relations
 
@@ -204,15 +210,24 @@ def solve(
     limit = solver.DEFAULT_MAX_STATES if max_states is None else max_states
     if limit < 1:
         raise CoadaptError(f"--max-states must be at least 1, got {limit}")
-    if max_seconds is not None and not max_seconds > 0:
-        raise CoadaptError(f"--max-seconds must be a positive number, got {max_seconds}")
+    seconds_limit = solver.DEFAULT_MAX_SECONDS if max_seconds is None else max_seconds
+    if not seconds_limit > 0:
+        raise CoadaptError(f"--max-seconds must be a positive number, got {seconds_limit}")
 
-    def progress(states: int, seconds: float) -> None:
-        typer.echo(f"searching: {states} states expanded in {seconds:.0f} s", err=True)
+    def progress(states: int, seconds: float, phase: str) -> None:
+        typer.echo(
+            f"{phase}: {states} states expanded in {seconds:.0f} s (budget {limit} states, "
+            f"{seconds_limit:g} s)",
+            err=True,
+        )
 
-    began = time.perf_counter()
     solution = solver.solve(
-        params, network, max_states=limit, max_seconds=max_seconds, progress=progress
+        params,
+        network,
+        max_states=limit,
+        max_seconds=seconds_limit,
+        progress=progress,
+        started=began,
     )
     seconds = time.perf_counter() - began
     if as_json:
