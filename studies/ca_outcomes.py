@@ -11,7 +11,8 @@ final checkpoints:
   (the agents it acted on, or nothing);
 * the relational network at the end (the supported agents), the exact optimum under it
   (its team return), and Q_total(s0) of the final parameters against the discounted weighted
-  return of that optimal plan (Q_total(s0) estimates the discounted return under the weights).
+  return of that optimal plan (Q_total(s0) estimates the discounted return under the weights;
+  it needs the final checkpoints: a sweep keeps them with ``--keep-checkpoints``).
 
 Then per run folder and algorithm: the mean and Student-t 95% interval of each figure.
 """
@@ -28,6 +29,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
 
 from coadapt.env import core  # noqa: E402
 from coadapt.experiment.checkpoints import existing_shards, load_checkpoint  # noqa: E402
@@ -106,10 +108,16 @@ def main(folders: list[str]) -> None:
         recovery = analysis.recovery[analysis.recovery["agent"] == "team"]
         detections = analysis.detections
         plan_values: dict[bytes, float] = {}
+        metrics = pd.read_parquet(
+            run / "metrics.parquet", columns=["algorithm", "seed", "episode", "agent",
+                                              "relation_row"]
+        )  # fmt: skip
+        last_ep = int(metrics["episode"].max())
         print(f"== {folder}: rearm={config.trigger.rearm}, keep_total_weight="
               f"{config.relations.keep_total_weight}, malfunction at {split}")  # fmt: skip
         for algorithm in config.algorithms:
-            ends = final_states(run, config, algorithm)
+            ends = final_states(run, config, algorithm)  # empty without final checkpoints
+            last = metrics[(metrics["algorithm"] == algorithm) & (metrics["episode"] == last_ep)]
             rows = []
             for seed in config.seed_list:
                 mine = after[(after["algorithm"] == algorithm) & (after["seed"] == seed)]
@@ -120,7 +128,9 @@ def main(folders: list[str]) -> None:
                     (detections["algorithm"] == algorithm) & (detections["seed"] == seed)
                 ].sort_values("episode")
                 later = fired.iloc[1:]
-                weights, q0 = ends[seed]
+                mine_rows = last[last["seed"] == seed].sort_values("agent")
+                weights = np.stack(mine_rows["relation_row"].to_list()).astype(np.float32)
+                q0 = ends[seed][1] if seed in ends else np.nan
                 key = weights.tobytes()
                 if key not in plan_values:
                     plan_values[key] = discounted_plan_return(
