@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 OUT ?= runs/quick
 PRESET ?= quick
 
-.PHONY: run test lint typecheck pytest bench clean
+.PHONY: run test lint typecheck pytest bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "coadapt needs Python >= 3.11"'
@@ -35,6 +35,11 @@ pytest: $(STAMP)
 
 test: lint typecheck pytest
 
+# The documentation site, strictly (a broken link or a docstring mkdocstrings cannot read
+# fails): build/site/index.html.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_env.py
 	$(BIN)/python benchmarks/bench_trainer.py
@@ -42,4 +47,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_pipeline.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache build/site
