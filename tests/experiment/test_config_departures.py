@@ -3,10 +3,11 @@
 from coadapt.experiment.config import PAPER_OPEN, PAPER_STATED, load_config, paper_departures
 
 
-def test_the_paper_preset_departs_only_in_adams_eps():
+def test_the_paper_preset_departs_in_adams_eps_and_the_rearming_rule():
     rows = paper_departures(load_config(preset="paper"))
-    assert [r[0] for r in rows] == ["learning.adam_eps"]
+    assert [r[0] for r in rows] == ["learning.adam_eps", "trigger.rearm"]
     assert rows[0][1] == "3.0" and "1e-08" in rows[0][2]
+    assert rows[1][1] == "'converged'" and "'clock'" in rows[1][2]
 
 
 def test_the_literal_preset_departs_nowhere_and_overrides_are_named():

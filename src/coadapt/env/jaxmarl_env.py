@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from coadapt import GYM_IDS
+import coadapt
 from coadapt.env import core, rules
 from coadapt.errors import CoadaptError
 
@@ -318,9 +318,9 @@ def make(env_id: str = "coadapt/GridWorld-v0", **kwargs: Any) -> Any:
     goes to ``jaxmarl.make`` with ``kwargs``, so a JaxMARL baseline that imports this ``make``
     in place of ``jaxmarl.make`` still builds every env it built before.
     """
-    if env_id in GYM_IDS:
-        return GridWorldJaxMARL(**{**GYM_IDS[env_id], **kwargs})
-    ours = ", ".join(GYM_IDS)
+    if env_id in coadapt.GYM_IDS:
+        return GridWorldJaxMARL(**{**coadapt.GYM_IDS[env_id], **kwargs})
+    ours = ", ".join(coadapt.GYM_IDS)
     if not HAVE_JAXMARL:
         raise CoadaptError(
             f"unknown env id {env_id!r}: coadapt's are {ours}; other ids go to jaxmarl.make, "

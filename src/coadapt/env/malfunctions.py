@@ -234,7 +234,7 @@ class HostSchedule:
 
     def breakdowns(self) -> list[tuple[int, list[int]]]:
         """``[(episode, [agent indices])]`` of every entry that breaks an agent during
-        training: what ``adapt.trigger.detection_events`` attributes firings to."""
+        training: what ``adapt.events.detection_events`` attributes firings to."""
         by_episode: dict[int, list[int]] = {}
         for k, _, e in self._breaking():
             if e < self.episodes:

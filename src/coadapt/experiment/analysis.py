@@ -1,7 +1,7 @@
 """A run's analysis, computed once from its metrics and config (saved by ``outputs``).
 
 Table I, the per-run scores, the trigger's detections (schedule-aware: each firing is
-attributed by ``adapt.trigger.detection_events`` to the scheduled malfunction it detects),
+attributed by ``adapt.events.detection_events`` to the scheduled malfunction it detects),
 recovery, the robust statistics, the exact optimum and the verdicts against the paper. The
 result is a :class:`coadapt.report.analysis.Analysis`: plain frames the reports only read.
 """
@@ -38,7 +38,7 @@ def detections(metrics: pd.DataFrame, config: ExperimentConfig) -> pd.DataFrame:
     """
     import pandas as pd
 
-    from coadapt.adapt.trigger import detection_events
+    from coadapt.adapt.events import detection_events
     from coadapt.report.detections import DETECTION_COLUMNS
     from coadapt.report.tables import agent_labels, validate_metrics
 

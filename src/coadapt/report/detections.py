@@ -1,7 +1,7 @@
 """The malfunction trigger's firings as a frame, and their summary per algorithm.
 
 A detections frame has the columns :data:`DETECTION_COLUMNS`, one row per firing. It is built
-(schedule-aware, by ``coadapt.adapt.trigger.detection_events``) in
+(schedule-aware, by ``coadapt.adapt.events.detection_events``) in
 :mod:`coadapt.experiment.analysis`; ``delay`` counts the episodes from the scheduled
 malfunction that a detection is attributed to, not from the run's first malfunction.
 """
