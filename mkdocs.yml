@@ -38,6 +38,7 @@ nav:
       - Adaptation (relations, trigger): adaptation.md
       - Reproducing the paper: reproduce.md
       - Sweeps: sweeps.md
+      - Live tracking: tracking.md
       - Interop (EPyMARL, JaxMARL, PettingZoo): interop.md
   - Results:
       - Results, run by run: results.md

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -39,3 +39,30 @@ Retries = Annotated[
         "a worker process dies (0: stop and say --resume).",
     ),
 ]
+
+__all__ += ["Loggers", "with_loggers"]
+
+Loggers = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--logger",
+        metavar="BACKEND",
+        help="Live tracking while it trains: csv, tensorboard, wandb or mlflow (repeatable; "
+        "docs/tracking.md).",
+    ),
+]
+
+
+def with_loggers(config: Any, loggers: list[str] | None) -> Any:
+    """``config`` with ``run.loggers`` set from ``--logger`` (checked as the config checks it),
+    refused before anything is written if a backend's package is missing."""
+    if not loggers:
+        return config
+    from coadapt.experiment.config import validate
+    from coadapt.experiment.tracking import check_installed
+
+    data = config.model_dump(mode="json")
+    data["run"]["loggers"] = list(dict.fromkeys(loggers))
+    checked = validate(data)
+    check_installed(checked.run.loggers)
+    return checked

@@ -20,8 +20,10 @@ from coadapt.cli.engine_options import (
     ConnectTimeout,
     EngineName,
     GpusPerShard,
+    Loggers,
     MaxRetries,
     Retries,
+    with_loggers,
 )
 from coadapt.cli.paths import checked_path
 from coadapt.errors import CoadaptError
@@ -184,12 +186,14 @@ def reproduce(
     max_retries: MaxRetries = MAX_RETRIES,
     connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
     retries: Retries = 0,
+    logger: Loggers = None,
 ) -> None:
     """Reproduce the paper: VDN vs CA-VDN, the green robot immobile mid-training.
 
     Writes config.toml, metrics.parquet, Table I, figures, report.html and checkpoints to --out.
     """
     config = preset_config(preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at)
+    config = with_loggers(config, logger)
     target = out if out is not None else Path("runs") / preset
     run_and_report(
         config, target, resume=resume, force=force, workers=workers, engine=engine,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,9 @@ from coadapt.cli.engine_options import (
     ConnectTimeout,
     EngineName,
     GpusPerShard,
+    Loggers,
     MaxRetries,
+    with_loggers,
 )
 from coadapt.cli.paths import checked_path
 from coadapt.errors import CoadaptError
@@ -81,6 +84,7 @@ def sweep_command(
     report: bool = typer.Option(
         True, "--report/--no-report", help="Build DIR/report.html when the sweep is complete."
     ),
+    logger: Loggers = None,
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
     from coadapt.experiment.engines import make_engine
@@ -95,6 +99,9 @@ def sweep_command(
     from coadapt.report.html import check_report_file
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
+    if logger:  # [run] keys: the sweep's fingerprint, and so --resume, ignore them
+        cells = tuple(replace(c, config=with_loggers(c.config, logger)) for c in sweep.cells)
+        sweep = replace(sweep, cells=cells)
     root = out if out is not None else default_out(sweep)
     if report and not dry_run:
         # Refused before anything runs, not once the sweep is done.

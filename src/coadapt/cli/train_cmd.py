@@ -14,8 +14,10 @@ from coadapt.cli.engine_options import (
     ConnectTimeout,
     EngineName,
     GpusPerShard,
+    Loggers,
     MaxRetries,
     Retries,
+    with_loggers,
 )
 from coadapt.cli.paths import checked_path
 from coadapt.errors import CoadaptError
@@ -59,6 +61,7 @@ def train(
     max_retries: MaxRetries = MAX_RETRIES,
     connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
     retries: Retries = 0,
+    logger: Loggers = None,
 ) -> None:
     """Train any experiment config and write the same outputs as `coadapt reproduce`."""
     from coadapt.cli.reproduce_cmd import run_and_report
@@ -66,7 +69,7 @@ def train(
 
     if (config is None) == (preset is None):
         raise CoadaptError("give exactly one of --config FILE or --preset NAME")
-    experiment = load_config(config, set_, preset=preset)
+    experiment = with_loggers(load_config(config, set_, preset=preset), logger)
     target = out if out is not None else Path("runs") / experiment.name
     run_and_report(
         experiment, target, resume=resume, force=force, workers=workers, engine=engine,

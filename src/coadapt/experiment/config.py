@@ -155,6 +155,8 @@ class EvaluationConfig(_Section):
 class RunConfig(_Section):
     chunk_episodes: int = Field(default=500, ge=1)
     workers: int = Field(default=0, ge=0)  # 0: one process per core (CPU), one process on a GPU
+    # Live tracking backends (experiment/tracking.py); they never change a result.
+    loggers: tuple[Literal["csv", "tensorboard", "wandb", "mlflow"], ...] = ()
 
 
 class ExperimentConfig(_Section):

@@ -38,6 +38,9 @@ _KIND = "coadapt run manifest"
 # of a run folder: the old run's entries between their move and their deletion. One left by a
 # --force killed part way holds only entries of the run: the run's own, deleted by the next one.
 STAGING_PREFIX = ".coadapt-clearing."
+#: Folders whose names the manifest lists, owning all they hold: what a tracking backend
+#: writes there (TensorBoard's event files, W&B's run folders) has names no run can predict.
+TREES = ("tracking",)
 _STAGING = re.compile(r"^\.coadapt-clearing\.[A-Za-z0-9_]{8}$")
 
 
@@ -79,6 +82,7 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
     the run's own (all it ever holds is entries of the run), and is not looked into."""
     own = listed | {MANIFEST, LOCK}
     folders = _run_folders(listed)
+    trees = {name for name in listed if Path(name).name in TREES}
     foreign: list[str] = []
     folders_found: list[str] = []
 
@@ -96,6 +100,7 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
         dirs[:] = [d for d in dirs if d not in links]
         if here == out:  # a staging folder of a --force killed part way: the run's own
             dirs[:] = [d for d in dirs if not _STAGING.match(d)]
+        dirs[:] = [d for d in dirs if (here / d).relative_to(out).as_posix() not in trees]
         for name in dirs:
             rel = (here / name).relative_to(out).as_posix()
             if rel not in folders:
@@ -113,8 +118,10 @@ def foreign_file(out: Path, listed: set[str]) -> str | None:
 
 
 def _run_folders(listed: set[str]) -> set[str]:
-    """The folders that hold the listed files (``figures``, ``checkpoints/vdn``, ...)."""
-    return {p.as_posix() for name in listed for p in Path(name).parents if p != Path(".")}
+    """The folders that hold the listed files (``figures``, ``checkpoints/vdn``, ...), and the
+    listed :data:`TREES`."""
+    trees = {name for name in listed if Path(name).name in TREES}
+    return trees | {p.as_posix() for name in listed for p in Path(name).parents if p != Path(".")}
 
 
 def _owned(out: Path, path: Path, own: set[str]) -> bool:
@@ -122,7 +129,10 @@ def _owned(out: Path, path: Path, own: set[str]) -> bool:
     starts depend on where runs were cut and resumed, so the manifest lists the checkpoint)."""
     from coadapt.experiment.checkpoints import metrics_chunk_owner
 
-    if path.relative_to(out).as_posix() in own:
+    rel = path.relative_to(out).as_posix()
+    if rel in own:
+        return True
+    if any(Path(name).name in TREES and rel.startswith(name + "/") for name in own):
         return True
     owner = metrics_chunk_owner(path)
     return owner is not None and owner.relative_to(out).as_posix() in own

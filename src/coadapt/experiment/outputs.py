@@ -61,6 +61,8 @@ def run_files(out: Path, config: ExperimentConfig, jobs: Sequence[Any]) -> list[
         if job.checkpoint is not None:
             checkpoint = Path(job.checkpoint)
             files += [checkpoint, *(snapshot_path(checkpoint, b) for b in sorted(boundaries))]
+    if config.run.loggers:
+        files.append(out / "tracking")  # a tree: the manifest owns all it holds
     return files
 
 

@@ -144,50 +144,66 @@ def run_shard(
     # never change results.
     boundaries = sorted({m.episode for m in config.malfunctions if 0 < m.episode < total})
     chunks_run = 0
-    while done < total:
-        next_stop = min([b for b in boundaries if b > done] + [total])
-        length = min(chunk, next_stop - done)
-        state, metrics = trainer.run_chunk(state, done, length)
-        host = {k: np.asarray(v) for k, v in metrics.items()}
-        # Before anything is saved: the last checkpoint stays the last good one.
-        check_finite(algorithm, seeds, done, host, jax.tree_util.tree_leaves(state.params))
-        for k, v in host.items():
-            collected.setdefault(k, []).append(v)
-        done += length
-        chunks_run += 1
-        if ckpt is not None:
-            append_metrics(ckpt, done - length, done, host)  # append-only: linear in the run
-            meta = {
-                "fingerprint": fingerprint,
-                "algorithm": algorithm,
-                "seeds": seeds,
-                "episodes_done": done,
-                "n_leaves": len(leaves),
-            }
-            host_leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
-            save_checkpoint(ckpt, meta, host_leaves, {})
-            fork.observe(done, bool(host["trigger_fired"].any()), host_leaves, collected)
-            if done in boundaries:
-                params = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
-                save_params_snapshot(snapshot_path(ckpt, done), meta, params)
-                fork.snapshot(done, params)
-        if report is not None:
-            tests = host["test_reward"].sum(axis=-1)  # team test reward per (episode, seed)
-            tested = tests[~np.isnan(tests)]
-            report(
-                {
+    tracker = None
+    if config.run.loggers and ckpt is not None:
+        from coadapt.experiment.tracking import ShardTracker, tracking_dir
+
+        tracker = ShardTracker(
+            config.run.loggers, tracking_dir(ckpt), algorithm, seeds, done,
+            config.model_dump(mode="json"), trainer.spec.n_agents,
+        )  # fmt: skip
+        if done and not resume:  # a fork: its base trained these episodes, for this shard too
+            tracker.log_chunk({k: np.concatenate(v) for k, v in collected.items()}, 0)
+    try:
+        while done < total:
+            next_stop = min([b for b in boundaries if b > done] + [total])
+            length = min(chunk, next_stop - done)
+            state, metrics = trainer.run_chunk(state, done, length)
+            host = {k: np.asarray(v) for k, v in metrics.items()}
+            # Before anything is saved: the last checkpoint stays the last good one.
+            check_finite(algorithm, seeds, done, host, jax.tree_util.tree_leaves(state.params))
+            for k, v in host.items():
+                collected.setdefault(k, []).append(v)
+            if tracker is not None:
+                tracker.log_chunk(host, done)
+            done += length
+            chunks_run += 1
+            if ckpt is not None:
+                append_metrics(ckpt, done - length, done, host)  # append-only: linear in the run
+                meta = {
+                    "fingerprint": fingerprint,
                     "algorithm": algorithm,
                     "seeds": seeds,
                     "episodes_done": done,
-                    "episodes_total": total,
-                    "advanced": length,
-                    "team_test_reward": float(tested[-len(seeds) :].mean())
-                    if tested.size
-                    else float("nan"),
+                    "n_leaves": len(leaves),
                 }
-            )
-        if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
-            break
+                host_leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+                save_checkpoint(ckpt, meta, host_leaves, {})
+                fork.observe(done, bool(host["trigger_fired"].any()), host_leaves, collected)
+                if done in boundaries:
+                    params = [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)]
+                    save_params_snapshot(snapshot_path(ckpt, done), meta, params)
+                    fork.snapshot(done, params)
+            if report is not None:
+                tests = host["test_reward"].sum(axis=-1)  # team test reward per (episode, seed)
+                tested = tests[~np.isnan(tests)]
+                report(
+                    {
+                        "algorithm": algorithm,
+                        "seeds": seeds,
+                        "episodes_done": done,
+                        "episodes_total": total,
+                        "advanced": length,
+                        "team_test_reward": float(tested[-len(seeds) :].mean())
+                        if tested.size
+                        else float("nan"),
+                    }
+                )
+            if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
+                break
+    finally:
+        if tracker is not None:
+            tracker.close()
     return {k: np.concatenate(v) for k, v in collected.items()}
 
 

@@ -142,7 +142,12 @@ def outputs_whole(folder: Path, cell: Cell) -> bool:
     from coadapt.report.analysis import read_analysis
 
     # evaluation.csv is `coadapt evaluate`'s, never written with the cell.
-    expected = [p for p in run_files(folder, cell.config, []) if p.name != "evaluation.csv"]
+    # (and tracking/, the live loggers' folder, is not an output).
+    expected = [
+        p
+        for p in run_files(folder, cell.config, [])
+        if p.name not in ("evaluation.csv", "tracking")
+    ]
     if not all(path.is_file() for path in expected):
         return False
     try:
