@@ -343,6 +343,24 @@ def test_config_text_loads_back_to_the_same_config(tmp_path: Path) -> None:
     assert provenance.read_run_config(tmp_path) == config
 
 
+def test_config_toml_names_what_decides_a_runs_bits(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The machine line: the CPU, the ISA extensions XLA can use, JAX's versions, XLA_FLAGS."""
+    from importlib import metadata
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX")
+    (line,) = [x for x in provenance.config_text(TINY).splitlines() if x.startswith("# machine: ")]
+    fields = dict(part.split(": ", 1) for part in line.removeprefix("# machine: ").split("; "))
+    assert fields["jax"] == metadata.version("jax")
+    assert fields["jaxlib"] == metadata.version("jaxlib")
+    assert fields["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX"
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        flags = set(cpuinfo.read_text().split("\n\n")[0].split("flags", 1)[1].split())
+        assert set(fields["cpu flags"].split()) == flags & set(provenance.ISA_FLAGS)
+
+
 def test_algorithm_pairs_put_each_base_next_to_its_ca_variant() -> None:
     assert algorithm_pairs(["vdn", "ca-vdn"]) == [("vdn", "ca-vdn")]
     assert algorithm_pairs(["ca-qmix", "iql", "qmix", "ca-vdn"]) == [

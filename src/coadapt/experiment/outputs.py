@@ -26,7 +26,12 @@ from coadapt.errors import CoadaptError
 from coadapt.experiment.analysis import analyse
 from coadapt.experiment.checkpoints import existing_shards, load_checkpoint, read_meta
 from coadapt.experiment.config import ExperimentConfig, paper_departures
-from coadapt.experiment.provenance import config_text, git_revision, package_version
+from coadapt.experiment.provenance import (
+    config_text,
+    git_revision,
+    machine_provenance,
+    package_version,
+)
 from coadapt.experiment.schedule import host_schedule
 from coadapt.experiment.shards import AlgorithmResult, Results, shard_name
 from coadapt.io import atomic_write_text, write_parquet
@@ -148,6 +153,7 @@ def write_outputs(
     revision = git_revision()
     if revision:
         facts["git revision"] = revision
+    facts.update(machine_provenance())
     facts.update(run_info or {})
     write_run_report(
         out / "report.html",

@@ -7,6 +7,7 @@ config's fingerprint); :func:`read_run_config` reads a run folder's back.
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 import sys
 from importlib import metadata
@@ -44,6 +45,50 @@ def git_revision() -> str | None:
     return f"{rev} (with uncommitted changes)" if status else rev
 
 
+#: /proc/cpuinfo flags that change the code XLA:CPU emits or the kernels it runs: a run's bits
+#: repeat on a CPU with the same ones (docs/reproduce.md, "What is reproducible").
+ISA_FLAGS = ("sse4_2", "avx", "f16c", "fma", "avx2", "avx512f", "avx512bw", "avx512dq",
+             "avx512vl", "avx512_vnni", "avx512_bf16", "avx512_fp16", "avx_vnni", "amx_tile",
+             "amx_bf16", "amx_int8", "amx_fp16")  # fmt: skip
+
+
+def _cpu_info() -> dict[str, str]:
+    """The first processor's block of /proc/cpuinfo (empty where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return {}
+    info: dict[str, str] = {}
+    for line in text.split("\n\n", 1)[0].splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            info.setdefault(key.strip(), value.strip())
+    return info
+
+
+def machine_provenance() -> dict[str, str]:
+    """What decides a CPU run's bits besides the config: the CPU, the instruction-set
+    extensions XLA can use, the workers' XLA flags and the JAX versions."""
+    from coadapt.experiment.shards import SINGLE_THREAD_XLA
+
+    info = _cpu_info()
+    flags = set(info.get("flags", "").split())
+    versions = {}
+    for dist in ("jax", "jaxlib"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = "absent"
+    return {
+        "cpu": f"{platform.machine()} {info.get('model name', platform.processor() or 'unknown')}",
+        "cpu flags": " ".join(f for f in ISA_FLAGS if f in flags) or "unknown",
+        "jax": versions["jax"],
+        "jaxlib": versions["jaxlib"],
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS") or "(none)",
+        "workers' XLA_FLAGS": SINGLE_THREAD_XLA,
+    }
+
+
 def config_text(config: ExperimentConfig) -> str:
     """``config.toml``: a comment header (provenance, ignored by every TOML reader) + the config."""
     parts = [f"coadapt {package_version()}"]
@@ -55,6 +100,8 @@ def config_text(config: ExperimentConfig) -> str:
         "# coadapt experiment config, fully resolved (every key with a value, defaults included).",
         "# Run it again with `coadapt train --config <this file>`; # lines are comments.",
         f"# provenance: {'; '.join(parts)}",
+        "# machine: " + "; ".join(f"{k}: {v}" for k, v in machine_provenance().items()),
+        "# (the same config repeats bit for bit with the same machine line; docs/reproduce.md)",
         f"# fingerprint: {config_fingerprint(config)} (what --resume checks; name and [run] "
         "do not count)",
         "",
