@@ -211,3 +211,31 @@ def test_bad_loggers_are_refused_before_anything_is_written(
     )
     assert_refused(code, err, "not logged in to W&B", "WANDB_MODE=offline")
     assert not out.exists()
+
+
+def test_tensorboard_reads_the_points_while_the_run_is_in_progress(tmp_path: Path) -> None:
+    """After each chunk, before the next one trains, the events so far are on disk."""
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from coadapt.experiment.config import load_config
+    from coadapt.experiment.shards import run_shard
+
+    config = load_config(preset="tiny", overrides=["run.loggers=['tensorboard']"])
+    checkpoint = tmp_path / "run" / "checkpoints" / "vdn" / "seeds-0-1.npz"
+    checkpoint.parent.mkdir(parents=True)
+    seen: list[tuple[int, list[int]]] = []
+
+    def after_chunk(event: dict) -> None:
+        folder = tmp_path / "run" / "tracking" / "tensorboard" / "vdn" / "seed-1"
+        events = EventAccumulator(str(folder))
+        events.Reload()
+        seen.append((event["episodes_done"], [s.step for s in events.Scalars("test/team")]))
+
+    run_shard(json.dumps(config.model_dump(mode="json")), "vdn", [0, 1], str(checkpoint),
+              False, report=after_chunk)  # fmt: skip
+    test_every, chunk = config.evaluation.test_every, config.run.chunk_episodes
+    assert [done for done, _ in seen] == list(range(chunk, config.episodes + 1, chunk))
+    for done, steps in seen:  # each chunk's points readable before the next chunk trains
+        assert steps == list(range(0, done, test_every))

@@ -9,7 +9,8 @@ backends. The worker that trains a shard logs, after every chunk, one point per 
   ``train/loss``, ``train/episode_length``: means over the episodes since the last point;
   ``train/epsilon`` at the point;
 * ``trigger/firings``: the trigger's firings since the last point; ``trigger/drop/<agent>``:
-  its windowed drop (docs/adaptation.md) at the point, where the ring is full.
+  its windowed drop (docs/adaptation.md) at the point, where the ring is full;
+* ``relations/<i>/<j>``: eq. (2)'s weight ``w_ij``, at a chunk's first point and on change.
 
 Where they go, under the run folder (a sweep's cell folder), or the backend's own store:
 
@@ -122,6 +123,14 @@ def chunk_points(
                 values["test/team"] = float(tests[t, s].sum())
                 for k in range(n_agents):
                     values[f"test/{agent_label(k)}"] = float(tests[t, s, k])
+            weights = host["relation_weights"][t, s]  # (n, n): row i weighs agent j's reward
+            before = host["relation_weights"][ends[ends.index(t) - 1], s] if t != ends[0] else None
+            if before is None or not np.array_equal(weights, before):
+                for i in range(n_agents):
+                    for j in range(n_agents):
+                        values[f"relations/{agent_label(i)}/{agent_label(j)}"] = float(
+                            weights[i, j]
+                        )
             drop = host["trigger_drop"][t, s]
             if np.isfinite(drop).all():
                 for k in range(n_agents):
@@ -143,6 +152,7 @@ def point_keys(n_agents: int) -> list[str]:
         "train/epsilon",
         "trigger/firings",
         *(f"trigger/drop/{a}" for a in labels),
+        *(f"relations/{a}/{b}" for a in labels for b in labels),
     ]
 
 
