@@ -61,7 +61,7 @@ def final_states(run: Path, config, algorithm: str) -> dict[int, tuple]:
 def discounted_plan_return(config, weights: np.ndarray, gamma: float) -> float:
     """The discounted weighted return of the exact solver's best plan under ``weights`` in the
     world at the end of training (``sum_t gamma^t sum_j c_j r_tj``)."""
-    from coadapt.env import solver
+    from coadapt import solver
 
     final = host_schedule(config).at_end()
     env = config.env

@@ -307,7 +307,8 @@ def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpo
 
 
 def test_the_solver_budget_marks_the_optimum_unknown(monkeypatch: pytest.MonkeyPatch) -> None:
-    from coadapt.env import core, solver
+    from coadapt import solver
+    from coadapt.env import core
 
     params = core.make_params("paper", 25, None, 10.0, 1.0)
     with pytest.raises(SolverBudgetError, match="max_states=10"):

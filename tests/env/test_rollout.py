@@ -84,7 +84,7 @@ def test_batched_trajectories_give_per_episode_returns() -> None:
 
 def _optimal_plan(params: core.EnvParams) -> jax.Array:
     """The paper layout's optimum: every agent eats its nearest corner, ending in 2 steps."""
-    from coadapt.env import solver
+    from coadapt import solver
 
     return jnp.asarray(solver.solve(params).plan, jnp.int32)
 

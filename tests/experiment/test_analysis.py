@@ -162,7 +162,7 @@ def test_an_optimum_past_the_budget_only_after_the_malfunction_is_unknown_in_bot
 ) -> None:
     """The solver gives up on the world with its malfunctions in force, not on the world
     without: the run is told before training, and Table I marks both phases' optimum unknown."""
-    from coadapt.env import solver
+    from coadapt import solver
 
     def solve(params: object, **budget: object) -> SimpleNamespace:
         if np.asarray(params.malfunctions.kind).any():  # type: ignore[attr-defined]

@@ -388,7 +388,7 @@ class _FakeSolver:
 def test_optimal_returns_solve_the_world_without_and_with_its_malfunction(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from coadapt.env import solver
+    from coadapt import solver
 
     fake = _FakeSolver()
     monkeypatch.setattr(solver, "solve", fake)

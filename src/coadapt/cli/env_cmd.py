@@ -195,7 +195,7 @@ def solve(
     Team and per-agent returns are the plan's plain (unweighted) rewards; with --weights the
     plan maximizes the relational team reward instead.
     """
-    from coadapt.env import solver
+    from coadapt import solver
     from coadapt.relations import parse_relations
 
     params = make_instance(layout, max_steps, malfunction)
@@ -256,7 +256,8 @@ def demo(
     import jax
     import numpy as np
 
-    from coadapt.env import core, render, rules, solver
+    from coadapt import solver
+    from coadapt.env import core, render, rules
     from coadapt.env.rollout import episode_states, random_episode
 
     if not 0 <= seed < 2**32:

@@ -38,7 +38,8 @@ def _solve_cached(
 ) -> tuple[float, ...] | None:
     """The optimum's per-agent returns, or None (reason in ``_UNKNOWN``) past the budget; both
     cached, so the output step never repeats a solve that gave up before training."""
-    from coadapt.env import core, solver
+    from coadapt import solver
+    from coadapt.env import core
 
     key = (layout, max_steps, resource_reward, step_penalty, malfunctions)
     params = core.make_params(layout, max_steps, dict(malfunctions), resource_reward, step_penalty)
@@ -183,7 +184,8 @@ def _solve_weighted_cached(
     the reason it is unknown (past the budget; not kept on disk)."""
     import numpy as np
 
-    from coadapt.env import core, solver
+    from coadapt import solver
+    from coadapt.env import core
 
     key = json.dumps(
         [OPTIMA_CACHE_VERSION, layout, max_steps, resource_reward, step_penalty,

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coadapt.env import core, rules, solver
+from coadapt import solver
+from coadapt.env import core, rules
 from coadapt.errors import CoadaptError
 from coadapt.relations import RelationalNetwork, parse_relations
 

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from coadapt.env import core
-from coadapt.env.solver_instance import _Instance
 from coadapt.errors import SolverBudgetError
+from coadapt.solver.instance import _Instance
 
 # Costs are rounded to this many decimals so that equal-cost paths compare equal despite
 # floating-point summation order (weights need not be integers).

@@ -40,8 +40,9 @@ from typing import Any
 import numpy as np
 
 from coadapt.env import core, rules
-from coadapt.env.solver_instance import MAX_TRANSITIONS_PER_CALL, _Instance, distinct_joint_actions
-from coadapt.env.solver_search import (
+from coadapt.errors import CoadaptError
+from coadapt.solver.instance import MAX_TRANSITIONS_PER_CALL, _Instance, distinct_joint_actions
+from coadapt.solver.search import (
     _COST_DECIMALS,
     MAX_RESOURCES_FOR_TOUR_BOUND,
     Budget,
@@ -49,7 +50,6 @@ from coadapt.env.solver_search import (
     _search,
     _TourBound,
 )
-from coadapt.errors import CoadaptError
 
 __all__ = [
     "DEFAULT_MAX_STATES",
