@@ -74,7 +74,7 @@ def test_a_folder_still_training_is_named_with_its_pid_not_sent_to_resume(tmp_pa
 
     from coadapt.errors import CoadaptError
     from coadapt.io import LOCK_FILE
-    from coadapt.report.sweep_report import write_sweep_report
+    from coadapt.pages.sweep_report import write_sweep_report
 
     config = load_config(preset="tiny")
     (tmp_path / "config.toml").write_text(config_text(config))

@@ -15,10 +15,10 @@ from coadapt.experiment import analysis
 from coadapt.experiment.config import load_config
 from coadapt.experiment.metrics import algorithm_frame
 from coadapt.experiment.provenance import config_text
+from coadapt.pages.sweep_report import analyse_cell, write_sweep_report
 from coadapt.report.analysis import read_analysis, write_analysis
 from coadapt.report.format import format_interval
 from coadapt.report.stats import DEFAULT_REPS
-from coadapt.report.sweep_report import analyse_cell, write_sweep_report
 
 EPISODES = 200
 CONFIG = load_config(
@@ -75,7 +75,7 @@ def test_the_sweep_report_prints_the_cells_own_iqm_interval(tmp_path: Path) -> N
     assert row.ci_low < row.estimate < row.ci_high  # a real interval, not a degenerate one
     expected = format_interval(row.estimate, row.ci_low, row.ci_high, 3)
 
-    from coadapt.report.sweep_report import _summary_rows
+    from coadapt.pages.sweep_report import _summary_rows
 
     rows = {r["algorithm"]: r for r in _summary_rows(analyse_cell(tmp_path, "cell"), None)}
     assert rows["CA-VDN"]["IQM after"] == expected

@@ -13,7 +13,8 @@ import pytest
 from matplotlib.figure import Figure
 
 from coadapt.errors import CoadaptError
-from coadapt.report import claims, html, run_report, tables
+from coadapt.pages import html, run_report
+from coadapt.report import claims, tables
 
 LABELS = ["blue", "red", "orange", "green"]
 OPTIMAL = {

@@ -91,8 +91,8 @@ def sweep_command(
         load_sweep,
         run_sweep,
     )
+    from coadapt.pages.html import check_report_file
     from coadapt.report.format import format_duration
-    from coadapt.report.html import check_report_file
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
     root = out if out is not None else default_out(sweep)
@@ -175,7 +175,7 @@ def report_command(
 ) -> None:
     """Build report.html for a sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum."""
     from coadapt.experiment.sweep import sweep_report
-    from coadapt.report.html import check_report_file
+    from coadapt.pages.html import check_report_file
 
     if not directory.is_dir():
         raise CoadaptError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")

@@ -88,6 +88,7 @@ def write_outputs(
     ``run_info`` adds facts to the report's "Run" section (workers, resumed shards, ...).
     """
     from coadapt.env.malfunctions import describe
+    from coadapt.pages.run_report import write_run_report
     from coadapt.report.analysis import write_analysis
     from coadapt.report.figures import (
         detection_figure,
@@ -96,7 +97,6 @@ def write_outputs(
         table_bar_chart,
     )
     from coadapt.report.names import algorithm_name, algorithm_pairs
-    from coadapt.report.run_report import write_run_report
     from coadapt.report.tables import paper_table_one, write_table
 
     out = Path(out_dir)

@@ -95,7 +95,7 @@ def check_out_dir(
     ``dry``: check only (before the folder is locked), never delete."""
     if not guard_out_dir(out, RUN_FOLDER, resume=resume, force=force, dry=dry):
         return
-    from coadapt.report.html import check_report_file
+    from coadapt.pages.html import check_report_file
 
     # Found before training, not when the outputs are written at its end.
     check_report_file(out / "report.html", "remove or rename it, then rerun with --resume")

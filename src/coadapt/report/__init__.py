@@ -1,4 +1,5 @@
-"""The report layer: statistics, the paper's Table I, figures and the self-contained HTML report.
+"""The report layer: statistics, the paper's Table I, its claims and figures (the HTML pages are
+:mod:`coadapt.pages`).
 
 Everything here works on the trainer's long-format metrics DataFrame (one row per
 ``(algorithm, seed, episode, agent)``; see :func:`coadapt.report.tables.validate_metrics`).
@@ -13,7 +14,6 @@ from typing import Any
 
 __all__ = [
     "Verdict",
-    "build_report",
     "detection_figure",
     "learning_curves",
     "mean_ci",
@@ -34,9 +34,8 @@ _LAZY = {
     "detection_figure": "coadapt.report.figures",
     "table_bar_chart": "coadapt.report.figures",
     "save_figure": "coadapt.report.figures",
-    "build_report": "coadapt.report.html",
     "verdicts_vs_paper": "coadapt.report.claims",
-    "Verdict": "coadapt.report.html",
+    "Verdict": "coadapt.report.analysis",
 }
 
 

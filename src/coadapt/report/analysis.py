@@ -21,7 +21,21 @@ import pandas as pd
 
 from coadapt.errors import CoadaptError
 from coadapt.io import atomic_write_text
-from coadapt.report.html import Verdict
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """One claim of the paper, checked: ``holds`` is True/False, or None if it cannot be told."""
+
+    claim: str
+    holds: bool | None
+    evidence: str
+    numbers: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def verdict(self) -> str:
+        return {True: "yes", False: "no", None: "cannot tell"}[self.holds]
+
 
 ANALYSIS_FILE = "analysis.json"
 ANALYSIS_VERSION = 2

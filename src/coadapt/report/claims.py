@@ -1,6 +1,6 @@
 """The paper's claims ("Results & Discussion", Table I), checked against a computed Table I.
 
-:func:`verdicts_vs_paper` returns one :class:`~.html.Verdict` per claim: does the method come
+:func:`verdicts_vs_paper` returns one :class:`~.analysis.Verdict` per claim: does the method come
 near the optimum before the malfunction, are the two algorithms comparable there, does the
 method recover after it, does it beat the baseline.
 """
@@ -13,8 +13,8 @@ from collections.abc import Mapping, Sequence
 import pandas as pd
 
 from coadapt.errors import CoadaptError
+from coadapt.report.analysis import Verdict
 from coadapt.report.format import format_number
-from coadapt.report.html import Verdict
 from coadapt.report.names import OPTIMAL, TEAM, algorithm_name, algorithm_pairs
 from coadapt.report.tables import check_table, paper_table_one
 

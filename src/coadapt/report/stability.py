@@ -11,8 +11,8 @@ import numpy as np
 import pandas as pd
 
 from coadapt.errors import CoadaptError
+from coadapt.report.analysis import Verdict
 from coadapt.report.format import format_number
-from coadapt.report.html import Verdict
 from coadapt.report.names import TEAM, algorithm_name, algorithm_sort_key
 from coadapt.report.tables import wide_test_rewards
 

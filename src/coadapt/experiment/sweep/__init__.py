@@ -25,7 +25,7 @@ written once all of its shards have landed. The shard files are the source of tr
 
 Modules: :mod:`.spec` (the file, its cells and shards), :mod:`.keys` (dotted keys and the
 ``malfunction.*`` shorthands), :mod:`.store` (shard results and the index), :mod:`.run`
-(running it on an engine); its report is :mod:`coadapt.report.sweep_report`.
+(running it on an engine); its report is :mod:`coadapt.pages.sweep_report`.
 """
 
 from coadapt.experiment.sweep.run import (

@@ -32,7 +32,7 @@ from coadapt.experiment.sweep.store import (
     shard_meta,
 )
 from coadapt.io import atomic_write_bytes, remove_temp_files
-from coadapt.report.html import check_report_file
+from coadapt.pages.html import check_report_file
 
 if TYPE_CHECKING:
     from coadapt.experiment.engines import Engine
@@ -365,8 +365,8 @@ def run_sweep(
 
 
 def sweep_report(root: str | Path, out: str | Path | None = None) -> Path:
-    """``report.html`` of a sweep folder (see :mod:`coadapt.report.sweep_report`)."""
-    from coadapt.report.sweep_report import write_sweep_report
+    """``report.html`` of a sweep folder (see :mod:`coadapt.pages.sweep_report`)."""
+    from coadapt.pages.sweep_report import write_sweep_report
 
     base = Path(root)
     return write_sweep_report(base, read_index(base), out)

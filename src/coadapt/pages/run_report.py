@@ -17,10 +17,7 @@ from typing import Any
 import pandas as pd
 from matplotlib.figure import Figure
 
-from coadapt.report.analysis import Analysis
-from coadapt.report.detections import detection_summary
-from coadapt.report.format import format_duration, format_number
-from coadapt.report.html import (
+from coadapt.pages.html import (
     Block,
     Code,
     Image,
@@ -28,10 +25,12 @@ from coadapt.report.html import (
     Paragraph,
     Section,
     Table,
-    Verdict,
     Verdicts,
     build_report,
 )
+from coadapt.report.analysis import Analysis, Verdict
+from coadapt.report.detections import detection_summary
+from coadapt.report.format import format_duration, format_number
 from coadapt.report.names import algorithm_name, algorithm_pairs
 from coadapt.report.tables import format_table_one, paper_table_one
 

@@ -3,9 +3,9 @@
 A report is a title and a list of :class:`Section`; a section holds blocks (:class:`Paragraph`,
 :class:`Image`, :class:`Table`, :class:`Code`, :class:`KeyValues`, :class:`Verdicts`, or a
 nested :class:`Section`). :func:`build_report` renders and writes it atomically. The
-reports themselves are assembled in :mod:`coadapt.report.run_report` and
-:mod:`coadapt.report.sweep_report`; the paper's claims are checked in
-:mod:`coadapt.report.claims`.
+reports themselves are assembled in :mod:`coadapt.pages.run_report` and
+:mod:`coadapt.pages.sweep_report`; the paper's claims are checked in
+:mod:`coadapt.report.claims` (each a :class:`coadapt.report.analysis.Verdict`).
 
 Every text is HTML-escaped; nothing in the output depends on the time unless a caller passes
 it in.
@@ -19,7 +19,7 @@ import math
 import os
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
 
@@ -29,6 +29,7 @@ from matplotlib.figure import Figure
 
 from coadapt.errors import CoadaptError
 from coadapt.io import atomic_write_text
+from coadapt.report.analysis import Verdict
 
 # --------------------------------------------------------------------------------------------
 # Blocks
@@ -75,20 +76,6 @@ class KeyValues:
 
     items: Mapping[str, Any]
     caption: str = ""
-
-
-@dataclass(frozen=True)
-class Verdict:
-    """One claim of the paper, checked: ``holds`` is True/False, or None if it cannot be told."""
-
-    claim: str
-    holds: bool | None
-    evidence: str
-    numbers: Mapping[str, float] = field(default_factory=dict)
-
-    @property
-    def verdict(self) -> str:
-        return {True: "yes", False: "no", None: "cannot tell"}[self.holds]
 
 
 @dataclass(frozen=True)
@@ -233,7 +220,7 @@ def _render_block(block: Block, level: int, used: set[str]) -> str:
             f"</th></tr></thead><tbody>{rows}</tbody></table>"
         )
     raise CoadaptError(
-        f"unknown report block {type(block).__name__}; use the blocks of coadapt.report.html"
+        f"unknown report block {type(block).__name__}; use the blocks of coadapt.pages.html"
     )
 
 

@@ -17,11 +17,11 @@ from typing import Any
 
 from coadapt.errors import CoadaptError
 from coadapt.io import folder_holder
+from coadapt.pages.html import Image, KeyValues, Paragraph, Section, Table, build_report
+from coadapt.pages.run_report import detection_section, table_section
 from coadapt.report.analysis import read_analysis
 from coadapt.report.format import format_duration, format_interval
-from coadapt.report.html import Image, KeyValues, Paragraph, Section, Table, build_report
 from coadapt.report.names import OPTIMAL, TEAM, agent_name, algorithm_name
-from coadapt.report.run_report import detection_section, table_section
 from coadapt.report.summaries import RECOVERY_METRICS, robust_summary
 
 
