@@ -50,7 +50,7 @@ def child(args: list[str]) -> None:
     from coadapt.cli import app
 
     try:
-        from coadapt.experiment import jax_cache
+        from coadapt.runtime import jax_cache
     except ImportError:  # a version before the cache (for a before/after comparison)
         pass
     else:

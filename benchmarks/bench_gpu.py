@@ -40,8 +40,10 @@ def main() -> None:
 
     import jax
 
-    from coadapt.experiment import jax_cache
-    from coadapt.experiment.config import load_config, make_trainer
+    from coadapt.config.bridge import make_trainer
+    from coadapt.config.load import load_config
+    from coadapt.learn.chunk import run_chunk
+    from coadapt.runtime import jax_cache
 
     jax_cache.enable()
     backend = jax.default_backend()
@@ -58,11 +60,11 @@ def main() -> None:
         trainer = make_trainer(config, algorithm)
         state = trainer.init_batch(config.seed_list)
         began = time.perf_counter()
-        state, metrics = trainer.run_chunk(state, 0, chunk)  # compile (or cache load) + warm-up
+        state, metrics = run_chunk(trainer, state, 0, chunk)  # compile (or cache load) + warm-up
         jax.block_until_ready(metrics)
         warm = time.perf_counter() - began
         began = time.perf_counter()
-        state, metrics = trainer.run_chunk(state, chunk, episodes)
+        state, metrics = run_chunk(trainer, state, chunk, episodes)
         jax.block_until_ready(metrics)
         seconds = time.perf_counter() - began
         rates[algorithm] = episodes / seconds

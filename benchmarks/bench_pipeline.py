@@ -39,7 +39,8 @@ def _floor_worker(seeds: int, episodes: int, network: str) -> None:
     import flax.linen as nn
 
     from bench_trainer import time_floor
-    from coadapt.experiment.config import load_config, make_trainer
+    from coadapt.config.bridge import make_trainer
+    from coadapt.config.load import load_config
     from coadapt.learn import networks
 
     if network == "flax":
@@ -58,8 +59,8 @@ def floor(seeds: int, episodes: int, processes: int, network: str) -> float:
 def pipeline(episodes: int, workers: int, folder: Path) -> float:
     """Wall seconds of ``coadapt.train`` on the scaled paper shape (checkpoints on, so that the
     shared prefix forks)."""
-    from coadapt.experiment.config import load_config
-    from coadapt.experiment.shards import train
+    from coadapt.config.load import load_config
+    from coadapt.experiment.run import train
 
     config = load_config(
         preset="paper",

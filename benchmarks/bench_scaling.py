@@ -32,8 +32,10 @@ def main() -> None:
 
     import jax
 
-    from coadapt.experiment import jax_cache
-    from coadapt.experiment.config import load_config, make_trainer
+    from coadapt.config.bridge import make_trainer
+    from coadapt.config.load import load_config
+    from coadapt.learn.chunk import run_chunk
+    from coadapt.runtime import jax_cache
 
     jax_cache.enable()
     print(f"backend: {jax.default_backend()}, {opts.algorithm}, paper preset, single-threaded XLA")
@@ -47,10 +49,10 @@ def main() -> None:
         )
         trainer = make_trainer(config, opts.algorithm)
         state = trainer.init_batch(config.seed_list)
-        state, m = trainer.run_chunk(state, 0, episodes)  # compile + warm-up
+        state, m = run_chunk(trainer, state, 0, episodes)  # compile + warm-up
         jax.block_until_ready(m)
         start = time.perf_counter()
-        state, m = trainer.run_chunk(state, episodes, episodes)
+        state, m = run_chunk(trainer, state, episodes, episodes)
         jax.block_until_ready(m)
         ms = 1000 * (time.perf_counter() - start) / (seeds * episodes)
         first = first or ms

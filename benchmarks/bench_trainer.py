@@ -24,19 +24,18 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from coadapt.experiment.config import (
-    load_config,  # noqa: E402
-    make_trainer,
-)
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.config.load import load_config  # noqa: E402
+from coadapt.learn.chunk import run_chunk  # noqa: E402
 from coadapt.learn.trainer import Trainer  # noqa: E402
 
 
 def time_trainer(trainer: Trainer, seeds: int, episodes: int) -> float:
     state = trainer.init_batch(list(range(seeds)))
-    state, m = trainer.run_chunk(state, 0, episodes)  # compile + warm-up
+    state, m = run_chunk(trainer, state, 0, episodes)  # compile + warm-up
     jax.block_until_ready(m)
     start = time.perf_counter()
-    state, m = trainer.run_chunk(state, episodes, episodes)
+    state, m = run_chunk(trainer, state, episodes, episodes)
     jax.block_until_ready(m)
     return time.perf_counter() - start
 

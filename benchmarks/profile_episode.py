@@ -43,11 +43,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from coadapt.experiment.checkpoints import read_meta, restore_state  # noqa: E402
-from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
-from coadapt.experiment.provenance import read_run_config  # noqa: E402
-from coadapt.learn.chunk import act_batch  # noqa: E402
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.config.load import load_config  # noqa: E402
+from coadapt.learn.chunk import act_batch, run_chunk  # noqa: E402
 from coadapt.learn.replay import replay_sample  # noqa: E402
+from coadapt.store.checkpoints import read_meta, restore_state  # noqa: E402
+from coadapt.store.provenance import read_run_config  # noqa: E402
 
 
 def _timed(fn, *args) -> float:
@@ -180,10 +181,10 @@ def profile(
         f"the {seeds} seeds' {float(lengths.max(axis=-1).mean()):.1f} (of {s.max_steps})"
     )
 
-    state, m = trainer.run_chunk(state, first, reps)
+    state, m = run_chunk(trainer, state, first, reps)
     jax.block_until_ready(m)
     start = time.perf_counter()
-    state, m = trainer.run_chunk(state, first + reps, reps)
+    state, m = run_chunk(trainer, state, first + reps, reps)
     jax.block_until_ready(m)
     out["episode (trainer)"] = (time.perf_counter() - start) / reps
     return out

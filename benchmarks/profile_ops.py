@@ -33,7 +33,9 @@ os.environ.setdefault(
 
 import jax  # noqa: E402
 
-from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.config.load import load_config  # noqa: E402
+from coadapt.learn.chunk import chunk_hlo, run_chunk  # noqa: E402
 
 #: The trainer's named scopes (``coadapt.learn.trainer``), innermost first.
 SCOPES = (
@@ -109,12 +111,12 @@ def profile_ops(preset: str, algorithm: str, seeds: int, episodes: int) -> dict:
     config = load_config(preset=preset)
     trainer = make_trainer(config, algorithm)
     state = trainer.init_batch(list(range(seeds)))
-    ops = leaf_ops(trainer.chunk_hlo(state))
-    state, _ = trainer.run_chunk(state, 0, episodes)
+    ops = leaf_ops(chunk_hlo(trainer, state))
+    state, _ = run_chunk(trainer, state, 0, episodes)
     holder = {"state": state, "start": episodes}
 
     def run():  # the next ``episodes`` episodes of the same training
-        holder["state"], metrics = trainer.run_chunk(holder["state"], holder["start"], episodes)
+        holder["state"], metrics = run_chunk(trainer, holder["state"], holder["start"], episodes)
         holder["start"] += episodes
         return metrics
 

@@ -26,7 +26,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from stability import before_phase_config  # noqa: E402  (this folder's, as a script)
 
-from coadapt.experiment.config import make_trainer  # noqa: E402
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.learn.chunk import run_chunk  # noqa: E402
 
 
 def main() -> None:
@@ -40,7 +41,7 @@ def main() -> None:
     tr = make_trainer(cfg, args.algorithm)
     state = tr.init_batch(cfg.seed_list)
     for start in range(0, args.episodes, 500):
-        state, metrics = tr.run_chunk(state, start, min(500, args.episodes - start))
+        state, metrics = run_chunk(tr, state, start, min(500, args.episodes - start))
         adam = next(
             s
             for s in jax.tree_util.tree_leaves(state.opt_state, is_leaf=lambda x: hasattr(x, "nu"))

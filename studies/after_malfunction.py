@@ -21,11 +21,9 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from coadapt.experiment.checkpoints import existing_shards, load_checkpoint  # noqa: E402
-from coadapt.experiment.config import (
-    load_config,  # noqa: E402
-    make_trainer,  # noqa: E402
-)
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.config.load import load_config  # noqa: E402
+from coadapt.store.checkpoints import existing_shards, load_checkpoint  # noqa: E402
 
 
 def end_state(config, algorithm: str) -> dict[int, dict]:

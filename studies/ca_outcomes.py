@@ -28,13 +28,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from coadapt.config.bridge import (
+    host_schedule,  # noqa: E402
+    make_trainer,  # noqa: E402
+)
+from coadapt.config.load import load_config  # noqa: E402
 from coadapt.env import core  # noqa: E402
-from coadapt.experiment.checkpoints import existing_shards, load_checkpoint  # noqa: E402
-from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
-from coadapt.experiment.schedule import host_schedule  # noqa: E402
 from coadapt.report.analysis import read_analysis  # noqa: E402
 from coadapt.report.format import format_interval  # noqa: E402
 from coadapt.report.stats import mean_ci  # noqa: E402
+from coadapt.store.checkpoints import existing_shards, load_checkpoint  # noqa: E402
 
 
 def final_states(run: Path, config, algorithm: str) -> dict[int, tuple]:

@@ -36,8 +36,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from stability import before_phase_config  # noqa: E402  (this folder's, as a script)
 
+from coadapt.config.bridge import make_trainer  # noqa: E402
 from coadapt.env import core  # noqa: E402
-from coadapt.experiment.config import make_trainer  # noqa: E402
+from coadapt.learn.chunk import run_chunk  # noqa: E402
 from coadapt.learn.trainer import Trainer  # noqa: E402
 
 OPTIMAL_START = -16.0 + 0.99 * 40.0  # two steps: every agent pays 4, then all four consume
@@ -141,7 +142,7 @@ def run_variant(name: str, overrides: list[str], args) -> dict:
     snaps, tests = [], []
     key = jax.random.PRNGKey(12345)
     for start in range(0, args.episodes, args.every):
-        state, m = tr.run_chunk(state, start, args.every)
+        state, m = run_chunk(tr, state, start, args.every)
         t = np.asarray(m["test_reward"])
         tests.append(t[~np.isnan(t[:, 0, 0])].sum(-1))
         snaps.append(

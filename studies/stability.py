@@ -23,11 +23,10 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.config.load import load_config  # noqa: E402
 from coadapt.env import core  # noqa: E402
-from coadapt.experiment.config import (
-    load_config,  # noqa: E402
-    make_trainer,  # noqa: E402
-)
+from coadapt.learn.chunk import run_chunk  # noqa: E402
 
 
 def before_phase_config(preset: str, episodes: int, seeds: int, overrides: list[str]):
@@ -67,7 +66,7 @@ def main() -> None:
     tests, qstart, lengths, train_returns = [], [], [], []
     for start in range(0, args.episodes, args.chunk):
         n = min(args.chunk, args.episodes - start)
-        state, m = tr.run_chunk(state, start, n)
+        state, m = run_chunk(tr, state, start, n)
         tr_ = np.asarray(m["test_reward"])  # (n, seeds, agents)
         tests.append(tr_)
         lengths.append(np.asarray(m["episode_length"]))

@@ -66,7 +66,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 @pytest.fixture(scope="session")
 def cli_env() -> dict:
     """Environment of a CLI subprocess: CPU, headless, single-threaded XLA, the shared cache."""
-    from coadapt.experiment.shards import SINGLE_THREAD_XLA
+    from coadapt.runtime.jobs import SINGLE_THREAD_XLA
 
     env = dict(os.environ)
     env.update(

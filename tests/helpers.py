@@ -75,7 +75,7 @@ def exit_at_once(*_: object) -> None:
 def assert_optimum_unknown(config: object, reason: str) -> dict:
     """``config``'s exact optimum is past the solver's budget: the run's note names ``reason``,
     there are no optimal returns, and Table I gets an unknown row for both phases."""
-    from coadapt.experiment import optimum
+    from coadapt.evaluation import optimum
 
     note = optimum.solver_note(config)  # type: ignore[arg-type]
     assert note is not None and reason in note

@@ -52,7 +52,7 @@ def test_op_profile_names_each_part_of_algorithm_one():
     assert profile_ops.scope_of("jit(chunk)/while/body/select_n") == "other"
 
     # One seed: the tiny run's shard shape, so the session's compile is reused.
-    from coadapt.experiment.config import load_config
+    from coadapt.config.load import load_config
 
     updates = load_config(preset="tiny").learning.updates_per_episode
     result = profile_ops.profile_ops("tiny", "ca-vdn", seeds=1, episodes=3)
@@ -75,8 +75,8 @@ def test_episode_profile_reads_a_finished_runs_shard_checkpoint(tiny_run, tmp_pa
     import pytest
 
     from coadapt.errors import CoadaptError
-    from coadapt.experiment.checkpoints import load_checkpoint
-    from coadapt.experiment.provenance import read_run_config
+    from coadapt.store.checkpoints import load_checkpoint
+    from coadapt.store.provenance import read_run_config
 
     profile_episode = _benchmark("profile_episode")
     path = tiny_run / "checkpoints" / "ca-vdn" / "seeds-1-1.npz"

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from coadapt import io
-from coadapt.experiment.checkpoints import load_checkpoint, save_checkpoint
+from coadapt.store.checkpoints import load_checkpoint, save_checkpoint
 
 
 def _mode(path: Path) -> int:

@@ -146,10 +146,6 @@ def find_cycle(graph: Mapping[str, set[str]]) -> list[str] | None:
     return None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="today: config <-> config_checks, learn.chunk <-> learn.trainer, engines <-> shards <-> worker_events <-> ray_engine",
-)
 def test_no_module_imports_itself_back() -> None:
     """The modules' import graph, with every import counted (inside functions and under
     ``TYPE_CHECKING`` too), has no cycle."""
@@ -225,7 +221,6 @@ def test_no_source_file_is_over_500_lines() -> None:
     assert not long, f"split these by concept: {long}"
 
 
-@pytest.mark.xfail(strict=True, reason="today: experiment/ and report/ are to be split")
 def test_no_package_folder_holds_too_much_of_its_own() -> None:
     """Each package folder holds one concept: at most 12 modules and 2,700 lines of its own."""
     big = {}

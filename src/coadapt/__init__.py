@@ -1,5 +1,10 @@
 """coadapt: Collaborative Adaptation for resilient cooperative multi-agent RL, in JAX.
 
+The public API: ``load_config`` (a config from a preset or a file), ``train`` (results in
+memory), ``reproduce`` (a run folder, as ``coadapt reproduce``/``train`` write it), ``load_sweep``
+and ``sweep`` (a sweep folder), and the grid world (``env``, ``parallel_env``, the Gymnasium
+ids).
+
 Imports stay lazy so that ``import coadapt`` does not start JAX (worker processes set their
 XLA flags first). Importing it also registers the grid world's Gymnasium ids, so
 ``gymnasium.make("coadapt:coadapt/GridWorld-Paper-v0")`` works from any library (EPyMARL's
@@ -8,6 +13,7 @@ XLA flags first). Importing it also registers the grid world's Gymnasium ids, so
 
 from __future__ import annotations
 
+import importlib
 import sys
 import warnings
 from typing import TYPE_CHECKING, Any
@@ -19,7 +25,7 @@ if TYPE_CHECKING:
 
 __version__ = "0.1.0"
 
-__all__ = ["GYM_IDS", "__version__", "register_gym_envs", "train"]
+__all__ = ["GYM_IDS", "__version__", "register_gym_envs"]
 
 #: Gymnasium ids of the grid world and their constructor kwargs (docs/interop.md).
 GYM_IDS: dict[str, dict[str, Any]] = {
@@ -112,8 +118,28 @@ def _register_when_gymnasium_loads() -> None:
 _register_when_gymnasium_loads()
 
 
-def train(config: Any, **kwargs: Any) -> Any:
-    """Run Algorithm 1 for every seed of ``config``; see :func:`coadapt.experiment.shards.train`."""
-    from coadapt.experiment.shards import train as _train
+#: The public API, imported on first use so that ``import coadapt`` starts no JAX: each name's
+#: module and attribute (None: the module itself).
+_LAZY: dict[str, tuple[str, str | None]] = {
+    "train": ("coadapt.experiment.run", "train"),
+    "reproduce": ("coadapt.experiment.run", "run_experiment"),
+    "sweep": ("coadapt.experiment.sweep.runner", "run_sweep"),
+    "load_sweep": ("coadapt.experiment.sweep.spec", "load_sweep"),
+    "load_config": ("coadapt.config.load", "load_config"),
+    "ExperimentConfig": ("coadapt.config.model", "ExperimentConfig"),
+    "env": ("coadapt.env", None),
+    "parallel_env": ("coadapt.env.wrappers", "parallel_env"),
+}
+__all__ += sorted(_LAZY)
 
-    return _train(config, **kwargs)
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module 'coadapt' has no attribute {name!r}")
+    module, attribute = _LAZY[name]
+    found = importlib.import_module(module)
+    return found if attribute is None else getattr(found, attribute)
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})

@@ -398,7 +398,7 @@ def test_detects_an_immobile_agent_in_the_paper_grid_world() -> None:
 def test_the_trigger_defaults_are_the_configs() -> None:
     import dataclasses
 
-    from coadapt.experiment.config import TriggerConfig
+    from coadapt.config.model import TriggerConfig
 
     fields = {f.name: f for f in dataclasses.fields(MalfunctionTrigger)}
     config = TriggerConfig()
@@ -414,7 +414,7 @@ def test_the_shipped_defaults_fire_after_the_delay_the_docs_predict() -> None:
     """docs/adaptation.md's table for the defaults (100/300/12; studies/trigger_delays.py):
     a drop of 26 fires about ceil(window * threshold / 26) - 1 = 46 episodes after it starts,
     and a drop of 11, below the threshold, never fires."""
-    from coadapt.experiment.config import TriggerConfig
+    from coadapt.config.model import TriggerConfig
 
     config = TriggerConfig()
     shipped = MalfunctionTrigger(

@@ -34,12 +34,13 @@ import pytest
 
 import coadapt
 from coadapt.cli import main
+from coadapt.config.load import load_config, preset_text
 from coadapt.errors import CoadaptError, ConfigError, NonFiniteError, SolverBudgetError
-from coadapt.experiment import manifest, optimum
-from coadapt.experiment.checkpoints import load_checkpoint
-from coadapt.experiment.config import load_config, preset_text
-from coadapt.experiment.shards import check_finite
+from coadapt.evaluation import optimum
 from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
+from coadapt.runtime.worker import check_finite
+from coadapt.store import manifest
+from coadapt.store.checkpoints import load_checkpoint
 from tests.helpers import assert_optimum_unknown, assert_refused, ended_within, run_main
 
 #: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10 (one compile).

@@ -108,7 +108,7 @@ def test_ctrl_c_during_an_extension_import_is_an_interrupt(monkeypatch, capsys) 
     import pytest
 
     from coadapt.cli import main
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     def interrupted_import() -> None:
         try:

@@ -25,10 +25,10 @@ import pytest
 import scipy.stats
 from PIL import Image, ImageSequence
 
-from coadapt.experiment import checkpoints
-from coadapt.experiment.config import load_config
-from coadapt.experiment.metrics import COLUMNS
+from coadapt.config.load import load_config
 from coadapt.report.tables import TABLE_COLUMNS
+from coadapt.store import checkpoints
+from coadapt.store.metrics import COLUMNS
 from tests.helpers import assert_refused, coadapt, run_main
 
 LABELS = ["blue", "red", "orange", "green"]

@@ -8,7 +8,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from coadapt.experiment.config import preset_text
+from coadapt.config.load import preset_text
 from tests.helpers import assert_refused, coadapt, run_main
 
 

@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from coadapt.experiment.config import ExperimentConfig
+from coadapt.config.model import ExperimentConfig
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
 #: Keys the table documents in a row of their own kind (a list of tables) or not at all.

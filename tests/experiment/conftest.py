@@ -72,7 +72,7 @@ SMALL_RUN = [
 @pytest.fixture(scope="session")
 def small_config():
     """Factory: the small run's config with extra overrides (``small_config("seeds=3")``)."""
-    from coadapt.experiment.config import load_config
+    from coadapt.config.load import load_config
 
     return lambda *extra: load_config(preset="paper", overrides=SMALL_RUN + list(extra))
 
@@ -87,8 +87,8 @@ def tiny_sweep_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def local_run(tiny_sweep_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The tiny sweep, uninterrupted, on the local engine with two worker processes."""
-    from coadapt.experiment.engines import LocalEngine
     from coadapt.experiment.sweep import load_sweep, run_sweep
+    from coadapt.runtime.engines import LocalEngine
 
     out = tmp_path_factory.mktemp("local") / "out"
     summary = run_sweep(load_sweep(tiny_sweep_file), out, LocalEngine(workers=2))

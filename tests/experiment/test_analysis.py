@@ -10,14 +10,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from coadapt.config.load import load_config
 from coadapt.errors import SolverBudgetError
-from coadapt.experiment import analysis, optimum
-from coadapt.experiment.config import load_config
-from coadapt.experiment.metrics import algorithm_frame
+from coadapt.evaluation import optimum, run_analysis
 from coadapt.report.analysis import read_analysis, write_analysis
 from coadapt.report.detections import detection_summary
 from coadapt.report.stats import DEFAULT_REPS
 from coadapt.report.summaries import recovery_table, robust_summary
+from coadapt.store.metrics import algorithm_frame
 from tests.helpers import assert_optimum_unknown
 
 EPISODES = 400
@@ -87,7 +87,7 @@ def _frame(
 def test_a_staggered_detection_counts_its_delay_from_its_own_malfunction() -> None:
     """Green fails at 300 and is named at 310: a delay of 10, not 110 (since orange's 200)."""
     frame = _frame({205: [2], 310: [3], 100: [1], 320: [3]})
-    found = analysis.detections(frame, STAGGERED)
+    found = run_analysis.detections(frame, STAGGERED)
     run = found[found["seed"] == 0].set_index("episode")
     assert run.loc[205, "kind"] == "detection" and run.loc[205, "delay"] == 5
     assert run.loc[205, "agents"] == ["orange"] and run.loc[205, "scheduled_episode"] == 200
@@ -103,7 +103,7 @@ def test_a_staggered_detection_counts_its_delay_from_its_own_malfunction() -> No
 def test_a_late_first_detection_is_not_measured_from_the_first_malfunction() -> None:
     """Only green is detected (at 304): 4 episodes after its malfunction, in every summary."""
     frame = _frame({304: [3]})
-    found = analysis.detections(frame, STAGGERED)
+    found = run_analysis.detections(frame, STAGGERED)
     assert list(found["delay"]) == [4.0, 4.0]
     summary = detection_summary(found).set_index("algorithm")
     assert summary.loc["ca-vdn", "delay_mean"] == 4.0
@@ -114,7 +114,7 @@ def test_a_late_first_detection_is_not_measured_from_the_first_malfunction() -> 
 def test_the_analysis_reads_back_as_written(tmp_path: Path) -> None:
     frame = _frame({205: [2], 310: [3]}, seeds=(0, 1, 2))
     config = STAGGERED.model_copy(update={"algorithms": ["ca-vdn"], "seeds": 3})
-    computed = analysis.analyse(frame, config)
+    computed = run_analysis.analyse(frame, config)
     write_analysis(tmp_path, computed)
     back = read_analysis(tmp_path)
     for name in ("table", "scores", "detections", "recovery", "recovery_summary", "robust"):
@@ -132,11 +132,13 @@ def test_epsilon_counted_in_steps_reaches_its_floor_when_the_last_run_does(
 ) -> None:
     """Counted in steps, epsilon reaches its floor at a different episode in each run (40 and
     70 here): the "before" phase of the stability verdicts starts when every run is there."""
-    monkeypatch.setattr(analysis, "optimal_returns", lambda config: OPTIMUM)
+    monkeypatch.setattr(run_analysis, "optimal_returns", lambda config: OPTIMUM)
     config = load_config(preset="tiny", overrides=[*STAGGERED_RUN, "exploration.unit='steps'"])
     frame = _frame({205: [2]}, floors=(40, 70))
-    assert analysis.exploration_floor_episode(frame, config) == 70
-    (held,) = [v for v in analysis.analyse(frame, config).verdicts if "exact optimum" in v.claim]
+    assert run_analysis.exploration_floor_episode(frame, config) == 70
+    (held,) = [
+        v for v in run_analysis.analyse(frame, config).verdicts if "exact optimum" in v.claim
+    ]
     assert "at episodes 70-199" in held.evidence
 
 
@@ -145,10 +147,10 @@ def test_the_robust_statistics_are_of_the_scores_at_the_end_of_training(
 ) -> None:
     """The IQM is of Table I's "after" scores: orange and green each score 2 less once broken,
     so the team's 20 before the malfunctions is 16 after them."""
-    monkeypatch.setattr(analysis, "optimal_returns", lambda config: OPTIMUM)
+    monkeypatch.setattr(run_analysis, "optimal_returns", lambda config: OPTIMUM)
     frame = _frame({205: [2], 310: [3]}, seeds=(0, 1, 2), drop=2.0)
     config = STAGGERED.model_copy(update={"algorithms": ["ca-vdn"], "seeds": 3})
-    computed = analysis.analyse(frame, config)
+    computed = run_analysis.analyse(frame, config)
     after = robust_summary(computed.scores, phase="after", reps=DEFAULT_REPS)
     pd.testing.assert_frame_equal(computed.robust, after)
     before = robust_summary(computed.scores, phase="before", reps=DEFAULT_REPS)

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
+from coadapt.config.bridge import host_schedule
+from coadapt.config.load import load_config
 from coadapt.errors import ConfigError
-from coadapt.experiment.config import load_config
-from coadapt.experiment.schedule import host_schedule
 
 
 def _tiny(*overrides: str):

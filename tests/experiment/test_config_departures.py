@@ -1,6 +1,7 @@
 """Which defaults differ from the paper's text, as the run report lists them."""
 
-from coadapt.experiment.config import PAPER_OPEN, PAPER_STATED, load_config, paper_departures
+from coadapt.config.load import load_config
+from coadapt.config.paper import PAPER_OPEN, PAPER_STATED, paper_departures
 
 
 def test_the_paper_preset_departs_only_in_adams_eps():

@@ -8,15 +8,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from coadapt.experiment.checkpoints import (
-    config_fingerprint,
-    save_checkpoint,
-    shard_checkpoint_path,
-)
-from coadapt.experiment.config import load_config, make_trainer
-from coadapt.experiment.evaluate import evaluate_policies, render_episode
-from coadapt.experiment.policies import load_policies
-from coadapt.experiment.provenance import config_text
+from coadapt.config.bridge import make_trainer
+from coadapt.config.load import load_config
+from coadapt.evaluation.evaluate import evaluate_policies, render_episode
+from coadapt.evaluation.policies import load_policies
+from coadapt.store.checkpoints import config_fingerprint, save_checkpoint, shard_checkpoint_path
+from coadapt.store.provenance import config_text
 
 ERRATIC = load_config(
     preset="tiny",

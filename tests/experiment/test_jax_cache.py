@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from coadapt.experiment import jax_cache
+from coadapt.runtime import jax_cache
 from tests.helpers import assert_refused, coadapt
 
 
@@ -89,7 +89,7 @@ _COMPILE_ONE = """
 import sys
 if sys.argv[1] == "after":
     import jax
-from coadapt.experiment import jax_cache
+from coadapt.runtime import jax_cache
 jax_cache.enable()
 import jax
 import jax.numpy as jnp

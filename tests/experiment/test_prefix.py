@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coadapt.experiment.checkpoints import load_params_snapshot, snapshot_path
-from coadapt.experiment.prefix import fork_order, identical_start
-from coadapt.experiment.shards import train
+from coadapt.experiment.run import train
+from coadapt.runtime.prefix import fork_order, identical_start
+from coadapt.store.checkpoints import load_params_snapshot, snapshot_path
 from tests.learn.configs import tiny_config
 
 # A trigger that fires soon after it arms (episode 20 + settle 2 + 7 to fill its buffer), at

@@ -14,14 +14,15 @@ import numpy as np
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import load_shard_result
-from coadapt.experiment.engines import ShardJob, ShardOutcome, execute_shard
-from coadapt.experiment.ray_engine import RayEngine, check_reachable
 from coadapt.experiment.sweep import (
     load_sweep,
     read_index,
     run_sweep,
 )
+from coadapt.runtime.engines import execute_shard
+from coadapt.runtime.jobs import ShardJob, ShardOutcome
+from coadapt.runtime.ray_engine import RayEngine, check_reachable
+from coadapt.store.checkpoints import load_shard_result
 
 pytest.importorskip("ray")
 pytestmark = pytest.mark.ray
@@ -134,7 +135,7 @@ def test_the_cli_reports_an_unreachable_cluster_in_one_line(
     if command == "sweep":
         return  # sweeps have no --force
     # --force with a bad address: refused before the old run is deleted.
-    from coadapt.experiment import manifest
+    from coadapt.store import manifest
 
     old = tmp_path / "old"
     old.mkdir()
@@ -179,8 +180,8 @@ def test_a_run_folder_on_ray_equals_the_local_run(ray_instance, small_config, tm
     as from the local engine: the same metrics and checkpoints, so evaluate/render work."""
     import pandas as pd
 
-    from coadapt.experiment.checkpoints import load_checkpoint, snapshot_path
     from coadapt.experiment.run import run_experiment
+    from coadapt.store.checkpoints import load_checkpoint, snapshot_path
 
     config = small_config()
     local = run_experiment(config, tmp_path / "local", workers=2, show_progress=False)
@@ -216,7 +217,7 @@ def test_engine_options_out_of_range_are_refused_before_anything_starts(options,
 
 
 def test_more_gpus_per_shard_than_the_cluster_has_is_refused_not_queued_forever(ray_instance):
-    from coadapt.experiment.engines import make_engine
+    from coadapt.cli.engine_options import make_engine
 
     gpus = ray_instance.cluster_resources().get("GPU", 0.0)
     engine = RayEngine(num_gpus=1.0 if gpus < 1 else gpus + 1)

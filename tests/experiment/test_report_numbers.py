@@ -11,14 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from coadapt.experiment import analysis
-from coadapt.experiment.config import load_config
-from coadapt.experiment.metrics import algorithm_frame
-from coadapt.experiment.provenance import config_text
+from coadapt.config.load import load_config
+from coadapt.evaluation import run_analysis
 from coadapt.pages.sweep_report import analyse_cell, write_sweep_report
 from coadapt.report.analysis import read_analysis, write_analysis
 from coadapt.report.format import format_interval
 from coadapt.report.stats import DEFAULT_REPS
+from coadapt.store.metrics import algorithm_frame
+from coadapt.store.provenance import config_text
 
 EPISODES = 200
 CONFIG = load_config(
@@ -65,7 +65,7 @@ def test_the_sweep_report_prints_the_cells_own_iqm_interval(tmp_path: Path) -> N
     cell = tmp_path / "cell"
     cell.mkdir()
     (cell / "config.toml").write_text(config_text(CONFIG))
-    write_analysis(cell, analysis.analyse(_frame(), CONFIG))
+    write_analysis(cell, run_analysis.analyse(_frame(), CONFIG))
     saved = read_analysis(cell)
     assert saved.bootstrap_reps == DEFAULT_REPS
     iqm = saved.robust[

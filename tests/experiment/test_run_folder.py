@@ -15,22 +15,15 @@ import pandas as pd
 import pytest
 from rich.console import Console
 
+from coadapt.config import bridge
+from coadapt.config.load import load_config
 from coadapt.env import rules
 from coadapt.errors import CoadaptError
-from coadapt.experiment import (
-    analysis,
-    checkpoints,
-    manifest,
-    optimum,
-    outputs,
-    progress,
-    provenance,
-    run,
-    rundir,
-    schedule,
-)
-from coadapt.experiment.config import load_config
+from coadapt.evaluation import optimum, run_analysis
+from coadapt.experiment import outputs, run, rundir
 from coadapt.report.names import algorithm_pairs
+from coadapt.runtime import progress
+from coadapt.store import checkpoints, manifest, provenance
 
 TINY = load_config(preset="tiny")
 
@@ -363,13 +356,13 @@ def test_the_host_schedule_of_a_config_counts_its_training_episodes() -> None:
             " {agent='agent_3', type='none', episode=200}]"
         ],
     )
-    host = schedule.host_schedule(config)
+    host = bridge.host_schedule(config)
     assert host.first_malfunction() == 100
     assert host.in_force(99) == {}
     assert host.in_force(160) == {"agent_3": "immobile", "agent_1": "one-way:up"}
     assert host.at_end() == {"agent_1": "one-way:up"}
     healthy = load_config(preset="tiny", overrides=["malfunctions=[]"])
-    assert schedule.host_schedule(healthy).first_malfunction() is None
+    assert bridge.host_schedule(healthy).first_malfunction() is None
 
 
 class _FakeSolver:
@@ -483,7 +476,7 @@ def test_write_outputs_is_a_function_of_the_results(
         phase: dict(zip(part["agent"], part["mean"], strict=True))
         for phase, part in rows.groupby("phase")
     }
-    monkeypatch.setattr(analysis, "optimal_returns", lambda _config: optimum)
+    monkeypatch.setattr(run_analysis, "optimal_returns", lambda _config: optimum)
     out = tmp_path / "again"
     outputs.write_outputs(results, out)
     pd.testing.assert_frame_equal(
@@ -505,7 +498,7 @@ def _fake_checkpoint(
 ) -> None:
     import jax
 
-    from coadapt.experiment.config import state_template
+    from coadapt.config.bridge import state_template
 
     # A state of the trainer's shapes (zeros): resume checks every leaf against it.
     template = state_template(config, algorithm, seeds)[1]  # type: ignore[arg-type]

@@ -6,13 +6,15 @@ import numpy as np
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import (
+from coadapt.experiment.run import train
+from coadapt.runtime.jobs import shard_seeds
+from coadapt.runtime.worker import run_shard
+from coadapt.store.checkpoints import (
     load_checkpoint,
     metrics_chunk_path,
     shard_checkpoint_path,
     snapshot_path,
 )
-from coadapt.experiment.shards import run_shard, shard_seeds, train
 
 
 def _assert_same(a: dict, b: dict) -> None:
@@ -98,7 +100,7 @@ def test_a_pool_stopped_on_an_error_leaves_no_worker_running():
     import time
     from concurrent.futures import ProcessPoolExecutor
 
-    from coadapt.experiment.engines import _stop_workers
+    from coadapt.runtime.engines import _stop_workers
     from tests.helpers import ended_within, process_alive
 
     pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
@@ -129,7 +131,7 @@ class _Exited:
 def test_a_killed_worker_is_named_even_before_it_reported_its_shard(monkeypatch, heard):
     import signal
 
-    from coadapt.experiment import engines
+    from coadapt.runtime import engines
 
     monkeypatch.setattr(engines.time, "sleep", lambda _: None)
     tracker = engines._Tracker(None)
@@ -150,7 +152,7 @@ def test_a_killed_worker_is_named_even_before_it_reported_its_shard(monkeypatch,
 _DRIVER = """
 import multiprocessing as mp, os, sys, time
 from concurrent.futures import ProcessPoolExecutor
-from coadapt.experiment.worker_events import exit_with_parent
+from coadapt.runtime.worker_events import exit_with_parent
 if __name__ == "__main__":
     pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"),
                                initializer=exit_with_parent, initargs=(os.getpid(),))
@@ -187,7 +189,7 @@ def test_a_manager_that_dies_leaves_the_run_without_progress(monkeypatch, death)
     if killed while starting) costs the run its events, not the run itself."""
     from multiprocessing.managers import SyncManager
 
-    from coadapt.experiment import worker_events
+    from coadapt.runtime import worker_events
     from tests.helpers import exit_at_once
 
     if death == "as it starts":
@@ -208,7 +210,7 @@ def test_a_manager_that_dies_leaves_the_run_without_progress(monkeypatch, death)
 def test_a_failed_shards_error_names_a_file_only_where_it_has_one() -> None:
     import errno
 
-    from coadapt.experiment.engines import error_text
+    from coadapt.runtime.engines import error_text
 
     big = OSError(errno.EFBIG, "File too large", "/runs/x/checkpoints/vdn/seeds-0-1.npz")
     assert error_text(big).startswith("'/runs/x/checkpoints/vdn/seeds-0-1.npz': file too large")

@@ -1,6 +1,6 @@
 """The shipped stability ablation (docs/stability.md): one change per scenario."""
 
-from coadapt.experiment.config import paper_departures
+from coadapt.config.paper import paper_departures
 from coadapt.experiment.sweep.spec import load_sweep
 
 #: Each literal-protocol variant and the keys it changes: one idea each (episode batches also

@@ -15,14 +15,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from coadapt.cli.engine_options import make_engine
 from coadapt.errors import CoadaptError, RunFolderError
-from coadapt.experiment.checkpoints import config_fingerprint, load_shard_result
-from coadapt.experiment.engines import LocalEngine, make_engine
-from coadapt.experiment.manifest import LOCK, RunLock
-from coadapt.experiment.ray_engine import import_ray
 from coadapt.experiment.sweep import load_sweep, parse_sweep, read_index, run_sweep
 from coadapt.experiment.sweep.spec import shorten_cell_id
 from coadapt.experiment.sweep.store import INDEX_COLUMNS
+from coadapt.runtime.engines import LocalEngine
+from coadapt.runtime.ray_engine import import_ray
+from coadapt.store.checkpoints import config_fingerprint, load_shard_result
+from coadapt.store.manifest import LOCK, RunLock
 from tests.helpers import assert_refused
 
 REPO = Path(__file__).resolve().parents[2]
@@ -295,8 +296,8 @@ def test_cli_dry_run_checks_every_option_and_the_out_folder(tmp_path, monkeypatc
 
 
 def test_options_an_engine_cannot_honour_are_refused_by_the_library_too(tmp_path, tiny_sweep_file):
-    from coadapt.experiment.ray_engine import RayEngine
     from coadapt.experiment.run import run_experiment
+    from coadapt.runtime.ray_engine import RayEngine
 
     sweep = expand(tiny_sweep_file.read_text())
     with pytest.raises(CoadaptError, match="--keep-checkpoints needs --engine local"):
@@ -482,7 +483,7 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(local_run, tiny_sweep
 
 
 def test_resume_refuses_a_shard_result_of_another_config(local_run, tmp_path, tiny_sweep_file):
-    from coadapt.experiment.checkpoints import save_shard_result
+    from coadapt.store.checkpoints import save_shard_result
 
     copy = tmp_path / "copy"
     shutil.copytree(local_run, copy)
@@ -543,7 +544,7 @@ def folder_state(root: Path) -> dict[str, tuple[bytes | None, int]]:
 
 
 def test_outputs_whole_notices_a_missing_or_unreadable_output(local_run, tmp_path, tiny_sweep_file):
-    from coadapt.experiment.sweep.run import outputs_whole
+    from coadapt.experiment.sweep.runner import outputs_whole
 
     sweep = load_sweep(tiny_sweep_file)
     cell = sweep.cell("one-fail")
@@ -609,7 +610,7 @@ def test_a_refused_resume_is_one_line_and_leaves_the_folder_as_it_was(
 ):
     """A damaged or foreign shard result refuses --resume before anything is printed or
     written: the lock file keeps its bytes (the last holder's PID) and its mtime."""
-    from coadapt.experiment.checkpoints import save_shard_result
+    from coadapt.store.checkpoints import save_shard_result
 
     copy = tmp_path / "copy"
     shutil.copytree(local_run, copy)

@@ -1,6 +1,6 @@
 """The small config the learner tests share (a plain module: conftest.py holds fixtures only)."""
 
-from coadapt.experiment.config import load_config
+from coadapt.config.load import load_config
 
 
 def tiny_config(*overrides: str):

@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from coadapt.experiment.config import make_trainer
+from coadapt.config.bridge import make_trainer
+from coadapt.learn.chunk import run_chunk
 
 from .configs import tiny_config
 
@@ -44,7 +45,7 @@ def learn_run(trainer: Callable[..., Any]) -> Callable[..., tuple[Any, dict]]:
         key = (algorithm, seeds, episodes, overrides)
         if key not in runs:
             tr = trainer(algorithm, *overrides)
-            state, metrics = tr.run_chunk(tr.init_batch(list(seeds)), 0, episodes)
+            state, metrics = run_chunk(tr, tr.init_batch(list(seeds)), 0, episodes)
             runs[key] = (state, {k: np.asarray(v) for k, v in metrics.items()})
         return runs[key]
 

@@ -12,8 +12,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from coadapt.config.bridge import make_trainer
 from coadapt.env import core
-from coadapt.experiment.config import make_trainer
+from coadapt.learn.chunk import run_chunk
 from coadapt.learn.replay import replay_add
 
 from .configs import tiny_config
@@ -157,10 +158,10 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
     tr = trainer("vdn")
     s = tr.spec
     episode = 24  # before tiny_config's malfunction; (24 + 1) % k == 0: a target copy follows
-    batch_state, _ = tr.run_chunk(tr.init_batch([0]), 0, episode)
+    batch_state, _ = run_chunk(tr, tr.init_batch([0]), 0, episode)
     # A copy first: the chunk program takes over (donates) the state it is given.
     before = jax.tree_util.tree_map(lambda x: jnp.array(x[0]), batch_state)
-    after_batch, metrics = tr.run_chunk(batch_state, episode, 1)
+    after_batch, metrics = run_chunk(tr, batch_state, episode, 1)
     after = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), after_batch)
     assert (episode + 1) % s.target_every == 0
 

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coadapt.experiment.config import make_trainer
+from coadapt.config.bridge import make_trainer
+from coadapt.learn.chunk import run_chunk
 from coadapt.learn.replay import episode_replay_add, episode_replay_init, episode_replay_sample
 
 from .configs import tiny_config
@@ -83,7 +84,7 @@ def test_episode_replay_keeps_whole_episodes_and_wraps():
 
 def test_episode_sampling_unit_trains_on_padded_episodes():
     tr = make_trainer(tiny_config("learning.sample_unit='episode'"), "qmix")
-    state, m = tr.run_chunk(tr.init_batch([0]), 0, 12)
+    state, m = run_chunk(tr, tr.init_batch([0]), 0, 12)
     assert state.replay.valid.shape == (1, 300 // 25, 25)
     assert int(state.replay.size[0]) == 12
     stored = np.asarray(state.replay.valid[0]).sum(-1)
@@ -105,7 +106,7 @@ def test_polyak_target_moves_a_fraction_tau_after_every_episode():
     tr = make_trainer(tiny_config("learning.target_tau=0.25"), "vdn")
     before = tr.init_batch([0])
     old_target = _leaves(before.target_params)
-    state, _ = tr.run_chunk(before, 0, 1)
+    state, _ = run_chunk(tr, before, 0, 1)
     for t_new, t_old, p in zip(
         _leaves(state.target_params), old_target, _leaves(state.params), strict=True
     ):

@@ -5,7 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coadapt.experiment.config import load_config, make_trainer
+from coadapt.config.bridge import make_trainer
+from coadapt.config.load import load_config
+from coadapt.learn.chunk import run_chunk
 from coadapt.relations import RelationalNetwork
 
 from .configs import tiny_config
@@ -124,7 +126,7 @@ def test_epsilon_decays_linearly_and_resets_at_detection(learn_run):
 def test_keep_total_weight_rescales_the_support_network_after_the_detection():
     cfg = tiny_config("relations.keep_total_weight=true")
     tr = make_trainer(cfg, "ca-vdn")
-    _, m = tr.run_chunk(tr.init_batch([0]), 0, 35)
+    _, m = run_chunk(tr, tr.init_batch([0]), 0, 35)
     w = np.asarray(m["relation_weights"])[:, 0]
     np.testing.assert_array_equal(w[30], np.eye(4))  # untouched before the detection
     fig_1c = np.asarray(RelationalNetwork.support(4, ["agent_3"]).weights)
@@ -148,12 +150,12 @@ def test_target_network_syncs_every_k_episodes(trainer):
     start = leaf(tr.init_batch([0]).target_params)
     state = tr.init_batch([0])
     for episode in range(4):  # chunks of one episode: one compile
-        state, _ = tr.run_chunk(state, episode, 1)
+        state, _ = run_chunk(tr, state, episode, 1)
     np.testing.assert_array_equal(leaf(state.target_params), start)  # not yet
     assert not np.array_equal(leaf(state.params), start)  # but learning happened
-    state, _ = tr.run_chunk(state, 4, 1)  # episode 4 ends: (4 + 1) % 5 == 0
+    state, _ = run_chunk(tr, state, 4, 1)  # episode 4 ends: (4 + 1) % 5 == 0
     np.testing.assert_array_equal(leaf(state.target_params), leaf(state.params))
-    state, _ = tr.run_chunk(state, 5, 1)
+    state, _ = run_chunk(tr, state, 5, 1)
     assert not np.array_equal(leaf(state.target_params), leaf(state.params))
 
 
@@ -176,7 +178,7 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
     whole = ca_vdn_45
     state, parts = tr.init_batch([0, 1]), []
     for start in (0, 15, 30):  # three chunks of one length: one compile
-        state, part = tr.run_chunk(state, start, 15)
+        state, part = run_chunk(tr, state, start, 15)
         parts.append(part)
     chunked = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in whole}
     _same(whole, chunked, skip=())
@@ -249,7 +251,7 @@ def test_an_episode_that_acts_itself_equals_the_chunks(learn_run, trainer):
     tr = trainer("ca-vdn")
     state, _ = learn_run("ca-vdn", (0, 1), 45)
     alone_state, alone = jax.jit(jax.vmap(tr.episode, in_axes=(0, None)))(state, jnp.int32(45))
-    chunk_state, chunk = tr.run_chunk(jax.tree_util.tree_map(jnp.copy, state), 45, 1)
+    chunk_state, chunk = run_chunk(tr, jax.tree_util.tree_map(jnp.copy, state), 45, 1)
     for key, value in alone.items():
         np.testing.assert_array_equal(np.asarray(value), np.asarray(chunk[key])[0], key)
     leaves = zip(
@@ -277,7 +279,7 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
         ],
     )
     tr = make_trainer(cfg, "vdn")
-    _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 250)
+    _, m = run_chunk(tr, tr.init_batch([0, 1]), 0, 250)
     team = np.asarray(m["test_reward"]).sum(-1)[::10]  # (tests, seeds)
     assert np.all(team[0] < -100)
     assert np.all(team[10:].max(axis=0) >= 24 - 4)
@@ -291,11 +293,11 @@ def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algori
     others = [make_trainer(tiny_config(), "ca-vdn"), make_trainer(tiny_config(moved), "vdn")]
     program = chunk_program(vdn.spec, vdn.chunk_length)
     assert all(chunk_program(t.spec, t.chunk_length) is program for t in others)
-    state, a = vdn.run_chunk(vdn.init_batch([0, 1]), 0, 7)
+    state, a = run_chunk(vdn, vdn.init_batch([0, 1]), 0, 7)
     # The program is shared by the whole session; count only what this test adds to it.
     compiled = program._cache_size()
-    state, b = vdn.run_chunk(state, 7, 30)  # longer than the compiled 25 episodes: two calls
+    state, b = run_chunk(vdn, state, 7, 30)  # longer than the compiled 25 episodes: two calls
     assert a["train_reward"].shape[:2] == (7, 2) and b["train_reward"].shape[:2] == (30, 2)
     for other in others:
-        other.run_chunk(other.init_batch([0, 1]), 0, 3)
+        run_chunk(other, other.init_batch([0, 1]), 0, 3)
     assert program._cache_size() == compiled

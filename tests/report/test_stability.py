@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.metrics import algorithm_frame
 from coadapt.report.stability import stability_per_run, stability_summary
+from coadapt.store.metrics import algorithm_frame
 
 
 def _frame(team_by_seed, fired_at=()):

@@ -136,7 +136,7 @@ class MalfunctionTrigger:
 
     ``mode`` and ``rearm`` are static (Python strings): changing them recompiles. The other
     fields are Python numbers baked into the traced computation. The shipped defaults are
-    ``coadapt.experiment.config.TriggerConfig``'s (``make_trainer`` builds this from it).
+    ``coadapt.config.model.TriggerConfig``'s (``make_trainer`` builds this from it).
     """
 
     # The config model (``TriggerConfig``) is the home of the defaults: the sizes and the

@@ -102,7 +102,7 @@ def _jax_flag(exc: ValueError) -> tuple[str, str]:
 
 def main() -> None:
     from coadapt.cli import interrupts
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     interrupts.install()
     try:

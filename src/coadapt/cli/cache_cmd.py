@@ -15,7 +15,7 @@ cache_app = typer.Typer(
 @cache_app.command("info")
 def info() -> None:
     """Where the cache is, and how many compiled programs it holds."""
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     folder = jax_cache.cache_dir()
     if folder is None:
@@ -37,7 +37,7 @@ def info() -> None:
 @cache_app.command("clear")
 def clear() -> None:
     """Remove every compiled program from the cache (the next run compiles again)."""
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     folder = jax_cache.cache_dir()
     if folder is None:
@@ -54,7 +54,7 @@ def clear() -> None:
 
 def _unusable(folder: object) -> str:
     # JAX could not make it (a path below a file, no permission): runs go without.
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     return (
         f"{folder} is not a folder this process can use, so runs compile every time; set "

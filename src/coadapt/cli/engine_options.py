@@ -1,15 +1,22 @@
-"""The engine options shared by ``coadapt reproduce``/``train`` and ``coadapt sweep``."""
+"""The engine options shared by ``coadapt reproduce``/``train`` and ``coadapt sweep``, and the
+engine they name (:func:`make_engine`)."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
+from coadapt.defaults import CONNECT_TIMEOUT, MAX_RETRIES
+from coadapt.errors import CoadaptError
 
-__all__ = ["CONNECT_TIMEOUT", "MAX_RETRIES", "Address", "ConnectTimeout", "EngineName"]
-__all__ += ["GpusPerShard", "MaxRetries", "Retries"]
+if TYPE_CHECKING:
+    from coadapt.runtime.engines import Engine
+
+__all__ = ["CONNECT_TIMEOUT", "ENGINES", "MAX_RETRIES", "Address", "ConnectTimeout"]
+__all__ += ["EngineName", "GpusPerShard", "MaxRetries", "Retries", "make_engine"]
+
+ENGINES = ("local", "ray")
 
 EngineName = Annotated[
     str, typer.Option("--engine", help="local (processes) or ray (one Ray task per shard).")
@@ -39,3 +46,35 @@ Retries = Annotated[
         "a worker process dies (0: stop and say --resume).",
     ),
 ]
+
+
+def make_engine(
+    engine: str,
+    *,
+    workers: int | None = None,
+    address: str | None = None,
+    num_gpus: float = 0.0,
+    max_retries: int = MAX_RETRIES,
+    connect_timeout: float = CONNECT_TIMEOUT,
+) -> Engine:
+    """The engine named on the command line."""
+    # Here, not at the top: the command line imports the engines only for a command that runs.
+    from coadapt.runtime.engines import LocalEngine, check_engine_options
+    from coadapt.runtime.ray_engine import RayEngine
+
+    if engine == "local":
+        check_engine_options(num_gpus, max_retries, connect_timeout)  # RayEngine checks its own
+        if address is not None:
+            raise CoadaptError("--address needs --engine ray")
+        if num_gpus != 0:
+            raise CoadaptError("--gpus-per-shard needs --engine ray (local workers use the CPUs)")
+        return LocalEngine(workers)
+    if engine == "ray":
+        return RayEngine(
+            address,
+            workers=workers,
+            num_gpus=num_gpus,
+            max_retries=max_retries,
+            connect_timeout=connect_timeout,
+        )
+    raise CoadaptError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")

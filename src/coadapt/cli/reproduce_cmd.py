@@ -24,14 +24,14 @@ from coadapt.cli.engine_options import (
     Retries,
 )
 from coadapt.cli.paths import checked_path
+from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS
 from coadapt.errors import CoadaptError
-from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
 
 if TYPE_CHECKING:
     import pandas as pd
     from rich.console import Console
 
-    from coadapt.experiment.config import ExperimentConfig
+    from coadapt.config.model import ExperimentConfig
 
 
 def _positive(value: int | None, option: str, least: int = 1) -> None:
@@ -47,7 +47,8 @@ def preset_config(
     malfunction_at: int | None = None,
 ) -> ExperimentConfig:
     """A shipped preset with reproduce's overrides; the malfunction must fall inside training."""
-    from coadapt.experiment.config import preset_text, validate
+    from coadapt.config.load import preset_text
+    from coadapt.config.model import validate
 
     _positive(seeds, "--seeds")
     _positive(episodes, "--episodes")
@@ -133,8 +134,9 @@ def run_and_report(
 ) -> None:
     """Run ``config`` into ``out`` on the engine named (default: local processes), then print
     the summary."""
-    from coadapt.experiment.engines import check_engine_options, make_engine
+    from coadapt.cli.engine_options import make_engine
     from coadapt.experiment.run import run_experiment
+    from coadapt.runtime.engines import check_engine_options
 
     _positive(workers, "--workers")
     _positive(retries, "--retries", 0)
@@ -221,7 +223,7 @@ def evaluate(
     """
     import pandas as pd
 
-    from coadapt.experiment.evaluate import evaluate_run
+    from coadapt.evaluation.evaluate import evaluate_run
     from coadapt.report.format import format_interval
     from coadapt.report.names import agent_name, algorithm_name
 
@@ -283,8 +285,8 @@ def render(
     fps: Annotated[int, typer.Option(help="Frames per second.")] = GIF_FPS,
 ) -> None:
     """Write an animated GIF of one greedy episode of a trained policy."""
-    from coadapt.experiment.evaluate import render_episode
-    from coadapt.experiment.provenance import read_run_config
+    from coadapt.evaluation.evaluate import render_episode
+    from coadapt.store.provenance import read_run_config
 
     config = read_run_config(run_dir)
     chosen = seed if seed is not None else config.seed_list[0]

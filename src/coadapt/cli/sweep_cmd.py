@@ -55,11 +55,11 @@ def sweep_command(
     resume: bool = typer.Option(
         False, "--resume", help="Continue a sweep in --out: skip landed shards, rerun the rest."
     ),
-    workers: int = typer.Option(
-        0,
+    workers: int | None = typer.Option(
+        None,
         "--workers",
         "-w",
-        help="Processes (local) or CPUs of the local Ray instance; 0: one per core.",
+        help="Processes (local) or CPUs of the local Ray instance (default: one per core).",
     ),
     gpus_per_shard: GpusPerShard = 0.0,
     max_retries: MaxRetries = MAX_RETRIES,
@@ -83,7 +83,7 @@ def sweep_command(
     ),
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
-    from coadapt.experiment.engines import make_engine
+    from coadapt.cli.engine_options import make_engine
     from coadapt.experiment.sweep import (
         check_keep_checkpoints,
         check_out,
@@ -107,7 +107,7 @@ def sweep_command(
     # nothing (that is engine.start(), in run_sweep).
     runner = make_engine(
         engine,
-        workers=workers or None,
+        workers=workers,
         address=address,
         num_gpus=gpus_per_shard,
         max_retries=max_retries,

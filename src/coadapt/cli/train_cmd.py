@@ -62,7 +62,7 @@ def train(
 ) -> None:
     """Train any experiment config and write the same outputs as `coadapt reproduce`."""
     from coadapt.cli.reproduce_cmd import run_and_report
-    from coadapt.experiment.config import load_config
+    from coadapt.config.load import load_config
 
     if (config is None) == (preset is None):
         raise CoadaptError("give exactly one of --config FILE or --preset NAME")
@@ -78,7 +78,7 @@ def train(
 @config_app.command("show")
 def show(name: Annotated[str, typer.Argument(help="A shipped preset, e.g. paper.")]) -> None:
     """Print a shipped preset (TOML)."""
-    from coadapt.experiment.config import preset_text
+    from coadapt.config.load import preset_text
 
     typer.echo(preset_text(name), nl=False)
 
@@ -86,7 +86,7 @@ def show(name: Annotated[str, typer.Argument(help="A shipped preset, e.g. paper.
 @config_app.command("list")
 def list_presets() -> None:
     """List the shipped presets with their first comment line."""
-    from coadapt.experiment.config import preset_names, preset_text
+    from coadapt.config.load import preset_names, preset_text
 
     for name in preset_names():
         first = next(
@@ -104,7 +104,7 @@ def validate_file(
     ] = None,
 ) -> None:
     """Validate an experiment config; prints a one-line summary, or the first problem."""
-    from coadapt.experiment.config import load_config
+    from coadapt.config.load import load_config
 
     config = load_config(file, set_)
     malfunctions = ", ".join(f"{m.agent} {m.type} from {m.episode}" for m in config.malfunctions)

@@ -22,14 +22,16 @@ from typing import Any
 
 import numpy as np
 
+from coadapt.config.bridge import host_schedule
+from coadapt.config.model import ExperimentConfig
+from coadapt.config.paper import paper_departures
 from coadapt.errors import CoadaptError
-from coadapt.experiment.analysis import analyse
-from coadapt.experiment.checkpoints import existing_shards, load_checkpoint, read_meta
-from coadapt.experiment.config import ExperimentConfig, paper_departures
-from coadapt.experiment.provenance import config_text, git_revision, package_version
-from coadapt.experiment.schedule import host_schedule
-from coadapt.experiment.shards import AlgorithmResult, Results, shard_name
+from coadapt.evaluation.run_analysis import analyse
 from coadapt.io import atomic_write_text, write_parquet
+from coadapt.runtime.jobs import shard_name
+from coadapt.store.checkpoints import existing_shards, load_checkpoint, read_meta
+from coadapt.store.metrics import AlgorithmResult, Results
+from coadapt.store.provenance import config_text, git_revision, package_version
 
 #: Files and folders of a run folder that a run writes (and --force replaces).
 OUTPUT_FILES = (
@@ -49,8 +51,8 @@ FIGURE_FORMATS = ("png", "svg")
 def run_files(out: Path, config: ExperimentConfig, jobs: Sequence[Any]) -> list[Path]:
     """Every file a run of ``config`` writes into ``out`` (its manifest, for ``--force``):
     the outputs, the figures, and each job's checkpoint with its malfunction snapshots."""
-    from coadapt.experiment.checkpoints import snapshot_path
     from coadapt.report.names import algorithm_pairs
+    from coadapt.store.checkpoints import snapshot_path
 
     files = [out / name for name in OUTPUT_FILES]
     stems = ["curves-" + "-".join(pair) for pair in algorithm_pairs(config.algorithms)]

@@ -1,8 +1,11 @@
-"""``coadapt reproduce`` and ``coadapt train``: a run folder, trained as one cell of shards.
+"""A run: ``coadapt reproduce`` and ``coadapt train`` into a run folder
+(:func:`run_experiment`), and the Python API ``coadapt.train`` (:func:`train`, results in
+memory).
 
-A run is a one-cell sweep: its seed shards times its algorithms are :class:`ShardJob` s, run on
-an engine (the local one by default, Ray with ``--engine ray``), checkpointed under
-``checkpoints/``; once all have landed, :func:`~.outputs.write_outputs` writes the folder.
+A run is a one-cell sweep: its seed shards times its algorithms are :class:`ShardJob` s
+(:func:`plan_jobs`), run on an engine (the local one by default, Ray with ``--engine ray``),
+checkpointed under ``checkpoints/``; once all have landed, :func:`~.outputs.write_outputs`
+writes the folder.
 """
 
 from __future__ import annotations
@@ -10,20 +13,30 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from coadapt.config.model import ExperimentConfig, validate
 from coadapt.errors import CoadaptError
-from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.engines import Engine, LocalEngine, ShardJob, ShardOutcome, plan_jobs
-from coadapt.experiment.manifest import lock_run_folder, record, undo_created
-from coadapt.experiment.optimum import solver_note
+from coadapt.evaluation.optimum import solver_note
 from coadapt.experiment.outputs import results_from_checkpoints, run_files, write_outputs
-from coadapt.experiment.prefix import fork_order
-from coadapt.experiment.progress import ProgressDisplay, stderr_console
-from coadapt.experiment.provenance import config_text
 from coadapt.experiment.rundir import check_out_dir, effective_workers, resume_point
-from coadapt.experiment.shards import raise_failure, shard_name, shard_seeds
 from coadapt.io import atomic_write_bytes, atomic_write_text, remove_temp_files
+from coadapt.runtime.engines import Engine, LocalEngine
+from coadapt.runtime.jobs import (
+    Progress,
+    ShardJob,
+    ShardOutcome,
+    raise_failure,
+    shard_name,
+    shard_seeds,
+)
+from coadapt.runtime.prefix import fork_order
+from coadapt.runtime.progress import ProgressDisplay, stderr_console
+from coadapt.store.checkpoints import shard_checkpoint_path
+from coadapt.store.manifest import lock_run_folder, record, undo_created
+from coadapt.store.metrics import Results, merge_results
+from coadapt.store.provenance import config_text
 
 
 def run_experiment(
@@ -185,3 +198,76 @@ def _run_jobs(
     engine.run(jobs, landed, progress=display)
     for outcome in outcomes:
         raise_failure(outcome)
+
+
+def plan_jobs(
+    config_json: str,
+    shards: Sequence[Sequence[int]],
+    algorithms: Sequence[str],
+    checkpoint_root: Path | None,
+    *,
+    resume: bool,
+    return_files: bool = False,
+) -> list[ShardJob]:
+    """The jobs of a run: every seed shard times every algorithm, shard-major (the algorithms
+    of one seed shard run side by side, so comparable results land together), each with its
+    checkpoint ``<root>/<algorithm>/seeds-<a>-<b>.npz`` when ``checkpoint_root`` is given."""
+    return [
+        ShardJob(
+            shard_id=f"{algorithm}/seeds-{shard_name(tuple(shard))}",
+            config_json=config_json,
+            algorithm=algorithm,
+            seeds=tuple(shard),
+            checkpoint=(
+                str(shard_checkpoint_path(checkpoint_root, algorithm, shard))
+                if checkpoint_root is not None
+                else None
+            ),
+            resume=resume,
+            return_files=return_files,
+        )
+        for shard in shards
+        for algorithm in algorithms
+    ]
+
+
+def train(
+    config: ExperimentConfig,
+    *,
+    workers: int | None = None,
+    checkpoint_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: Progress | None = None,
+    algorithms: list[str] | None = None,
+) -> Results:
+    """Run every algorithm of ``config`` for every seed; the Python API ``coadapt.train``.
+
+    ``workers``: processes, at least 1 (default: ``config.run.workers``, 0 meaning one per core
+    on the CPU and one on an accelerator). ``checkpoint_dir``: write a checkpoint per shard after every
+    chunk; with ``resume``, continue from them.
+    """
+    if not isinstance(config, ExperimentConfig):
+        config = validate(dict(config) if isinstance(config, Mapping) else config)
+    seeds = config.seed_list
+    n_workers = effective_workers(config, workers)
+    shards = shard_seeds(seeds, n_workers)
+    config_json = json.dumps(config.model_dump(mode="json"))
+    root = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    algos = list(algorithms or config.algorithms)
+    jobs = fork_order(plan_jobs(config_json, shards, algos, root, resume=resume), n_workers)
+    outcomes: dict[str, ShardOutcome] = {}
+    start = time.perf_counter()
+    LocalEngine(n_workers, in_process=len(shards) == 1).run(
+        jobs, lambda o: outcomes.__setitem__(o.shard_id, o), progress=progress
+    )
+    for job in jobs:
+        raise_failure(outcomes[job.shard_id])
+    ordered = [
+        (job.algorithm, list(job.seeds), outcomes[job.shard_id].metrics or {})
+        for algorithm in algos
+        for job in jobs
+        if job.algorithm == algorithm
+    ]
+    results = merge_results(config, ordered)
+    results.wall_seconds = time.perf_counter() - start
+    return results

@@ -7,8 +7,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError, RunFolderError, os_error_message
-from coadapt.experiment.checkpoints import (
+from coadapt.runtime.jobs import shard_name, shard_seeds, worker_count
+from coadapt.store.checkpoints import (
     START_OVER,
     check_algorithm,
     check_fingerprint,
@@ -18,10 +20,8 @@ from coadapt.experiment.checkpoints import (
     load_checkpoint,
     read_meta,
 )
-from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.manifest import LOCK, MANIFEST, clear_run, read_manifest
-from coadapt.experiment.provenance import config_differences, read_run_config
-from coadapt.experiment.shards import shard_name, shard_seeds, worker_count
+from coadapt.store.manifest import LOCK, MANIFEST, clear_run, read_manifest
+from coadapt.store.provenance import config_differences, read_run_config
 
 
 def _is_nonempty_dir(path: Path) -> bool:
@@ -132,7 +132,7 @@ def resume_point(
                 f"the checkpoints in {str(root)!r} do not split the seeds {seeds[0]}..{seeds[-1]} "
                 "into shards of one run; use --force to start over"
             )
-    from coadapt.experiment.config import state_template
+    from coadapt.config.bridge import state_template
 
     fingerprint = config_fingerprint(config)
     done: dict[tuple[str, tuple[int, ...]], int] = {}
@@ -158,9 +158,8 @@ def resume_point(
 
 
 def effective_workers(config: ExperimentConfig, workers: int | None) -> int:
-    """What :func:`coadapt.experiment.shards.train` would use for ``workers``."""
-    if workers is not None and workers < 1:
-        raise CoadaptError(f"--workers must be at least 1, got {workers}")
+    """The worker processes of a run of ``config`` (``train``'s and ``run_experiment``'s):
+    ``workers`` (at least 1), else the config's ``run.workers`` (0: one per core)."""
     return worker_count(
-        workers if workers is not None else config.run.workers, len(config.seed_list)
+        workers if workers is not None else (config.run.workers or None), len(config.seed_list)
     )

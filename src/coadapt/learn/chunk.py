@@ -1,4 +1,5 @@
-"""The compiled chunk: episodes ``start .. start + count - 1`` of a batch of seeds, one program.
+"""The compiled chunk: episodes ``start .. start + count - 1`` of a batch of seeds, one program,
+and :func:`run_chunk`, which runs it for any number of episodes.
 
 A ``lax.scan`` over episodes of :meth:`coadapt.learn.trainer.Trainer.episode`, ``vmap``-ed
 over seeds, but for training's acting (:func:`act_batch`: on a CPU the seeds act one after
@@ -19,6 +20,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from coadapt.learn.trainer import Scenario, Trainer, TrainerSpec, TrainState
 
@@ -75,10 +77,7 @@ def _compiled_chunk(spec: TrainerSpec, length: int) -> Any:
     def chunk(
         state: TrainState, start: jax.Array, count: jax.Array, scenario: Scenario
     ) -> tuple[TrainState, dict]:
-        trainer = Trainer(
-            spec, scenario.env_params, scenario.base_weights, scenario.schedule, length
-        )
-        trainer.ca = scenario.ca
+        trainer = Trainer(spec, scenario, length)
         learn = jax.vmap(trainer.episode, in_axes=(0, None, 0))
 
         def run_episode(batch_state: TrainState, episode: jax.Array) -> tuple:
@@ -97,3 +96,35 @@ def _compiled_chunk(spec: TrainerSpec, length: int) -> Any:
         return jax.lax.scan(body, state, jnp.arange(length, dtype=jnp.int32))
 
     return jax.jit(chunk, donate_argnums=(0,))
+
+
+def run_chunk(
+    trainer: Trainer, state: TrainState, start: int, length: int
+) -> tuple[TrainState, dict]:
+    """Episodes ``start .. start+length-1`` of ``trainer`` for a batch of seeds. Metrics:
+    (length, seeds, ...) host arrays.
+
+    Runs the one compiled chunk program (``chunk_length`` episodes, the tail skipped) as
+    often as ``length`` needs. ``state`` is donated: do not reuse the argument after it.
+    """
+    program = chunk_program(trainer.spec, trainer.chunk_length)
+    scenario = trainer.scenario
+    parts: list[dict] = []
+    done = 0
+    while done < length or not parts:
+        count = min(trainer.chunk_length, length - done)
+        state, metrics = program(state, jnp.int32(start + done), jnp.int32(count), scenario)
+        # Cut on the host: a device slice would compile once per distinct length.
+        parts.append(jax.tree_util.tree_map(lambda x, c=count: np.asarray(x)[:c], metrics))
+        done += count
+    if len(parts) == 1:
+        return state, parts[0]
+    return state, jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def chunk_hlo(trainer: Trainer, state: TrainState) -> str:
+    """The optimised HLO of ``trainer``'s compiled chunk program for ``state``'s batch of
+    seeds: what a profile's op names refer to (``benchmarks/profile_ops.py``)."""
+    program = chunk_program(trainer.spec, trainer.chunk_length)
+    lowered = program.lower(state, jnp.int32(0), jnp.int32(1), trainer.scenario)
+    return str(lowered.compile().as_text())

@@ -2,9 +2,10 @@
 
 Read top to bottom: ``rollout`` (acting, epsilon-greedy), ``td_loss`` (eq. 1 with the team
 reward of eq. 2), ``act`` and ``episode`` (one pass of Algorithm 1's outer loop plus the greedy
-test, the malfunction schedule and the trigger), and ``run_chunk`` (a ``lax.scan`` over
-episodes, ``vmap``-ed over seeds; on a CPU the seeds act one after another, see
-:func:`coadapt.learn.chunk.act_batch`). Algorithms differ only by mixer and relational network.
+test, the malfunction schedule and the trigger); :func:`coadapt.learn.chunk.run_chunk` runs
+them (a ``lax.scan`` over episodes, ``vmap``-ed over seeds; on a CPU the seeds act one after
+another, see :func:`coadapt.learn.chunk.act_batch`). Algorithms differ only by mixer and
+relational network.
 
 Each part of an episode runs in a named scope (``acting``, ``replay_add``, ``update`` with
 ``replay_sample``, ``td_loss`` and ``adam``, ``target_sync``, ``greedy_test``): XLA's op
@@ -13,7 +14,7 @@ metadata carries them, so a profile (``benchmarks/profile_ops.py``) attributes e
 Everything is a pure function of ``(config, seed)``: the key of episode ``e`` is
 ``fold_in(seed_key, e)``, so splitting the scan into chunks never changes a result.
 
-The compiled chunk program that ``run_chunk`` runs is built in :mod:`coadapt.learn.chunk`.
+The compiled chunk program, and ``run_chunk`` that runs it, live in :mod:`coadapt.learn.chunk`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
@@ -118,24 +118,20 @@ class TrainerSpec:
 class Trainer:
     """Builds the pure functions of Algorithm 1 for one algorithm and one scenario.
 
-    Config-free: ``spec`` holds the hyperparameters (named as the config keys are), and the
-    environment, the base relational network and the malfunction schedule come as data.
-    ``coadapt.experiment.config.make_trainer`` builds one from an experiment config.
+    Config-free: ``spec`` holds the hyperparameters (named as the config keys are), and
+    ``scenario`` the environment, the base relational network, the malfunction schedule and
+    whether CA is on, as data. ``coadapt.config.bridge.make_trainer`` builds one from an
+    experiment config.
     """
 
-    def __init__(
-        self,
-        spec: TrainerSpec,
-        env_params: core.EnvParams,
-        base_weights: jax.Array | np.ndarray,
-        schedule: Schedule,
-        chunk_length: int = 500,
-    ):
+    def __init__(self, spec: TrainerSpec, scenario: Scenario, chunk_length: int = 500):
         self.spec = s = spec
-        self.env_params = env_params
-        #: Whether the relational network switches to support on a firing (a Python bool, or
-        #: a traced one inside the compiled chunk, where it is data).
-        self.ca: bool | jax.Array = s.ca
+        #: The data of the run (the arguments of the compiled chunk, traced inside it).
+        self.scenario = scenario
+        self.env_params = scenario.env_params
+        #: Whether the relational network switches to support on a firing: data, so a base
+        #: algorithm and its CA- variant share one compiled chunk.
+        self.ca = scenario.ca
         self.networks = AgentNetworks(
             s.n_agents, s.obs_dim, rules.N_ACTIONS, s.hidden, s.share_parameters
         )
@@ -144,8 +140,8 @@ class Trainer:
         if s.grad_clip_norm is not None:
             self.optimizer = optax.chain(clip_by_global_norm(s.grad_clip_norm), self.optimizer)
         self.trigger = s.trigger
-        self.base_weights = jnp.asarray(base_weights, jnp.float32)
-        self.schedule = schedule
+        self.base_weights = scenario.base_weights
+        self.schedule = scenario.schedule
         if isinstance(chunk_length, bool) or not isinstance(chunk_length, int) or chunk_length < 1:
             raise ValueError(f"chunk_length must be an integer >= 1, got {chunk_length!r}")
         self.chunk_length = chunk_length
@@ -412,43 +408,3 @@ class Trainer:
             "relation_weights": weights_used,
         }
         return state, metrics
-
-    def scenario(self) -> Scenario:
-        return Scenario(
-            env_params=self.env_params,
-            base_weights=self.base_weights,
-            schedule=self.schedule,
-            ca=jnp.asarray(self.spec.ca, bool),
-        )
-
-    def run_chunk(self, state: TrainState, start: int, length: int) -> tuple[TrainState, dict]:
-        """Episodes ``start .. start+length-1`` for a batch of seeds. Metrics: (length, seeds, ...)
-        host arrays.
-
-        Runs the one compiled chunk program (``chunk_length`` episodes, the tail skipped) as
-        often as ``length`` needs. ``state`` is donated: do not reuse the argument after it.
-        """
-        from coadapt.learn.chunk import chunk_program  # it builds on this module
-
-        program = chunk_program(self.spec, self.chunk_length)
-        scenario = self.scenario()
-        parts: list[dict] = []
-        done = 0
-        while done < length or not parts:
-            count = min(self.chunk_length, length - done)
-            state, metrics = program(state, jnp.int32(start + done), jnp.int32(count), scenario)
-            # Cut on the host: a device slice would compile once per distinct length.
-            parts.append(jax.tree_util.tree_map(lambda x, c=count: np.asarray(x)[:c], metrics))
-            done += count
-        if len(parts) == 1:
-            return state, parts[0]
-        return state, jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
-
-    def chunk_hlo(self, state: TrainState) -> str:
-        """The optimised HLO of the compiled chunk program for ``state``'s batch of seeds:
-        what a profile's op names refer to (``benchmarks/profile_ops.py``)."""
-        from coadapt.learn.chunk import chunk_program
-
-        program = chunk_program(self.spec, self.chunk_length)
-        lowered = program.lower(state, jnp.int32(0), jnp.int32(1), self.scenario())
-        return str(lowered.compile().as_text())

@@ -1,6 +1,6 @@
 """A run's analysis as plain frames, saved once beside ``table.csv`` as ``analysis.json``.
 
-:mod:`coadapt.experiment.analysis` computes it when a run's outputs are written (Table I, the
+:mod:`coadapt.evaluation.run_analysis` computes it when a run's outputs are written (Table I, the
 per-run scores, the schedule-aware detections, recovery, the robust statistics, the exact
 optimum and the verdicts); the run report, the sweep report and the CLI summary only read it,
 so their numbers agree.

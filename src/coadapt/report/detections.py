@@ -2,7 +2,7 @@
 
 A detections frame has the columns :data:`DETECTION_COLUMNS`, one row per firing. It is built
 (schedule-aware, by ``coadapt.adapt.trigger.detection_events``) in
-:mod:`coadapt.experiment.analysis`; ``delay`` counts the episodes from the scheduled
+:mod:`coadapt.evaluation.run_analysis`; ``delay`` counts the episodes from the scheduled
 malfunction that a detection is attributed to, not from the run's first malfunction.
 """
 

@@ -6,7 +6,7 @@ Table I (paper, "Results & Discussion") gives each agent's average greedy test r
 set of algorithms; :func:`paper_table_one` holds the published values for comparison.
 
 The metrics DataFrame is long: one row per ``(algorithm, seed, episode, agent)``, with the
-columns listed in :data:`coadapt.experiment.metrics.COLUMNS`; ``test_reward`` is NaN outside test episodes.
+columns listed in :data:`coadapt.store.metrics.COLUMNS`; ``test_reward`` is NaN outside test episodes.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ names its follow-up in "Conclusion and Future Work": more complex environments, 
 with different malfunctions, other algorithms. A sweep file describes such a study:
 
 * ``[sweep]``: ``name``, ``description``, ``seeds_per_shard``;
-* ``[base]``: a partial :class:`~coadapt.experiment.config.ExperimentConfig`, optionally on top
+* ``[base]``: a partial :class:`~coadapt.config.model.ExperimentConfig`, optionally on top
   of a shipped preset (``preset = "paper"``) or a config file (``file = "my.toml"``);
 * ``[grid]``: dotted config keys mapped to lists of values (their cartesian product);
   ``algorithms`` lists the algorithms run in every cell;
@@ -17,18 +17,18 @@ failing at ``episode + i * stagger``).
 
 A *cell* is one scenario-and-grid point: one output folder in the format of ``coadapt
 reproduce``, holding all its algorithms. A *shard* is one algorithm of one cell with a batch of
-seeds, trained by the vmapped :func:`~coadapt.experiment.shards.run_shard`. Each landed shard
+seeds, trained by the vmapped :func:`~coadapt.runtime.worker.run_shard`. Each landed shard
 is stored atomically (:mod:`.store`) as ``DIR/<cell>/shards/<algorithm>-seeds-<a>-<b>.npz``; the index
 (``index.json``, ``index.csv``) is rewritten after every landing, and a cell's outputs are
 written once all of its shards have landed. The shard files are the source of truth on
 ``--resume``: a shard whose file exists (and matches) is never rerun, every other one is.
 
 Modules: :mod:`.spec` (the file, its cells and shards), :mod:`.keys` (dotted keys and the
-``malfunction.*`` shorthands), :mod:`.store` (shard results and the index), :mod:`.run`
+``malfunction.*`` shorthands), :mod:`.store` (shard results and the index), :mod:`.runner`
 (running it on an engine); its report is :mod:`coadapt.pages.sweep_report`.
 """
 
-from coadapt.experiment.sweep.run import (
+from coadapt.experiment.sweep.runner import (
     SweepSummary,
     check_keep_checkpoints,
     check_out,

@@ -14,14 +14,9 @@ from typing import Any
 from pydantic import BaseModel
 
 from coadapt.agents import agent_index
+from coadapt.config.load import load_toml, preset_text
+from coadapt.config.model import ExperimentConfig, MalfunctionSpec, validate
 from coadapt.errors import CoadaptError
-from coadapt.experiment.config import (
-    ExperimentConfig,
-    MalfunctionSpec,
-    load_toml,
-    preset_text,
-    validate,
-)
 
 #: Keys of ``[base]`` that choose what the base config starts from.
 BASE_SOURCES = ("preset", "file")

@@ -12,9 +12,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import config_fingerprint
-from coadapt.experiment.config import ExperimentConfig, algorithm_parts
 from coadapt.experiment.sweep.keys import (
     BASE_SOURCES,
     base_data,
@@ -23,6 +22,8 @@ from coadapt.experiment.sweep.keys import (
     flatten,
     slug,
 )
+from coadapt.learn.algorithms import algorithm_parts
+from coadapt.store.checkpoints import config_fingerprint
 
 #: The tables a sweep file may have.
 SWEEP_TABLES = ("sweep", "base", "grid", "scenarios")

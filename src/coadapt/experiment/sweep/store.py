@@ -15,10 +15,10 @@ import numpy as np
 from pydantic import BaseModel, ValidationError, field_validator
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import config_fingerprint, load_shard_result
-from coadapt.experiment.shards import AlgorithmResult, Results
 from coadapt.experiment.sweep.spec import Cell, Shard, Sweep
 from coadapt.io import atomic_write_bytes
+from coadapt.store.checkpoints import config_fingerprint, load_shard_result
+from coadapt.store.metrics import AlgorithmResult, Results
 
 #: Files at the sweep root.
 INDEX_JSON = "index.json"

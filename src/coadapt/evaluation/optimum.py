@@ -11,9 +11,9 @@ from functools import lru_cache
 from pathlib import Path
 
 from coadapt.agents import agent_label
+from coadapt.config.bridge import host_schedule
+from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
-from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.schedule import host_schedule
 from coadapt.io import atomic_write_text
 
 #: The exact optimum's budget in a run (both instances together): expanded states, seconds.

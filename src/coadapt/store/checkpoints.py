@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
-from coadapt.experiment.config import ExperimentConfig
 from coadapt.io import write_npz_with_meta
 
 _SHARD_FILE = re.compile(r"^seeds-(\d+)-(\d+)\.npz$")

@@ -15,14 +15,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from coadapt.agents import agent_index, agent_label
+from coadapt.config.bridge import host_schedule
+from coadapt.config.model import ExperimentConfig
+from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS, MAX_EVALUATION_EPISODES
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import config_fingerprint
-from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS, MAX_EVALUATION_EPISODES
-from coadapt.experiment.policies import Policy, load_policies, read_policy_file
-from coadapt.experiment.provenance import read_run_config
-from coadapt.experiment.schedule import host_schedule
+from coadapt.evaluation.policies import Policy, load_policies, read_policy_file
 from coadapt.io import write_gif
+from coadapt.store.checkpoints import config_fingerprint
+from coadapt.store.provenance import read_run_config
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -36,7 +36,7 @@ def _evaluation_env(config: ExperimentConfig, algorithm: str, episodes_done: int
     """The trainer and the environment as it is at the last episode the policy trained."""
     import jax.numpy as jnp
 
-    from coadapt.experiment.config import make_trainer
+    from coadapt.config.bridge import make_trainer
 
     trainer = make_trainer(config, algorithm)
     n = trainer.spec.n_agents
@@ -57,8 +57,8 @@ def _greedy_episodes(config: ExperimentConfig, algorithm: str) -> Any:
     one compilation serves them all, and ``evaluate`` and ``render`` share it."""
     import jax
 
+    from coadapt.config.bridge import make_trainer
     from coadapt.env.rollout import rollout
-    from coadapt.experiment.config import make_trainer
 
     key = config_fingerprint(config)
     if key not in _EVALUATORS:

@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from multiprocessing.managers import SyncManager
 from typing import Any
 
-from coadapt.experiment.shards import Progress
+from coadapt.runtime.jobs import Progress
 
 
 def exit_with_parent(parent: int) -> None:

@@ -13,9 +13,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from coadapt.config.load import load_toml
+from coadapt.config.model import ExperimentConfig, validate
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import config_fingerprint
-from coadapt.experiment.config import ExperimentConfig, load_toml, validate
+from coadapt.store.checkpoints import config_fingerprint
 
 
 def package_version() -> str:

@@ -25,14 +25,14 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import (
+from coadapt.store.checkpoints import (
     read_meta,
     save_checkpoint,
     save_params_snapshot,
     snapshot_path,
 )
-from coadapt.experiment.config import ExperimentConfig
 
 #: The ``meta`` key of a fork: the base algorithm whose prefix it is.
 FORKED_FROM = "forked_from"

@@ -8,7 +8,7 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
-from coadapt.experiment.config import ExperimentConfig
+from coadapt.config.model import ExperimentConfig
 
 if TYPE_CHECKING:
     from rich.console import Console

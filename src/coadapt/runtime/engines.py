@@ -1,20 +1,23 @@
 """Where a sweep's shards run: local processes, or Ray tasks on a cluster.
 
 An engine takes :class:`ShardJob` s and hands each :class:`ShardOutcome` to a callback in the
-driver as it finishes; the driver (``sweep.run.run_sweep`` or ``run.run_experiment``) alone
-writes results.
+driver as it finishes; the driver (``experiment.sweep.runner.run_sweep`` or
+``experiment.run.run_experiment``) alone writes results.
 
 Both ``coadapt reproduce`` (a run folder: one cell, see ``experiment.run``) and ``coadapt
 sweep`` run their shards through an engine:
 
 * :class:`LocalEngine`: one spawned process per core, each with single-threaded XLA (the
-  fastest way to run these small batched products on a CPU, see ``shards.SINGLE_THREAD_XLA``),
+  fastest way to run these small batched products on a CPU, see ``jobs.SINGLE_THREAD_XLA``),
   or the driver's own process for a single worker. The workers share the driver's disk, so an
   interrupted shard resumes from its last chunk; their chunk events reach ``progress``.
-* :class:`RayEngine`: one Ray task per shard (``num_cpus=1``, ``num_gpus`` configurable),
+* :class:`~coadapt.runtime.ray_engine.RayEngine`: one Ray task per shard (``num_cpus=1``, ``num_gpus`` configurable),
   retried by Ray when its worker dies (``max_retries``). The task returns the shard's arrays
   (and, with ``ShardJob.return_files``, its checkpoint files) to the driver, so cluster nodes
   need no shared disk.
+
+This module imports no JAX: a spawned worker unpickles its task from here, and
+:func:`execute_shard` sets the worker's XLA flags before it imports the shard worker.
 """
 
 from __future__ import annotations
@@ -34,90 +37,19 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
-
 from coadapt.errors import CoadaptError, ShardFailed, os_error_message
-from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
-from coadapt.experiment.shards import SINGLE_THREAD_XLA, Progress, worker_count
-from coadapt.experiment.worker_events import exit_with_parent, progress_queue, reporter
-
-ENGINES = ("local", "ray")
-
-
-@dataclass(frozen=True)
-class ShardJob:
-    """What a worker needs to train one shard; small and picklable."""
-
-    shard_id: str
-    config_json: str
-    algorithm: str
-    seeds: tuple[int, ...]
-    checkpoint: str | None = None
-    #: Set XLA_FLAGS to single-threaded CPU XLA in the worker before it imports JAX.
-    single_thread_xla: bool = True
-    #: Continue from ``checkpoint`` if it exists (else it is overwritten).
-    resume: bool = True
-    #: Checkpoint in a temporary folder of the worker and return the files (by name) in the
-    #: outcome: for engines whose workers do not share the driver's disk.
-    return_files: bool = False
-
-
-@dataclass
-class ShardOutcome:
-    shard_id: str
-    metrics: dict[str, np.ndarray] | None
-    seconds: float
-    host: str
-    pid: int
-    error: str | None = None
-    #: CPU time of the worker process for the shard (all its threads): unlike ``seconds`` it
-    #: does not grow when other processes compete for the cores.
-    cpu_seconds: float = 0.0
-    #: The checkpoint files of a ``return_files`` job: file name -> bytes.
-    files: dict[str, bytes] = dataclasses.field(default_factory=dict)
-    #: The exception of a shard that failed in a local worker (re-raised by ``shards.train``).
-    exception: BaseException | None = None
-
-
-OnResult = Callable[[ShardOutcome], None]
-
-
-def plan_jobs(
-    config_json: str,
-    shards: Sequence[Sequence[int]],
-    algorithms: Sequence[str],
-    checkpoint_root: Path | None,
-    *,
-    resume: bool,
-    return_files: bool = False,
-) -> list[ShardJob]:
-    """The jobs of a run: every seed shard times every algorithm, shard-major (the algorithms
-    of one seed shard run side by side, so comparable results land together), each with its
-    checkpoint ``<root>/<algorithm>/seeds-<a>-<b>.npz`` when ``checkpoint_root`` is given."""
-    from coadapt.experiment.checkpoints import shard_checkpoint_path
-    from coadapt.experiment.shards import shard_name
-
-    return [
-        ShardJob(
-            shard_id=f"{algorithm}/seeds-{shard_name(tuple(shard))}",
-            config_json=config_json,
-            algorithm=algorithm,
-            seeds=tuple(shard),
-            checkpoint=(
-                str(shard_checkpoint_path(checkpoint_root, algorithm, shard))
-                if checkpoint_root is not None
-                else None
-            ),
-            resume=resume,
-            return_files=return_files,
-        )
-        for shard in shards
-        for algorithm in algorithms
-    ]
+from coadapt.runtime import jax_cache
+from coadapt.runtime.jobs import (
+    SINGLE_THREAD_XLA,
+    OnResult,
+    Progress,
+    ShardJob,
+    ShardOutcome,
+    worker_count,
+)
+from coadapt.runtime.worker_events import exit_with_parent, progress_queue, reporter
 
 
 class Engine(Protocol):
@@ -147,7 +79,9 @@ def execute_shard(
 ) -> ShardOutcome:
     """Train one shard in this process (a spawned worker or a Ray worker) and time it."""
     _prepare_worker_env(job.single_thread_xla)
-    from coadapt.experiment.shards import run_shard
+    jax_cache.enable()  # before JAX is imported, as are the XLA flags
+    # The worker entry point: the shard worker imports JAX, so only now that the flags are set.
+    from coadapt.runtime.worker import run_shard
 
     start = time.perf_counter()
     cpu_start = time.process_time()
@@ -230,10 +164,10 @@ class LocalEngine:
     def __init__(
         self, workers: int | None = None, *, in_process: bool = False, retries: int = 0
     ) -> None:
-        worker_count(workers, 1)  # refuses a negative count
+        worker_count(workers, 1)  # the one rule of --workers
         if retries < 0:
             raise CoadaptError(f"--retries must be 0 or more, got {retries}")
-        self.workers = workers or None
+        self.workers = workers
         self.in_process = in_process
         self.retries = retries
 
@@ -435,33 +369,3 @@ def check_engine_options(num_gpus: float, max_retries: int, connect_timeout: flo
         )
     if max_retries < 0:
         raise CoadaptError(f"--max-retries must be >= 0, got {max_retries}")
-
-
-def make_engine(
-    engine: str,
-    *,
-    workers: int | None = None,
-    address: str | None = None,
-    num_gpus: float = 0.0,
-    max_retries: int = MAX_RETRIES,
-    connect_timeout: float = CONNECT_TIMEOUT,
-) -> Engine:
-    """The engine named on the command line."""
-    if engine == "local":
-        check_engine_options(num_gpus, max_retries, connect_timeout)  # RayEngine checks its own
-        if address is not None:
-            raise CoadaptError("--address needs --engine ray")
-        if num_gpus != 0:
-            raise CoadaptError("--gpus-per-shard needs --engine ray (local workers use the CPUs)")
-        return LocalEngine(workers)
-    if engine == "ray":
-        from coadapt.experiment.ray_engine import RayEngine
-
-        return RayEngine(
-            address,
-            workers=workers,
-            num_gpus=num_gpus,
-            max_retries=max_retries,
-            connect_timeout=connect_timeout,
-        )
-    raise CoadaptError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")

@@ -10,8 +10,13 @@ from typing import Any
 
 import numpy as np
 
+from coadapt.config.bridge import host_schedule, state_template
+from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import (
+from coadapt.io import folder_holder
+from coadapt.learn.chunk import run_chunk
+from coadapt.runtime.jobs import shard_name
+from coadapt.store.checkpoints import (
     check_algorithm,
     check_fingerprint,
     check_leaves,
@@ -22,11 +27,7 @@ from coadapt.experiment.checkpoints import (
     metrics_chunk_owner,
     snapshot_path,
 )
-from coadapt.experiment.config import ExperimentConfig, state_template
-from coadapt.experiment.provenance import read_run_config
-from coadapt.experiment.schedule import host_schedule
-from coadapt.experiment.shards import shard_name
-from coadapt.io import folder_holder
+from coadapt.store.provenance import read_run_config
 
 
 @dataclass
@@ -96,14 +97,14 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
 
 def _retrain_params(config: ExperimentConfig, algorithm: str, seeds: list[int], until: int) -> Any:
     """Train one shard from scratch to episode ``until`` (chunked like shards.run_shard)."""
-    from coadapt.experiment.config import make_trainer
+    from coadapt.config.bridge import make_trainer
 
     trainer = make_trainer(config, algorithm)
     state = trainer.init_batch(seeds)
     done = 0
     while done < until:
         length = min(config.run.chunk_episodes, until - done)
-        state, _ = trainer.run_chunk(state, done, length)
+        state, _ = run_chunk(trainer, state, done, length)
         done += length
     return state.params
 

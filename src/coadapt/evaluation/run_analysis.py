@@ -13,10 +13,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from coadapt.config.bridge import host_schedule
+from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
-from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.optimum import optimal_returns, unknown_optimum
-from coadapt.experiment.schedule import host_schedule
+from coadapt.evaluation.optimum import optimal_returns, unknown_optimum
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -131,7 +131,7 @@ def objectives(
     """
     import pandas as pd
 
-    from coadapt.experiment.optimum import weighted_optimum
+    from coadapt.evaluation.optimum import weighted_optimum
     from coadapt.report.tables import agent_labels
 
     labels = agent_labels(metrics)

@@ -17,17 +17,10 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from coadapt.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 from coadapt.errors import CoadaptError
-from coadapt.experiment.defaults import CONNECT_TIMEOUT, MAX_RETRIES
-from coadapt.experiment.engines import (
-    OnResult,
-    ShardJob,
-    ShardOutcome,
-    check_engine_options,
-    error_text,
-    execute_shard,
-)
-from coadapt.experiment.shards import Progress
+from coadapt.runtime.engines import check_engine_options, error_text, execute_shard
+from coadapt.runtime.jobs import OnResult, Progress, ShardJob, ShardOutcome, check_workers
 
 
 def import_ray() -> Any:
@@ -139,10 +132,9 @@ class RayEngine:
         task: Callable[[ShardJob], ShardOutcome] | None = None,
     ):
         check_engine_options(num_gpus, max_retries, connect_timeout)
-        if workers is not None and workers < 0:
-            raise CoadaptError(f"--workers must be 0 (all CPUs) or more, got {workers}")
+        check_workers(workers)
         self.address = address or None
-        self.workers = workers or None
+        self.workers = workers
         self.num_gpus = float(num_gpus)
         self.max_retries = int(max_retries)
         self.connect_timeout = float(connect_timeout)

@@ -1,14 +1,51 @@
-"""Results as the long-format table of ``metrics.parquet``: one row per
-(algorithm, seed, episode, agent)."""
+"""A run's metrics: in memory (:class:`Results`: arrays per algorithm, shaped (episodes, seeds,
+...)) and as the long-format table of ``metrics.parquet``, one row per (algorithm, seed,
+episode, agent)."""
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
 from coadapt.agents import agent_ids, agent_label
+from coadapt.config.model import ExperimentConfig
+
+
+@dataclass
+class AlgorithmResult:
+    """Per-episode metrics of one algorithm: arrays shaped (episodes, seeds, ...)."""
+
+    algorithm: str
+    seeds: list[int]
+    metrics: dict[str, np.ndarray]
+
+
+@dataclass
+class Results:
+    config: ExperimentConfig
+    algorithms: dict[str, AlgorithmResult] = field(default_factory=dict)
+    wall_seconds: float = 0.0
+
+    def to_frame(self) -> pd.DataFrame:
+        return results_frame(self)
+
+
+def merge_results(
+    config: ExperimentConfig, parts: list[tuple[str, list[int], dict[str, np.ndarray]]]
+) -> Results:
+    """``(algorithm, seeds, metrics)`` of every shard as one :class:`Results`, seed order kept
+    as given (metrics are ``(episodes, seeds, ...)``, joined on the seed axis)."""
+    results = Results(config=config)
+    for algorithm in dict.fromkeys(a for a, _, _ in parts):
+        mine = [(s, m) for a, s, m in parts if a == algorithm]
+        merged = {k: np.concatenate([m[k] for _, m in mine], axis=1) for k in mine[0][1]}
+        results.algorithms[algorithm] = AlgorithmResult(
+            algorithm, [seed for s, _ in mine for seed in s], merged
+        )
+    return results
+
 
 COLUMNS = [
     "algorithm",
@@ -76,6 +113,6 @@ def algorithm_frame(
     return frame[COLUMNS]
 
 
-def results_frame(results: Any) -> pd.DataFrame:
+def results_frame(results: Results) -> pd.DataFrame:
     frames = [algorithm_frame(a, r.seeds, r.metrics) for a, r in results.algorithms.items()]
     return pd.concat(frames, ignore_index=True)

@@ -1,6 +1,6 @@
 """Defaults shared by the Python API and the command line, in one place (no imports).
 
-The config's own defaults live in :mod:`coadapt.experiment.config`, the model itself.
+The config's own defaults live in :mod:`coadapt.config.model`, the model itself.
 """
 
 #: Seconds to wait for a Ray cluster's port before giving up.

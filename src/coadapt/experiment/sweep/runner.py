@@ -11,16 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from coadapt.errors import CoadaptError
-from coadapt.experiment.checkpoints import (
-    check_fingerprint,
-    load_shard_result,
-    remove_checkpoint,
-    save_shard_result,
-)
-from coadapt.experiment.manifest import lock_run_folder, undo_created
-from coadapt.experiment.prefix import fork_order
 from coadapt.experiment.rundir import FolderKind, guard_out_dir
-from coadapt.experiment.shards import worker_count
 from coadapt.experiment.sweep.spec import Cell, Sweep
 from coadapt.experiment.sweep.store import (
     INDEX_JSON,
@@ -33,9 +24,18 @@ from coadapt.experiment.sweep.store import (
 )
 from coadapt.io import atomic_write_bytes, remove_temp_files
 from coadapt.pages.html import check_report_file
+from coadapt.runtime.jobs import worker_count
+from coadapt.runtime.prefix import fork_order
+from coadapt.store.checkpoints import (
+    check_fingerprint,
+    load_shard_result,
+    remove_checkpoint,
+    save_shard_result,
+)
+from coadapt.store.manifest import lock_run_folder, undo_created
 
 if TYPE_CHECKING:
-    from coadapt.experiment.engines import Engine
+    from coadapt.runtime.engines import Engine
 
 
 Progress = Callable[[dict[str, Any]], None]
@@ -138,8 +138,8 @@ def outputs_whole(folder: Path, cell: Cell) -> bool:
     import pyarrow.parquet as pq
 
     from coadapt.experiment.outputs import run_files
-    from coadapt.experiment.provenance import read_run_config
     from coadapt.report.analysis import read_analysis
+    from coadapt.store.provenance import read_run_config
 
     # evaluation.csv is `coadapt evaluate`'s, never written with the cell.
     expected = [p for p in run_files(folder, cell.config, []) if p.name != "evaluation.csv"]
@@ -188,9 +188,9 @@ def run_sweep(
     cell's shards have all landed, its outputs are written. ``keep_checkpoints`` keeps each
     shard's final training state (``<cell>/checkpoints/``, engines that share the disk) for
     ``coadapt evaluate`` and ``render``. The folder is locked for the whole sweep, as a run
-    folder is (:mod:`~coadapt.experiment.manifest`): a second writer is refused.
+    folder is (:mod:`~coadapt.store.manifest`): a second writer is refused.
     """
-    from coadapt.experiment.engines import ShardJob, ShardOutcome
+    from coadapt.runtime.jobs import ShardJob, ShardOutcome
 
     root = Path(out)
     check_keep_checkpoints(engine, keep_checkpoints)

@@ -120,7 +120,7 @@ def _run_folders(listed: set[str]) -> set[str]:
 def _owned(out: Path, path: Path, own: set[str]) -> bool:
     """Whether ``path`` is listed, or is a chunk-metrics file of a listed checkpoint (their
     starts depend on where runs were cut and resumed, so the manifest lists the checkpoint)."""
-    from coadapt.experiment.checkpoints import metrics_chunk_owner
+    from coadapt.store.checkpoints import metrics_chunk_owner
 
     if path.relative_to(out).as_posix() in own:
         return True

@@ -1,0 +1,313 @@
+"""Typed, validated experiment configs (TOML on disk, pydantic in memory): the model, its
+checks across sections, and :func:`validate`, the one validation.
+
+Every default is the paper's where the paper gives one (section "Models and Hyperparameters");
+the choices the paper leaves open are marked "not in the paper" and documented in
+docs/configuration.md.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Literal
+
+import tomli_w
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from coadapt import relations
+from coadapt.env.core import agent_index, parse_malfunction
+from coadapt.env.layouts import default_max_steps, get_layout
+from coadapt.errors import CoadaptError, ConfigError
+from coadapt.learn.algorithms import ALGORITHMS
+from coadapt.sections import Section, format_error
+
+#: Bounds that keep every count a small int32 on the device (and a run's arrays in memory).
+MAX_SEEDS = 10_000
+MAX_SEED = 2**31 - 1 - MAX_SEEDS
+MAX_EPISODES = 100_000_000
+
+
+class EnvConfig(Section):
+    layout: str = "paper"
+    max_steps: int | None = Field(default=None, ge=1, le=10_000)
+    resource_reward: float = 10.0
+    step_penalty: float = Field(default=1.0, ge=0.0)
+
+
+class MalfunctionSpec(Section):
+    agent: str = "agent_3"
+    type: str = "immobile"
+    episode: int = Field(default=5000, ge=0)
+
+    @field_validator("type")
+    @classmethod
+    def _known_type(cls, value: str) -> str:
+        parse_malfunction(value)
+        return value
+
+
+class NetworkConfig(Section):
+    hidden: tuple[int, ...] = (128, 128)
+    share_parameters: bool = False  # not in the paper: it uses a separate MLP per agent
+
+    @field_validator("hidden")
+    @classmethod
+    def _positive(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if any(h < 1 or h > 65_536 for h in value):
+            raise ValueError("every hidden layer needs 1 to 65536 units")
+        return value
+
+
+class MixerConfig(Section):
+    """QMIX's hypernetwork sizes (Rashid et al. 2018 defaults); unused by IQL and VDN."""
+
+    embed_dim: int = Field(default=32, ge=1)
+    hypernet_hidden: int = Field(default=64, ge=1)
+
+
+class LearningConfig(Section):
+    lr: float = Field(default=1e-3, gt=0.0)
+    # Not in the paper, which names Adam and its lr only. 3.0, not Adam's customary 1e-8, keeps
+    # the learners from forgetting the optimum (docs/stability.md); `paper-literal` uses 1e-8.
+    adam_eps: float = Field(default=3.0, gt=0.0)
+    gamma: float = Field(default=0.99, ge=0.0, le=1.0)
+    batch_size: int = Field(default=32, ge=1, le=1_000_000)
+    updates_per_episode: int = Field(default=10, ge=0, le=100_000)
+    buffer_size: int = Field(default=50_000, ge=1, le=100_000_000)
+    target_update_every: int = Field(default=200, ge=1, le=MAX_EPISODES)  # episodes (paper's k)
+    double_q: bool = False
+    # Not in the paper (it says "the squared TD-error"); see docs/stability.md.
+    loss: Literal["squared", "huber"] = "squared"
+    huber_delta: float = Field(default=1.0, gt=0.0)
+    grad_clip_norm: float | None = Field(default=None, gt=0.0)  # None: no clipping
+    # 0: the paper's hard copy every k episodes; > 0: a Polyak update after every episode.
+    target_tau: float = Field(default=0.0, ge=0.0, le=1.0)
+    truncation: Literal["bootstrap", "terminal"] = "bootstrap"
+    # "transition": b transitions per update (the paper); "episode": b whole episodes, the
+    # loss averaged over their valid steps (EPyMARL).
+    sample_unit: Literal["transition", "episode"] = "transition"
+
+
+class ExplorationConfig(Section):
+    """Linear epsilon decay per episode; the paper gives only "linearly decreasing"."""
+
+    eps_start: float = Field(default=1.0, ge=0.0, le=1.0)
+    eps_end: float = Field(default=0.05, ge=0.0, le=1.0)
+    decay_episodes: int = Field(default=1500, ge=1)
+    # "episodes" (ours) or "steps": EPyMARL counts its schedule in environment steps.
+    unit: Literal["episodes", "steps"] = "episodes"
+    decay_steps: int = Field(default=50_000, ge=1)
+
+
+class TriggerConfig(Section):
+    """The malfunction trigger (``coadapt.adapt.MalfunctionTrigger``); the one home of its
+    defaults. Wider than a 50/200 detector, which raised a false alarm on
+    learning noise in a pilot (2 seeds, VDN, malfunction at 2,000; docs/adaptation.md)."""
+
+    mode: Literal["detect", "oracle", "off"] = "detect"
+    window: int = Field(default=100, ge=1)
+    reference_window: int = Field(default=300, ge=2)
+    threshold: float = Field(default=12.0, ge=0.0)
+    z: float = Field(default=4.0, ge=0.0)
+    name_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
+    # Episodes after epsilon reaches its floor before the trigger arms ("after converging").
+    settle_episodes: int = Field(default=500, ge=0)
+    # Not in the paper, which switches the network once: how a firing acts and when the
+    # trigger re-arms (clock: v0.2; docs/adaptation.md measures the three).
+    rearm: Literal["clock", "per-agent", "converged"] = "converged"
+    # The two-sided Page-Hinkley test of ``converged``: a drift allowance per episode and the
+    # alarm threshold, in reward units (docs/adaptation.md).
+    converge_delta: float = Field(default=1.0, ge=0.0)
+    converge_lambda: float = Field(default=100.0, ge=0.0)
+
+
+class RelationsConfig(Section):
+    """The relational network before any detection, and the support weight CA switches to."""
+
+    before: str | list[Any] = "self"
+    support_weight: float = Field(default=1.0, ge=0.0, le=1.0)
+    # Rescale the network after a detection so its total weight stays the base network's
+    # (not in the paper, whose Fig. 1c adds weight; docs/stability.md).
+    keep_total_weight: bool = False
+
+
+class EvaluationConfig(Section):
+    test_every: int = Field(default=50, ge=1)
+
+
+class RunConfig(Section):
+    chunk_episodes: int = Field(default=500, ge=1)
+    workers: int = Field(default=0, ge=0)  # 0: one process per core (CPU), one process on a GPU
+
+
+class ExperimentConfig(Section):
+    name: str = "experiment"
+    algorithms: tuple[str, ...] = ("vdn", "ca-vdn")
+    seeds: int = Field(default=10, ge=1, le=MAX_SEEDS)
+    seed_offset: int = Field(default=0, ge=0, le=MAX_SEED)
+    episodes: int = Field(default=25_000, ge=1, le=MAX_EPISODES)
+    env: EnvConfig = EnvConfig()
+    malfunctions: tuple[MalfunctionSpec, ...] = (MalfunctionSpec(),)
+    network: NetworkConfig = NetworkConfig()
+    mixer: MixerConfig = MixerConfig()
+    learning: LearningConfig = LearningConfig()
+    exploration: ExplorationConfig = ExplorationConfig()
+    trigger: TriggerConfig = TriggerConfig()
+    relations: RelationsConfig = RelationsConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    run: RunConfig = RunConfig()
+
+    @field_validator("algorithms")
+    @classmethod
+    def _known_algorithms(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if not value:
+            raise ValueError("give at least one algorithm")
+        for name in value:
+            if name.lower() not in ALGORITHMS:
+                raise ValueError(f"unknown algorithm {name!r}; use one of {', '.join(ALGORITHMS)}")
+        lowered = tuple(v.lower() for v in value)
+        twice = next((a for i, a in enumerate(lowered) if a in lowered[:i]), None)
+        if twice is not None:
+            raise ValueError(f"algorithm {twice!r} is listed twice; list each algorithm once")
+        return lowered
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, value: str) -> str:
+        check_run_name(value)
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ExperimentConfig:
+        check_consistent(self)
+        return self
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.seed_offset, self.seed_offset + self.seeds))
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(_drop_none(self.model_dump(mode="json")))
+
+
+def _drop_none(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _drop_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_drop_none(v) for v in value]
+    return value
+
+
+def validate(data: dict[str, Any]) -> ExperimentConfig:
+    """A dict to a config; an unknown key, a wrong type or a bad value names the key.
+
+    The one validation of a config: ``config validate``, ``train``, ``reproduce``, sweeps and
+    the Python API all come through here (strict types, finite numbers, and the checks across
+    sections of :func:`check_consistent`).
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"a config is a table of keys (a dict, a TOML file or a preset), not "
+            f"{type(data).__name__}; e.g. coadapt.load_config(preset='tiny')"
+        )
+    try:
+        # JSON mode: TOML's arrays validate as tuples while strict mode still refuses
+        # bool-as-int and numeric strings. (TOML dates become strings and are refused.)
+        text = json.dumps(data, default=str, allow_nan=True)
+        return ExperimentConfig.model_validate_json(text)
+    except ValidationError as exc:
+        if "recursion limit" in str(exc):  # pydantic's JSON parser, a few hundred levels deep
+            raise ConfigError("config: values nested too deeply; flatten them") from None
+        raise ConfigError(format_error(exc)) from None
+    except RecursionError:  # json.dumps of a value (or a --set key) thousands of levels deep
+        raise ConfigError("config: values nested too deeply; flatten them") from None
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, CoadaptError):
+            raise
+        raise ConfigError(f"config: not a table of TOML values ({exc})") from None
+
+
+#: A run's name is a folder under the output root (``runs/<name>``): at most this long.
+MAX_NAME = 200
+
+
+def check_run_name(name: str) -> None:
+    """A run's name is its folder under the output root (``runs/<name>``; a sweep's cells are
+    ``<sweep>/<cell>``): relative, no ``.``/``..`` part, no control characters, not too long."""
+    usage = "use letters, digits, '-', '_' and '.', e.g. name = \"my-run\""
+    if not name.strip():
+        raise ValueError(f"a name is needed; {usage}")
+    if len(name) > MAX_NAME:
+        raise ValueError(
+            f"{len(name)} characters is too long for a folder name (at most {MAX_NAME})"
+        )
+    if any(ord(ch) < 32 or ch in "\\:" for ch in name):
+        raise ValueError(f"{name!r} holds a control character, a backslash or a colon; {usage}")
+    parts = name.split("/")
+    if name.startswith(("/", "~")) or any(part in ("", ".", "..") for part in parts):
+        raise ValueError(f"{name!r} would leave the output folder (runs/<name>); {usage}")
+    if any(len(part.encode()) > 100 for part in parts):
+        raise ValueError(f"a part of {name!r} is too long for a folder name (100 bytes at most)")
+
+
+def check_consistent(config: ExperimentConfig) -> None:
+    """What no single key can check: the agents, relations and malfunction schedule against the
+    layout and the run's length, the replay buffer against an episode, and epsilon's decay.
+    Each message starts with the key it names."""
+    try:
+        layout = get_layout(config.env.layout)
+    except CoadaptError as exc:
+        raise ValueError(f"env.layout: {exc}") from None
+    n = layout.n_agents
+    last: dict[int, tuple[int, str, int]] = {}  # agent -> (entry, type, episode)
+    for i, spec in enumerate(config.malfunctions):
+        where = f"malfunctions.{i}"
+        try:
+            k = agent_index(spec.agent, n)
+        except CoadaptError as exc:
+            raise ValueError(f"{where}.agent: {exc}") from None
+        if spec.episode >= config.episodes:
+            raise ValueError(
+                f"{where}.episode: the malfunction at episode {spec.episode} is not before the "
+                f"end of training ({config.episodes} episodes); schedule it earlier or train "
+                "more episodes"
+            )
+        kind = spec.type.strip().lower()
+        if k in last:
+            j, earlier, at = last[k]
+            if spec.episode == at:
+                raise ValueError(
+                    f"{where}: agent_{k} has two malfunctions at episode {at} (entries {j} and "
+                    f"{i}); give one per agent and episode"
+                )
+            if spec.episode < at:
+                raise ValueError(
+                    f"{where}: agent_{k}'s malfunctions must be listed in episode order (episode "
+                    f"{spec.episode} after {at})"
+                )
+            if kind == earlier:
+                raise ValueError(
+                    f"{where}: agent_{k} is already {kind} from episode {at} (entry {j}); drop "
+                    "the duplicate"
+                )
+        last[k] = (i, kind, spec.episode)
+    network = config.relations.before
+    try:
+        if isinstance(network, str):
+            relations.parse_relations(network, n)
+        else:
+            relations.RelationalNetwork.from_edges(n, network)
+    except CoadaptError as exc:
+        raise ValueError(f"relations.before: {exc}") from None
+    steps = config.env.max_steps or default_max_steps(layout)
+    if config.learning.buffer_size < steps:
+        raise ValueError(
+            f"learning.buffer_size: {config.learning.buffer_size} transitions hold less than one "
+            f"episode ({steps} steps); give at least {steps}"
+        )
+    exploration = config.exploration
+    if exploration.eps_end > exploration.eps_start:
+        raise ValueError(
+            f"exploration.eps_end: {exploration.eps_end} is above eps_start "
+            f"({exploration.eps_start}); epsilon decays, so give eps_end <= eps_start"
+        )

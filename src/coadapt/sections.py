@@ -1,0 +1,47 @@
+"""The base of every config section (a frozen, strict pydantic model) and the one-line message
+of a value that does not validate."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+
+class Section(BaseModel):
+    """A config section. Strict: no bool-as-int (``seeds=true``), no float-as-int
+    (``seeds=1e20``), no strings as numbers; every float finite (``learning.lr=inf`` would
+    train on NaN losses); frozen, so hashable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+def format_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    key = ".".join(str(p) for p in err["loc"])
+    msg = str(err["msg"]).removeprefix("Value error, ")
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key; check the spelling against `coadapt config show paper`"
+    elif err["type"] in ("int_type", "int_from_float", "int_parsing"):
+        msg = f"expected a whole number, got {_shown(err.get('input'))}"
+    elif err["type"] in ("float_type", "float_parsing"):
+        msg = f"expected a number, got {_shown(err.get('input'))}"
+    elif err["type"] in ("bool_type", "bool_parsing"):
+        msg = f"expected true or false, got {_shown(err.get('input'))}"
+    elif err["type"] == "finite_number":
+        msg = f"expected a finite number, got {_shown(err.get('input'))}"
+    elif err["type"] == "string_type":
+        msg = f"expected a string, got {_shown(err.get('input'))}"
+    elif err["type"] in ("model_type", "model_attributes_type", "dict_type"):
+        got = _shown(err.get("input"))
+        if len(err["loc"]) == 1:  # a section: [learning], or --set learning.lr=...
+            msg = f"expected a table of keys ([{key}] in TOML, or --set {key}.KEY=VALUE), got {got}"
+        else:  # an entry of a list of tables, e.g. one malfunction
+            msg = f"expected a table of keys, e.g. {{agent='agent_3', ...}}, got {got}"
+    # A check across sections names its own key (e.g. "malfunctions.0.episode: ...").
+    return f"config: {key}: {msg}" if key else f"config: {msg}"
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
