@@ -49,18 +49,20 @@ def time_floor(trainer: Trainer, seeds: int, episodes: int) -> float:
             params, opt_state = carry
             k1, k2, k3, k4 = jax.random.split(k, 4)
             batch = {
-                "obs": jax.random.uniform(k1, (s.batch_size, s.obs_dim)),
-                "next_obs": jax.random.uniform(k2, (s.batch_size, s.obs_dim)),
-                "actions": jax.random.randint(k3, (s.batch_size, s.n_agents), 0, 5),
-                "rewards": jax.random.normal(k4, (s.batch_size, s.n_agents)),
-                "terminated": jnp.zeros((s.batch_size,), bool),
+                "obs": jax.random.uniform(k1, (s.learning.batch_size, s.obs_dim)),
+                "next_obs": jax.random.uniform(k2, (s.learning.batch_size, s.obs_dim)),
+                "actions": jax.random.randint(k3, (s.learning.batch_size, s.n_agents), 0, 5),
+                "rewards": jax.random.normal(k4, (s.learning.batch_size, s.n_agents)),
+                "terminated": jnp.zeros((s.learning.batch_size,), bool),
             }
             grads = jax.grad(trainer.td_loss)(params, params, batch, trainer.base_weights)
             upd, opt_state = trainer.optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, upd), opt_state), None
 
         (params, opt_state), _ = jax.lax.scan(
-            one, (params, opt_state), jax.random.split(key, episodes * s.updates)
+            one,
+            (params, opt_state),
+            jax.random.split(key, episodes * s.learning.updates_per_episode),
         )
         return params, opt_state
 

@@ -84,7 +84,7 @@ def profile(
     s = trainer.spec
     key = jax.random.PRNGKey(0)
     k1, k2, k3, k4 = jax.random.split(key, 4)
-    shape = (seeds, reps, s.batch_size)
+    shape = (seeds, reps, s.learning.batch_size)
     batches = {
         "obs": jax.random.uniform(k1, (*shape, s.obs_dim)),
         "next_obs": jax.random.uniform(k2, (*shape, s.obs_dim)),
@@ -118,7 +118,7 @@ def profile(
 
     def per_update(name, step, carry):
         t = _timed(scan_seed(step), carry, batches)
-        out[name] = t / reps * s.updates
+        out[name] = t / reps * s.learning.updates_per_episode
 
     per_update(
         "online forward",
@@ -156,13 +156,13 @@ def profile(
 
     def sample_scan(replay, keys):
         def one(acc, k):
-            b = replay_sample(replay, k, s.batch_size)
+            b = replay_sample(replay, k, s.learning.batch_size)
             return acc + b["obs"].sum() + b["rewards"].sum(), None
 
         return jax.lax.scan(one, 0.0, keys)[0]
 
     t = _timed(jax.jit(jax.vmap(sample_scan)), replay, keys)
-    out["replay sample"] = t / reps * s.updates
+    out["replay sample"] = t / reps * s.learning.updates_per_episode
 
     def act_scan(batch_state, order):
         def one(acc, e):

@@ -56,7 +56,7 @@ def greedy_value(tr: Trainer, params, state: core.EnvState, horizon: int):
         obs = core.observe(st, p)
         a = jnp.argmax(tr.networks.apply(params["agents"], obs), -1).astype(jnp.int32)
         _, st2, r, term, _, _ = core.step(jax.random.PRNGKey(0), st, a, p)
-        ret = ret + jnp.where(done, 0.0, (tr.spec.gamma**t) * r.sum())
+        ret = ret + jnp.where(done, 0.0, (tr.spec.learning.gamma**t) * r.sum())
         st2 = jax.tree_util.tree_map(lambda x, y: jnp.where(done, x, y), st, st2)
         return (st2, done | term, ret), None
 
@@ -93,7 +93,7 @@ def adam_scale(tr: Trainer, opt_state) -> tuple[float, float]:
     mu = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(adam.mu)])
     nu = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(adam.nu)])
     mu_hat, nu_hat = mu / (1 - b1**count), nu / (1 - b2**count)
-    step = tr.spec.lr * mu_hat / (np.sqrt(nu_hat) + tr.spec.adam_eps)
+    step = tr.spec.learning.lr * mu_hat / (np.sqrt(nu_hat) + tr.spec.learning.adam_eps)
     return float(np.median(np.sqrt(nu_hat))), float(np.sqrt(np.mean(step**2)))
 
 

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from coadapt.adapt import MalfunctionTrigger
-from coadapt.config.model import TriggerConfig
+from coadapt.adapt.trigger import TriggerConfig
 
 N_AGENTS = 4
 DROPS = (8.0, 11.0, 15.0, 26.0, 50.0, 100.0)

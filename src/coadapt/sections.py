@@ -16,7 +16,8 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
-def format_error(exc: ValidationError) -> str:
+def format_error(exc: ValidationError, what: str = "config") -> str:
+    """``exc``'s first error as one line: ``<what>: <key>: <problem>``."""
     err = exc.errors()[0]
     key = ".".join(str(p) for p in err["loc"])
     msg = str(err["msg"]).removeprefix("Value error, ")
@@ -39,7 +40,7 @@ def format_error(exc: ValidationError) -> str:
         else:  # an entry of a list of tables, e.g. one malfunction
             msg = f"expected a table of keys, e.g. {{agent='agent_3', ...}}, got {got}"
     # A check across sections names its own key (e.g. "malfunctions.0.episode: ...").
-    return f"config: {key}: {msg}" if key else f"config: {msg}"
+    return f"{what}: {key}: {msg}" if key else f"{what}: {msg}"
 
 
 def _shown(value: Any) -> str:

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from coadapt.adapt import MalfunctionTrigger, TriggerState, detection_events
-from coadapt.errors import CoadaptError
+from coadapt.config.load import load_config
+from coadapt.errors import CoadaptError, ConfigError
 
 N = 4
 # A narrower, more sensitive detector than the shipped defaults, so the synthetic series stay
@@ -257,20 +258,27 @@ def test_vmap_over_seeds() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"mode": "auto"}, "unknown mode 'auto'; use detect, oracle or off"),
-        ({"window": 0}, "window must be an integer >= 1"),
-        ({"window": 2.5}, "window must be an integer >= 1"),
-        ({"reference_window": 1}, "reference_window must be an integer >= 2"),
-        ({"threshold": -1.0}, "threshold must be a finite number >= 0"),
-        ({"z": float("nan")}, "z must be a finite number >= 0"),
-        ({"name_fraction": 0.0}, "name_fraction must lie in (0, 1]"),
-        ({"name_fraction": 1.5}, "name_fraction must lie in (0, 1]"),
+        ({"mode": "auto"}, "mode: Input should be 'detect', 'oracle' or 'off'"),
+        ({"window": 0}, "window: Input should be greater than or equal to 1"),
+        ({"window": 2.5}, "window: expected a whole number, got 2.5"),
+        ({"reference_window": 1}, "reference_window: Input should be greater than or equal to 2"),
+        ({"threshold": -1.0}, "threshold: Input should be greater than or equal to 0"),
+        ({"z": float("nan")}, "z: expected a finite number, got nan"),
+        ({"name_fraction": 0.0}, "name_fraction: Input should be greater than 0"),
+        ({"name_fraction": 1.5}, "name_fraction: Input should be less than or equal to 1"),
+        ({"rearm": "never"}, "rearm: Input should be 'clock', 'per-agent' or 'converged'"),
     ],
 )
 def test_invalid_settings_raise(kwargs: dict, message: str) -> None:  # type: ignore[type-arg]
+    """A trigger built without a config is checked by the config's section, the one check."""
     with pytest.raises(CoadaptError) as info:
         dataclasses.replace(DEFAULT, **kwargs)
+    assert str(info.value).startswith("malfunction trigger: ")
     assert message in str(info.value)
+    config_key = next(iter(kwargs))
+    with pytest.raises(ConfigError) as from_config:
+        load_config(preset="tiny", overrides=[f"trigger.{config_key}={kwargs[config_key]!r}"])
+    assert f"config: trigger.{config_key}: " in str(from_config.value)
 
 
 def test_the_smallest_allowed_settings_are_accepted() -> None:
@@ -398,7 +406,7 @@ def test_detects_an_immobile_agent_in_the_paper_grid_world() -> None:
 def test_the_trigger_defaults_are_the_configs() -> None:
     import dataclasses
 
-    from coadapt.config.model import TriggerConfig
+    from coadapt.adapt.trigger import TriggerConfig
 
     fields = {f.name: f for f in dataclasses.fields(MalfunctionTrigger)}
     config = TriggerConfig()
@@ -414,7 +422,7 @@ def test_the_shipped_defaults_fire_after_the_delay_the_docs_predict() -> None:
     """docs/adaptation.md's table for the defaults (100/300/12; studies/trigger_delays.py):
     a drop of 26 fires about ceil(window * threshold / 26) - 1 = 46 episodes after it starts,
     and a drop of 11, below the threshold, never fires."""
-    from coadapt.config.model import TriggerConfig
+    from coadapt.adapt.trigger import TriggerConfig
 
     config = TriggerConfig()
     shipped = MalfunctionTrigger(

@@ -163,7 +163,7 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
     before = jax.tree_util.tree_map(lambda x: jnp.array(x[0]), batch_state)
     after_batch, metrics = run_chunk(tr, batch_state, episode, 1)
     after = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), after_batch)
-    assert (episode + 1) % s.target_every == 0
+    assert (episode + 1) % s.learning.target_update_every == 0
 
     k_roll, k_update, _ = jax.random.split(jax.random.fold_in(before.key, episode), 3)
     eps = float(np.asarray(metrics["epsilon"])[0, 0])
@@ -174,13 +174,13 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
         f: np.array(getattr(before.replay, f))
         for f in ("obs", "actions", "rewards", "next_obs", "terminated")
     }
-    slots = (int(before.replay.ptr) + np.arange(int(valid.sum()))) % s.buffer_size
+    slots = (int(before.replay.ptr) + np.arange(int(valid.sum()))) % s.learning.buffer_size
     for f in replay:
         replay[f][slots] = np.asarray(trans[f])[valid]
         np.testing.assert_array_equal(getattr(after.replay, f), replay[f])
-    assert int(after.replay.ptr) == (int(before.replay.ptr) + valid.sum()) % s.buffer_size
+    assert int(after.replay.ptr) == (int(before.replay.ptr) + valid.sum()) % s.learning.buffer_size
     filled = int(after.replay.size)
-    assert filled == s.buffer_size  # the ring has wrapped: every slot can be drawn
+    assert filled == s.learning.buffer_size  # the ring has wrapped: every slot can be drawn
 
     params = {
         k: {p: np.asarray(v, np.float64) for p, v in d.items()}
@@ -191,10 +191,12 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
     nu = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), adam.nu["agents"]["params"])
     count, losses = int(adam.count), []
     target = before.target_params["agents"]
-    for key in jax.random.split(k_update, s.updates):
-        index = np.asarray(jax.random.randint(key, (s.batch_size,), 0, filled))
+    for key in jax.random.split(k_update, s.learning.updates_per_episode):
+        index = np.asarray(jax.random.randint(key, (s.learning.batch_size,), 0, filled))
         batch = {f: v[index] for f, v in replay.items()}
-        loss, grads = numpy_vdn_loss_and_grads(params, target, batch, before.weights, s.gamma)
+        loss, grads = numpy_vdn_loss_and_grads(
+            params, target, batch, before.weights, s.learning.gamma
+        )
         losses.append(loss)
         count += 1
         for name in params:
@@ -203,9 +205,9 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
                 mu[name][p] = 0.9 * mu[name][p] + 0.1 * g
                 nu[name][p] = 0.999 * nu[name][p] + 0.001 * g**2
                 step = (mu[name][p] / (1 - 0.9**count)) / (
-                    np.sqrt(nu[name][p] / (1 - 0.999**count)) + s.adam_eps
+                    np.sqrt(nu[name][p] / (1 - 0.999**count)) + s.learning.adam_eps
                 )
-                params[name][p] = params[name][p] - s.lr * step
+                params[name][p] = params[name][p] - s.learning.lr * step
     np.testing.assert_allclose(float(np.asarray(metrics["loss"])[0, 0]), np.mean(losses), rtol=1e-4)
     trained = after.params["agents"]["params"]
     moved = 0.0

@@ -72,29 +72,61 @@ import dataclasses
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from pydantic import Field, ValidationError
 
 from coadapt.env.core import agent_index
 from coadapt.errors import CoadaptError
 from coadapt.numerics import fixed_order_sum
+from coadapt.sections import Section, format_error
 
 __all__ = [
     "MODES",
     "REARM_RULES",
     "Firing",
     "MalfunctionTrigger",
+    "TriggerConfig",
     "TriggerState",
     "detection_events",
 ]
 
-MODES = ("detect", "oracle", "off")
+Mode = Literal["detect", "oracle", "off"]
 #: How a firing acts and when the trigger re-arms (module docstring, "Acting on a firing").
-REARM_RULES = ("clock", "per-agent", "converged")
+Rearm = Literal["clock", "per-agent", "converged"]
+MODES: tuple[str, ...] = get_args(Mode)
+REARM_RULES: tuple[str, ...] = get_args(Rearm)
+
+
+class TriggerConfig(Section):
+    """The config's ``[trigger]`` section: :class:`MalfunctionTrigger`'s settings (all but
+    ``settle_episodes``, which the trainer reads), the one home of their defaults and bounds.
+    Wider than a 50/200 detector, which raised a false alarm on learning noise in a pilot
+    (2 seeds, VDN, malfunction at 2,000; docs/adaptation.md)."""
+
+    mode: Mode = "detect"
+    window: int = Field(default=100, ge=1)
+    reference_window: int = Field(default=300, ge=2)
+    threshold: float = Field(default=12.0, ge=0.0)
+    z: float = Field(default=4.0, ge=0.0)
+    name_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
+    # Episodes after epsilon reaches its floor before the trigger arms ("after converging").
+    settle_episodes: int = Field(default=500, ge=0)
+    # Not in the paper, which switches the network once: how a firing acts and when the
+    # trigger re-arms (clock: v0.2; docs/adaptation.md measures the three).
+    rearm: Rearm = "converged"
+    # The two-sided Page-Hinkley test of ``converged``: a drift allowance per episode and the
+    # alarm threshold, in reward units (docs/adaptation.md).
+    converge_delta: float = Field(default=1.0, ge=0.0)
+    converge_lambda: float = Field(default=100.0, ge=0.0)
+
+
+#: The defaults of :class:`MalfunctionTrigger`'s settings: the section's.
+_DEFAULTS = TriggerConfig()
 
 
 @struct.dataclass
@@ -135,64 +167,34 @@ class MalfunctionTrigger:
     (module docstring).
 
     ``mode`` and ``rearm`` are static (Python strings): changing them recompiles. The other
-    fields are Python numbers baked into the traced computation. The shipped defaults are
-    ``coadapt.config.model.TriggerConfig``'s (``make_trainer`` builds this from it).
+    fields are Python numbers baked into the traced computation. Their defaults and bounds are
+    :class:`TriggerConfig`'s, checked by it (:meth:`of` builds a trigger from that section).
     """
 
-    # The config model (``TriggerConfig``) is the home of the defaults: the sizes and the
-    # threshold have none here, and the other defaults equal the config's (a test checks).
+    # The sizes and the threshold have no default here; the others are the section's.
     window: int
     reference_window: int
     threshold: float
-    z: float = 4.0
-    name_fraction: float = 0.5
-    mode: str = "detect"
-    rearm: str = "converged"
-    converge_delta: float = 1.0
-    converge_lambda: float = 100.0
+    z: float = _DEFAULTS.z
+    name_fraction: float = _DEFAULTS.name_fraction
+    mode: str = _DEFAULTS.mode
+    rearm: str = _DEFAULTS.rearm
+    converge_delta: float = _DEFAULTS.converge_delta
+    converge_lambda: float = _DEFAULTS.converge_lambda
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise CoadaptError(
-                f"malfunction trigger: unknown mode {self.mode!r}; use detect, oracle or off"
-            )
-        if self.rearm not in REARM_RULES:
-            raise CoadaptError(
-                f"malfunction trigger: unknown rearm rule {self.rearm!r}; use "
-                + ", ".join(REARM_RULES)
-            )
-        # The reference needs two samples for a standard deviation.
-        sizes = (("window", self.window, 1), ("reference_window", self.reference_window, 2))
-        for name, value, least in sizes:
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise CoadaptError(
-                    f"malfunction trigger: {name} must be an integer >= {least}, got {value!r}"
-                )
-        numbers = (
-            ("threshold", self.threshold),
-            ("z", self.z),
-            ("converge_delta", self.converge_delta),
-            ("converge_lambda", self.converge_lambda),
-        )
-        for name, number in numbers:
-            if (
-                isinstance(number, bool)
-                or not isinstance(number, (int, float))
-                or not math.isfinite(number)
-                or number < 0
-            ):
-                raise CoadaptError(
-                    f"malfunction trigger: {name} must be a finite number >= 0, got {number!r}"
-                )
-        fraction = self.name_fraction
-        if (
-            isinstance(fraction, bool)
-            or not isinstance(fraction, (int, float))
-            or not 0 < fraction <= 1
-        ):
-            raise CoadaptError(
-                f"malfunction trigger: name_fraction must lie in (0, 1], got {fraction!r}"
-            )
+        # The one check of these values, the config section's: a trigger built without a
+        # config is checked the same way.
+        settings = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        try:
+            TriggerConfig.model_validate(settings)
+        except ValidationError as exc:
+            raise CoadaptError(format_error(exc, "malfunction trigger")) from None
+
+    @classmethod
+    def of(cls, config: TriggerConfig) -> MalfunctionTrigger:
+        """The trigger of a config's ``[trigger]`` section."""
+        return cls(**config.model_dump(exclude={"settle_episodes"}))
 
     @property
     def buffer_length(self) -> int:

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 
 from coadapt import relations
-from coadapt.adapt.trigger import MalfunctionTrigger
 from coadapt.config.model import ExperimentConfig
 from coadapt.env import core
 from coadapt.env.layouts import get_layout
@@ -25,58 +24,25 @@ def state_template(config: ExperimentConfig, algorithm: str, seeds: list[int]) -
 
 
 def make_trainer(config: ExperimentConfig, algorithm: str) -> Trainer:
-    """The one bridge from a config to the config-free ``coadapt.learn.trainer.Trainer``."""
-    mixer, ca = algorithm_parts(algorithm)
+    """The one bridge from a config to the config-free ``coadapt.learn.trainer.Trainer``: its
+    spec holds the config's own sections."""
+    _, ca = algorithm_parts(algorithm)
     env = config.env
     params = core.make_params(
         env.layout, env.max_steps, None, env.resource_reward, env.step_penalty
     )
-    learning, exploration, t = config.learning, config.exploration, config.trigger
     spec = TrainerSpec(
         algorithm=algorithm,
-        mixer=mixer,
-        ca=ca,
         n_agents=params.n_agents,
         obs_dim=params.obs_dim,
         max_steps=params.max_steps,
-        hidden=tuple(config.network.hidden),
-        share_parameters=config.network.share_parameters,
-        embed_dim=config.mixer.embed_dim,
-        hypernet_hidden=config.mixer.hypernet_hidden,
-        lr=learning.lr,
-        adam_eps=learning.adam_eps,
-        gamma=learning.gamma,
-        batch_size=learning.batch_size,
-        updates=learning.updates_per_episode,
-        buffer_size=learning.buffer_size,
-        target_every=learning.target_update_every,
-        double_q=learning.double_q,
-        loss=learning.loss,
-        huber_delta=learning.huber_delta,
-        grad_clip_norm=learning.grad_clip_norm,
-        target_tau=learning.target_tau,
-        truncation=learning.truncation,
-        sample_unit=learning.sample_unit,
-        eps_start=exploration.eps_start,
-        eps_end=exploration.eps_end,
-        eps_decay=exploration.decay_episodes,
-        eps_unit=exploration.unit,
-        eps_decay_steps=exploration.decay_steps,
-        test_every=config.evaluation.test_every,
-        support_weight=config.relations.support_weight,
-        keep_total_weight=config.relations.keep_total_weight,
-        settle_episodes=t.settle_episodes,
-        trigger=MalfunctionTrigger(
-            mode=t.mode,
-            window=t.window,
-            reference_window=t.reference_window,
-            threshold=t.threshold,
-            z=t.z,
-            name_fraction=t.name_fraction,
-            rearm=t.rearm,
-            converge_delta=t.converge_delta,
-            converge_lambda=t.converge_lambda,
-        ),
+        network=config.network,
+        mixer=config.mixer,
+        learning=config.learning,
+        exploration=config.exploration,
+        trigger=config.trigger,
+        relations=config.relations,
+        evaluation=config.evaluation,
     )
     before = config.relations.before
     if isinstance(before, str):

@@ -1,6 +1,10 @@
 """Typed, validated experiment configs (TOML on disk, pydantic in memory): the model, its
 checks across sections, and :func:`validate`, the one validation.
 
+Each section is defined in the lowest layer that reads it (the trigger's in
+:mod:`coadapt.adapt.trigger`, the trainer's in :mod:`coadapt.learn.sections`), with its bounds:
+the one check of each value, which the library's own API calls too. This model composes them.
+
 Every default is the paper's where the paper gives one (section "Models and Hyperparameters");
 the choices the paper leaves open are marked "not in the paper" and documented in
 docs/configuration.md.
@@ -9,22 +13,33 @@ docs/configuration.md.
 from __future__ import annotations
 
 import json
-from typing import Any, Literal
+from typing import Any
 
 import tomli_w
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from coadapt import relations
+from coadapt.adapt.trigger import TriggerConfig
 from coadapt.env.core import agent_index, parse_malfunction
 from coadapt.env.layouts import default_max_steps, get_layout
 from coadapt.errors import CoadaptError, ConfigError
 from coadapt.learn.algorithms import ALGORITHMS
+from coadapt.learn.sections import (
+    MAX_EPISODES,
+    ChunkEpisodes,
+    EvaluationConfig,
+    ExplorationConfig,
+    LearningConfig,
+    MixerConfig,
+    NetworkConfig,
+    RelationsConfig,
+)
 from coadapt.sections import Section, format_error
 
-#: Bounds that keep every count a small int32 on the device (and a run's arrays in memory).
+#: Bounds that keep every count a small int32 on the device (and a run's arrays in memory);
+#: ``MAX_EPISODES`` is the learning section's.
 MAX_SEEDS = 10_000
 MAX_SEED = 2**31 - 1 - MAX_SEEDS
-MAX_EPISODES = 100_000_000
 
 
 class EnvConfig(Section):
@@ -46,97 +61,8 @@ class MalfunctionSpec(Section):
         return value
 
 
-class NetworkConfig(Section):
-    hidden: tuple[int, ...] = (128, 128)
-    share_parameters: bool = False  # not in the paper: it uses a separate MLP per agent
-
-    @field_validator("hidden")
-    @classmethod
-    def _positive(cls, value: tuple[int, ...]) -> tuple[int, ...]:
-        if any(h < 1 or h > 65_536 for h in value):
-            raise ValueError("every hidden layer needs 1 to 65536 units")
-        return value
-
-
-class MixerConfig(Section):
-    """QMIX's hypernetwork sizes (Rashid et al. 2018 defaults); unused by IQL and VDN."""
-
-    embed_dim: int = Field(default=32, ge=1)
-    hypernet_hidden: int = Field(default=64, ge=1)
-
-
-class LearningConfig(Section):
-    lr: float = Field(default=1e-3, gt=0.0)
-    # Not in the paper, which names Adam and its lr only. 3.0, not Adam's customary 1e-8, keeps
-    # the learners from forgetting the optimum (docs/stability.md); `paper-literal` uses 1e-8.
-    adam_eps: float = Field(default=3.0, gt=0.0)
-    gamma: float = Field(default=0.99, ge=0.0, le=1.0)
-    batch_size: int = Field(default=32, ge=1, le=1_000_000)
-    updates_per_episode: int = Field(default=10, ge=0, le=100_000)
-    buffer_size: int = Field(default=50_000, ge=1, le=100_000_000)
-    target_update_every: int = Field(default=200, ge=1, le=MAX_EPISODES)  # episodes (paper's k)
-    double_q: bool = False
-    # Not in the paper (it says "the squared TD-error"); see docs/stability.md.
-    loss: Literal["squared", "huber"] = "squared"
-    huber_delta: float = Field(default=1.0, gt=0.0)
-    grad_clip_norm: float | None = Field(default=None, gt=0.0)  # None: no clipping
-    # 0: the paper's hard copy every k episodes; > 0: a Polyak update after every episode.
-    target_tau: float = Field(default=0.0, ge=0.0, le=1.0)
-    truncation: Literal["bootstrap", "terminal"] = "bootstrap"
-    # "transition": b transitions per update (the paper); "episode": b whole episodes, the
-    # loss averaged over their valid steps (EPyMARL).
-    sample_unit: Literal["transition", "episode"] = "transition"
-
-
-class ExplorationConfig(Section):
-    """Linear epsilon decay per episode; the paper gives only "linearly decreasing"."""
-
-    eps_start: float = Field(default=1.0, ge=0.0, le=1.0)
-    eps_end: float = Field(default=0.05, ge=0.0, le=1.0)
-    decay_episodes: int = Field(default=1500, ge=1)
-    # "episodes" (ours) or "steps": EPyMARL counts its schedule in environment steps.
-    unit: Literal["episodes", "steps"] = "episodes"
-    decay_steps: int = Field(default=50_000, ge=1)
-
-
-class TriggerConfig(Section):
-    """The malfunction trigger (``coadapt.adapt.MalfunctionTrigger``); the one home of its
-    defaults. Wider than a 50/200 detector, which raised a false alarm on
-    learning noise in a pilot (2 seeds, VDN, malfunction at 2,000; docs/adaptation.md)."""
-
-    mode: Literal["detect", "oracle", "off"] = "detect"
-    window: int = Field(default=100, ge=1)
-    reference_window: int = Field(default=300, ge=2)
-    threshold: float = Field(default=12.0, ge=0.0)
-    z: float = Field(default=4.0, ge=0.0)
-    name_fraction: float = Field(default=0.5, gt=0.0, le=1.0)
-    # Episodes after epsilon reaches its floor before the trigger arms ("after converging").
-    settle_episodes: int = Field(default=500, ge=0)
-    # Not in the paper, which switches the network once: how a firing acts and when the
-    # trigger re-arms (clock: v0.2; docs/adaptation.md measures the three).
-    rearm: Literal["clock", "per-agent", "converged"] = "converged"
-    # The two-sided Page-Hinkley test of ``converged``: a drift allowance per episode and the
-    # alarm threshold, in reward units (docs/adaptation.md).
-    converge_delta: float = Field(default=1.0, ge=0.0)
-    converge_lambda: float = Field(default=100.0, ge=0.0)
-
-
-class RelationsConfig(Section):
-    """The relational network before any detection, and the support weight CA switches to."""
-
-    before: str | list[Any] = "self"
-    support_weight: float = Field(default=1.0, ge=0.0, le=1.0)
-    # Rescale the network after a detection so its total weight stays the base network's
-    # (not in the paper, whose Fig. 1c adds weight; docs/stability.md).
-    keep_total_weight: bool = False
-
-
-class EvaluationConfig(Section):
-    test_every: int = Field(default=50, ge=1)
-
-
 class RunConfig(Section):
-    chunk_episodes: int = Field(default=500, ge=1)
+    chunk_episodes: ChunkEpisodes = 500
     workers: int = Field(default=0, ge=0)  # 0: one process per core (CPU), one process on a GPU
 
 

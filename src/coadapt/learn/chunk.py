@@ -26,9 +26,14 @@ from coadapt.learn.trainer import Scenario, Trainer, TrainerSpec, TrainState
 
 
 def _program_spec(spec: TrainerSpec) -> TrainerSpec:
-    """What the compiled program depends on: the spec without the algorithm's name and CA
-    switch (those are data, see :class:`Scenario`)."""
-    return dataclasses.replace(spec, algorithm="", ca=False)
+    """What the compiled program depends on: the spec without what the program takes as data
+    (see :class:`Scenario`): whether CA is on (a CA- algorithm compiles as its base) and the
+    base relational network (``relations.before``)."""
+    return dataclasses.replace(
+        spec,
+        algorithm=spec.algorithm.lower().removeprefix("ca-"),
+        relations=spec.relations.model_copy(update={"before": "self"}),
+    )
 
 
 #: How :func:`act_batch` orders the seeds' rollouts.
@@ -67,7 +72,7 @@ def act_batch(
 
 def chunk_program(spec: TrainerSpec, length: int) -> Any:
     """The jitted chunk for ``spec`` and a chunk length, shared by every trainer whose spec
-    differs only by the algorithm's name and CA switch."""
+    differs only by the CA switch and the base relational network."""
     return _compiled_chunk(_program_spec(spec), length)
 
 

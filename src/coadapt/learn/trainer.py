@@ -27,12 +27,15 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from pydantic import ConfigDict, TypeAdapter, ValidationError
 
 from coadapt import relations
-from coadapt.adapt.trigger import MalfunctionTrigger, TriggerState
+from coadapt.adapt.trigger import MalfunctionTrigger, TriggerConfig, TriggerState
 from coadapt.env import core, rules
 from coadapt.env import rollout as env_rollout
 from coadapt.env.malfunctions import Schedule
+from coadapt.errors import CoadaptError
+from coadapt.learn.algorithms import algorithm_parts
 from coadapt.learn.mixers import Mixer
 from coadapt.learn.networks import AgentNetworks
 from coadapt.learn.replay import (
@@ -45,7 +48,19 @@ from coadapt.learn.replay import (
     replay_init,
     replay_sample,
 )
+from coadapt.learn.sections import (
+    ChunkEpisodes,
+    EvaluationConfig,
+    ExplorationConfig,
+    LearningConfig,
+    MixerConfig,
+    NetworkConfig,
+    RelationsConfig,
+)
 from coadapt.numerics import clip_by_global_norm, fixed_order_mean, fixed_order_sum
+from coadapt.sections import format_error
+
+_CHUNK_EPISODES = TypeAdapter(ChunkEpisodes, config=ConfigDict(strict=True))
 
 
 @struct.dataclass
@@ -77,42 +92,26 @@ class Scenario:
 
 @dataclass(frozen=True)
 class TrainerSpec:
-    """Static description of one algorithm on one scenario (shapes and hyperparameters)."""
+    """Static description of one algorithm on one scenario: its shapes, and its
+    hyperparameters as the experiment config's sections, under the config's names
+    (``spec.learning.lr`` is ``learning.lr``)."""
 
     algorithm: str
-    mixer: str
-    ca: bool
     n_agents: int
     obs_dim: int
     max_steps: int
-    hidden: tuple[int, ...]
-    share_parameters: bool
-    embed_dim: int
-    hypernet_hidden: int
-    lr: float
-    adam_eps: float
-    gamma: float
-    batch_size: int
-    updates: int
-    buffer_size: int
-    target_every: int
-    double_q: bool
-    loss: str
-    huber_delta: float
-    grad_clip_norm: float | None
-    target_tau: float
-    truncation: str
-    sample_unit: str
-    eps_start: float
-    eps_end: float
-    eps_decay: int
-    eps_unit: str
-    eps_decay_steps: int
-    test_every: int
-    support_weight: float
-    keep_total_weight: bool
-    settle_episodes: int
-    trigger: MalfunctionTrigger
+    network: NetworkConfig
+    mixer: MixerConfig
+    learning: LearningConfig
+    exploration: ExplorationConfig
+    trigger: TriggerConfig
+    relations: RelationsConfig
+    evaluation: EvaluationConfig
+
+    @property
+    def mixer_kind(self) -> str:
+        """The algorithm's mixer: ``none`` (IQL), ``sum`` (VDN) or ``qmix``."""
+        return algorithm_parts(self.algorithm)[0]
 
 
 class Trainer:
@@ -133,17 +132,23 @@ class Trainer:
         #: algorithm and its CA- variant share one compiled chunk.
         self.ca = scenario.ca
         self.networks = AgentNetworks(
-            s.n_agents, s.obs_dim, rules.N_ACTIONS, s.hidden, s.share_parameters
+            s.n_agents, s.obs_dim, rules.N_ACTIONS, s.network.hidden, s.network.share_parameters
         )
-        self.mixer = Mixer(s.mixer, s.n_agents, s.obs_dim, s.embed_dim, s.hypernet_hidden)
-        self.optimizer = optax.adam(s.lr, eps=s.adam_eps)
-        if s.grad_clip_norm is not None:
-            self.optimizer = optax.chain(clip_by_global_norm(s.grad_clip_norm), self.optimizer)
-        self.trigger = s.trigger
+        self.mixer = Mixer(
+            s.mixer_kind, s.n_agents, s.obs_dim, s.mixer.embed_dim, s.mixer.hypernet_hidden
+        )
+        self.optimizer = optax.adam(s.learning.lr, eps=s.learning.adam_eps)
+        if s.learning.grad_clip_norm is not None:
+            self.optimizer = optax.chain(
+                clip_by_global_norm(s.learning.grad_clip_norm), self.optimizer
+            )
+        self.trigger = MalfunctionTrigger.of(s.trigger)
         self.base_weights = scenario.base_weights
         self.schedule = scenario.schedule
-        if isinstance(chunk_length, bool) or not isinstance(chunk_length, int) or chunk_length < 1:
-            raise ValueError(f"chunk_length must be an integer >= 1, got {chunk_length!r}")
+        try:  # the one check of a chunk's length, the config's (run.chunk_episodes)
+            _CHUNK_EPISODES.validate_python(chunk_length)
+        except ValidationError as exc:
+            raise CoadaptError(format_error(exc, "chunk_length")) from None
         self.chunk_length = chunk_length
 
     # ----- state -------------------------------------------------------------------------
@@ -168,11 +173,11 @@ class Trainer:
 
     def _replay_init(self) -> Replay | EpisodeReplay:
         s = self.spec
-        if s.sample_unit == "episode":
+        if s.learning.sample_unit == "episode":
             # The same step budget, as padded episodes (as EPyMARL's buffer is padded).
-            episodes = max(s.buffer_size // s.max_steps, 1)
+            episodes = max(s.learning.buffer_size // s.max_steps, 1)
             return episode_replay_init(episodes, s.max_steps, s.obs_dim, s.n_agents)
-        return replay_init(s.buffer_size, s.obs_dim, s.n_agents)
+        return replay_init(s.learning.buffer_size, s.obs_dim, s.n_agents)
 
     def init_batch(self, seeds: list[int]) -> TrainState:
         states = [self.init(seed) for seed in seeds]
@@ -183,14 +188,16 @@ class Trainer:
         ``decay_episodes`` episodes, or (``exploration.unit = "steps"``, EPyMARL's unit)
         over ``decay_steps`` environment steps."""
         s = self.spec
-        if s.eps_unit == "steps":
-            return jnp.clip(state.steps_since_anchor / s.eps_decay_steps, 0.0, 1.0)
-        return jnp.clip((episode - state.eps_anchor) / s.eps_decay, 0.0, 1.0)
+        if s.exploration.unit == "steps":
+            return jnp.clip(state.steps_since_anchor / s.exploration.decay_steps, 0.0, 1.0)
+        return jnp.clip((episode - state.eps_anchor) / s.exploration.decay_episodes, 0.0, 1.0)
 
     def epsilon(self, state: TrainState, episode: jax.Array) -> jax.Array:
         """Linear decay from ``eps_start`` to ``eps_end``; the paper's "reset" restarts it."""
         s = self.spec
-        return s.eps_start + (s.eps_end - s.eps_start) * self.decay_fraction(state, episode)
+        return s.exploration.eps_start + (
+            s.exploration.eps_end - s.exploration.eps_start
+        ) * self.decay_fraction(state, episode)
 
     # ----- acting ------------------------------------------------------------------------
     def rollout(
@@ -208,7 +215,9 @@ class Trainer:
         trajectory = env_rollout.rollout(key, env_params, policy, s.max_steps)
         # With ``truncation = "terminal"`` a timeout stops bootstrapping too (EPyMARL's
         # convention when the env gives no ``episode_limit``).
-        stops = trajectory.terminated | (trajectory.truncated & (s.truncation == "terminal"))
+        stops = trajectory.terminated | (
+            trajectory.truncated & (s.learning.truncation == "terminal")
+        )
         transitions = {
             "obs": trajectory.obs,
             "actions": trajectory.actions,
@@ -233,12 +242,12 @@ class Trainer:
         q = self.networks.apply(params["agents"], batch["obs"])  # (..., n, A)
         q_taken = jnp.take_along_axis(q, batch["actions"][..., None], axis=-1)[..., 0]
         q_next_target = self.networks.apply(target_params["agents"], batch["next_obs"])
-        if s.double_q:
+        if s.learning.double_q:
             a_star = jnp.argmax(self.networks.apply(params["agents"], batch["next_obs"]), axis=-1)
             q_next = jnp.take_along_axis(q_next_target, a_star[..., None], axis=-1)[..., 0]
         else:
             q_next = q_next_target.max(axis=-1)  # (..., n)
-        keep = s.gamma * (1.0 - batch["terminated"].astype(jnp.float32))
+        keep = s.learning.gamma * (1.0 - batch["terminated"].astype(jnp.float32))
         if self.mixer.per_agent:
             reward = relations.relational_rewards(weights, batch["rewards"])  # (..., n)
             target = reward + keep[..., None] * q_next
@@ -258,8 +267,8 @@ class Trainer:
     def _penalty(self, error: jax.Array) -> jax.Array:
         """The paper's squared TD error, or (``loss = "huber"``) twice the Huber loss, which
         equals the squared error for ``|error| <= delta`` and grows linearly beyond it."""
-        if self.spec.loss == "huber":
-            return 2.0 * optax.huber_loss(error, delta=self.spec.huber_delta)
+        if self.spec.learning.loss == "huber":
+            return 2.0 * optax.huber_loss(error, delta=self.spec.learning.huber_delta)
         return error**2
 
     def update(self, state: TrainState, key: jax.Array) -> tuple[TrainState, jax.Array]:
@@ -270,9 +279,9 @@ class Trainer:
             params, opt_state = carry
             with jax.named_scope("replay_sample"):
                 if isinstance(state.replay, EpisodeReplay):
-                    batch = episode_replay_sample(state.replay, k, s.batch_size)
+                    batch = episode_replay_sample(state.replay, k, s.learning.batch_size)
                 else:
-                    batch = replay_sample(state.replay, k, s.batch_size)
+                    batch = replay_sample(state.replay, k, s.learning.batch_size)
             with jax.named_scope("td_loss"):
                 loss, grads = jax.value_and_grad(self.td_loss)(
                     params, state.target_params, batch, state.weights
@@ -282,11 +291,13 @@ class Trainer:
                 return (optax.apply_updates(params, updates), opt_state), loss
 
         carry, losses_out = jax.lax.scan(  # type: ignore[var-annotated]
-            one_update, (state.params, state.opt_state), jax.random.split(key, s.updates)
+            one_update,
+            (state.params, state.opt_state),
+            jax.random.split(key, s.learning.updates_per_episode),
         )
         params, opt_state = carry
         losses: jax.Array = losses_out
-        mean_loss = fixed_order_mean(losses) if s.updates else jnp.float32(0.0)
+        mean_loss = fixed_order_mean(losses) if s.learning.updates_per_episode else jnp.float32(0.0)
         return dataclasses.replace(state, params=params, opt_state=opt_state), mean_loss
 
     # ----- one episode of Algorithm 1 ----------------------------------------------------
@@ -327,19 +338,21 @@ class Trainer:
             state, loss = self.update(state, k_update)
 
         with jax.named_scope("target_sync"):
-            if s.target_tau > 0.0:
+            if s.learning.target_tau > 0.0:
                 # Polyak averaging after every episode, in place of the paper's hard copy.
-                target = optax.incremental_update(state.params, state.target_params, s.target_tau)
+                target = optax.incremental_update(
+                    state.params, state.target_params, s.learning.target_tau
+                )
             else:
                 # ``episode`` is not batched over seeds: a real branch, so the other episodes
                 # neither read nor write the parameters here.
-                sync = (episode + 1) % s.target_every == 0
+                sync = (episode + 1) % s.learning.target_update_every == 0
                 target = jax.lax.cond(sync, lambda: state.params, lambda: state.target_params)
         state = dataclasses.replace(state, target_params=target)
 
         # The greedy test every ``test_every`` episodes; ``episode`` is not batched over seeds,
         # so this stays a real branch under vmap and costs nothing on other episodes.
-        is_test = episode % s.test_every == 0
+        is_test = episode % s.evaluation.test_every == 0
         with jax.named_scope("greedy_test"):
             test_returns = jax.lax.cond(
                 is_test,
@@ -352,7 +365,7 @@ class Trainer:
         # assumption: malfunctions strike after convergence): ``settle_episodes`` episodes
         # after epsilon reached its floor, whichever unit the schedule counts in.
         at_floor = state.episodes_at_floor + decayed.astype(jnp.int32)
-        armed = at_floor > s.settle_episodes
+        armed = at_floor > s.trigger.settle_episodes
         oracle_fire, oracle_agents = self.schedule.fires_at(episode, s.n_agents)
         # Supporters: agents with a support edge toward an agent acted on (support_matrix
         # gives every other agent one); a base learner's network gains no edges.
@@ -372,9 +385,9 @@ class Trainer:
         supported = state.supported | firing.acted
         # CA (Fig. 1c): edges toward the detected agents, kept on top of the base network;
         # ``self.ca`` is data, so a base algorithm and its CA- variant share one program.
-        support = relations.support_matrix(supported, s.support_weight)
+        support = relations.support_matrix(supported, s.relations.support_weight)
         adapted = jnp.maximum(support, self.base_weights)
-        if s.keep_total_weight:
+        if s.relations.keep_total_weight:
             # A positive rescaling ranks every joint policy as before, and keeps the TD
             # errors (so Adam's steps) at the base network's scale (docs/stability.md).
             scale = self.base_weights.sum() / fixed_order_sum(adapted.reshape(-1))
