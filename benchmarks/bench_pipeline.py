@@ -1,4 +1,4 @@
-"""The whole pipeline's marginal episodes against the learning-compute floor (issue 11).
+"""The whole pipeline's marginal episodes against the learning-compute floor.
 
 The paper's shape scaled down: VDN and CA-VDN, 10 seeds, 2 worker processes, agent_3
 immobile from one fifth of the run, the oracle trigger (so that the shared prefix forks at

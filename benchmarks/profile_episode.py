@@ -1,4 +1,4 @@
-"""Where one episode of the trainer spends its time (issue 11): each part timed alone.
+"""Where one episode of the trainer spends its time: each part timed alone.
 
 At the paper's shape (10 seeds x 4 agents, 2x128 MLPs, batch 32, m = 10 updates per episode),
 single-threaded XLA, each part jitted as a ``vmap`` over seeds of a ``lax.scan`` over distinct

@@ -1,4 +1,4 @@
-"""Where one trainer episode spends its time, op by op (issue 11): XLA's own profile.
+"""Where one trainer episode spends its time, op by op: XLA's own profile.
 
 Runs ``--episodes`` episodes of the compiled chunk program (all seeds in one process,
 single-threaded XLA) under JAX's profiler, and sums the time of every executed XLA op

@@ -11,8 +11,6 @@ import sys
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-import pytest
-
 SRC = Path(__file__).resolve().parents[1] / "src" / "coadapt"
 #: The longest a source file may be.
 MAX_LINES = 500
@@ -212,6 +210,32 @@ def test_the_report_layers_import_neither_jax_nor_the_jax_layers() -> None:
     assert result.stdout.strip() == "", result.stdout
 
 
+#: What a worker process (it unpickles its task from the engines) and the command line (before
+#: it sets up the compile cache) import before JAX: none of it may import JAX, or a worker's
+#: XLA flags come too late.
+BEFORE_JAX = (
+    "coadapt",
+    "coadapt.cli",
+    "coadapt.runtime.engines",
+    "coadapt.runtime.jax_cache",
+    "coadapt.runtime.jobs",
+    "coadapt.runtime.ray_engine",
+    "coadapt.runtime.worker_events",
+)
+
+
+def test_the_worker_entry_point_and_the_command_line_import_no_jax() -> None:
+    code = (
+        "import sys\n"
+        + "".join(f"import {m}\n" for m in BEFORE_JAX)
+        + "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib'))))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    )
+    assert result.stdout.strip() == "", result.stdout
+
+
 def test_no_source_file_is_over_500_lines() -> None:
     long = {
         str(p.relative_to(SRC)): n
@@ -248,7 +272,6 @@ def _function_imports(path: Path) -> list[tuple[int, str]]:
     return sorted(found)
 
 
-@pytest.mark.xfail(strict=True, reason="today: 156 imports inside functions are to move to the top")
 def test_imports_sit_at_the_top_but_where_laziness_buys_start_up_time() -> None:
     offenders = []
     for path in MODULES.values():

@@ -19,6 +19,8 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
+from coadapt.errors import CoadaptError
+
 if TYPE_CHECKING:
     import pandas as pd
 
@@ -152,9 +154,7 @@ def write_parquet(path: str | os.PathLike[str], frame: pd.DataFrame) -> Path:
 
 def write_gif(frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: int = 3) -> Path:
     """``frames`` (RGB uint8 arrays) as a looping animated GIF at ``path``, atomically."""
-    from PIL import Image
-
-    from coadapt.errors import CoadaptError
+    from PIL import Image  # here: a worker writes no GIF, so it never loads Pillow
 
     if len(frames) == 0:
         raise CoadaptError("write_gif needs at least one frame; render some states first")

@@ -221,7 +221,7 @@ class RelationalNetwork:
     def to_networkx(self) -> nx.DiGraph:
         """A ``DiGraph`` with nodes ``0..n-1`` (attribute ``name="agent_k"``) and weighted
         edges for ``w_ij > 0``."""
-        import networkx as nx
+        import networkx as nx  # here: training never draws, so a worker never loads networkx
 
         graph = nx.DiGraph()
         graph.add_nodes_from((k, {"name": _name(k)}) for k in range(self.n_agents))
@@ -278,6 +278,7 @@ class RelationalNetwork:
         Every edge (self-loops included) is one ``FancyArrowPatch`` and every agent one
         ``Circle`` in ``ax.patches``.
         """
+        # Here: training never draws, so a worker never loads matplotlib.
         from matplotlib.patches import Circle, FancyArrowPatch
         from matplotlib.path import Path
 

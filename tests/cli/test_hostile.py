@@ -1,4 +1,4 @@
-"""Hostile input and faults thrown at the CLI (issue 9): one line and exit 2 for every bad
+"""Hostile input and faults thrown at the CLI: one line and exit 2 for every bad
 input, nothing written by a refused run, nothing of the user's deleted, no hang.
 
 The refusals run in-process through the CLI's own ``main()``; one test runs a few of them as

@@ -1,5 +1,5 @@
-"""The Gymnasium env under EPyMARL's conventions (issue 12, items 1-6), as plain functions of its
-outputs: see ``epymarl_standin`` for the conventions; no test needs EPyMARL."""
+"""The Gymnasium env under EPyMARL's conventions (docs/interop.md, "EPyMARL"), as plain
+functions of its outputs: see ``epymarl_standin`` for the conventions; no test needs EPyMARL."""
 
 from __future__ import annotations
 

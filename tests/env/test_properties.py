@@ -82,7 +82,7 @@ def run(scenario: Scenario) -> list[tuple[Any, core.EnvState, Any]]:
 def check_moves(
     before: np.ndarray, effective: np.ndarray, after: np.ndarray, h: int, w: int
 ) -> None:
-    """Who moved, where to, and why anyone who tried stayed (issue 2, "Push" and "Moves")."""
+    """Who moved, where to, and why anyone who tried stayed (docs/environment.md, rules 2 and 3, "Push" and "Moves")."""
     n = len(before)
     moving = effective != rules.IDLE
     delta = DELTAS[effective]

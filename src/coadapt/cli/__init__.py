@@ -2,6 +2,10 @@
 
 Bad input raises :class:`coadapt.errors.CoadaptError`; :func:`main` prints its one-line message
 to stderr and exits with status 2, with no traceback.
+
+The command modules import what a command runs inside its function, on purpose: ``coadapt
+--help`` and every command start without the JAX layers, and :func:`main` sets up JAX's
+compile cache before anything imports JAX.
 """
 
 from __future__ import annotations

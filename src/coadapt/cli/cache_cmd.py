@@ -1,4 +1,7 @@
-"""``coadapt cache info|clear``: JAX's persistent compilation cache (see ``experiment.jax_cache``)."""
+"""``coadapt cache info|clear``: JAX's persistent compilation cache (see ``experiment.jax_cache``).
+
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
+"""
 
 from __future__ import annotations
 

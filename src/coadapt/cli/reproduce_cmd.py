@@ -3,6 +3,7 @@
 ``reproduce`` runs VDN and CA-VDN under the paper's protocol (a shipped preset) into a run
 folder (see :mod:`coadapt.experiment.run`); ``evaluate`` and ``render`` replay the greedy
 policies of a run folder's checkpoints.
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from coadapt.cli.engine_options import (
     GpusPerShard,
     MaxRetries,
     Retries,
+    make_engine,
 )
 from coadapt.cli.paths import checked_path
 from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS
@@ -134,7 +136,6 @@ def run_and_report(
 ) -> None:
     """Run ``config`` into ``out`` on the engine named (default: local processes), then print
     the summary."""
-    from coadapt.cli.engine_options import make_engine
     from coadapt.experiment.run import run_experiment
     from coadapt.runtime.engines import check_engine_options
 

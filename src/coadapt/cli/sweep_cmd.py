@@ -1,4 +1,7 @@
-"""``coadapt sweep FILE`` (a grid of experiments, local or on Ray) and ``coadapt report DIR``."""
+"""``coadapt sweep FILE`` (a grid of experiments, local or on Ray) and ``coadapt report DIR``.
+
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
+"""
 
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ from coadapt.cli.engine_options import (
     EngineName,
     GpusPerShard,
     MaxRetries,
+    make_engine,
 )
 from coadapt.cli.paths import checked_path
 from coadapt.errors import CoadaptError
@@ -83,7 +87,6 @@ def sweep_command(
     ),
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
-    from coadapt.cli.engine_options import make_engine
     from coadapt.experiment.sweep import (
         check_keep_checkpoints,
         check_out,

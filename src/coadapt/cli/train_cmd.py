@@ -1,4 +1,7 @@
-"""``coadapt train`` (any experiment config, same outputs as reproduce) and ``coadapt config``."""
+"""``coadapt train`` (any experiment config, same outputs as reproduce) and ``coadapt config``.
+
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
+"""
 
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ PAPER = "*..*\n.01.\n.23.\n*..*"
 
 PRESETS: dict[str, str] = {
     "paper": PAPER,
-    # Larger worlds for the studies beyond the paper (issue 5).
+    # Larger worlds for the studies beyond the paper (docs/sweeps.md).
     "wide6": "*....*\n......\n.0123.\n......\n*....*",
     "big6x6": "*....*\n.0..1.\n......\n......\n.2..3.\n*....*",
     "six-agents": "*.*.*.*\n.......\n.01234.\n...5...\n*.....*",

@@ -31,7 +31,7 @@ def effective_actions(
     direction: jax.Array,
     prob: jax.Array,
 ) -> jax.Array:
-    """Override chosen actions by each agent's malfunction (issue 2, "Effective action").
+    """Override chosen actions by each agent's malfunction (docs/environment.md, rule 1, "Effective action").
 
     ``immobile``: always idle. ``one-way``: any move but ``direction`` becomes idle.
     ``erratic``: with probability ``prob`` a uniformly random action replaces the choice.
@@ -54,7 +54,7 @@ def _same_cell(a: jax.Array, b: jax.Array) -> jax.Array:
 
 
 def resolve_moves(positions: jax.Array, actions: jax.Array, height: int, width: int) -> jax.Array:
-    """New positions after one step of moves and pushes (issue 2, "Push" and "Moves").
+    """New positions after one step of moves and pushes (docs/environment.md, rules 2 and 3, "Push" and "Moves").
 
     ``actions`` are effective actions. An agent moving toward an adjacent idle agent pushes it
     one cell on (the pusher stays); two pushers of one agent cancel. Moves off the grid, moves
@@ -100,7 +100,7 @@ def consume_and_reward(
     resource_reward: jax.Array,
     step_penalty: jax.Array,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Consumption, then the penalty (issue 2, "Consumption" and "Penalty").
+    """Consumption, then the penalty (docs/environment.md, rules 4 and 5, "Consumption" and "Penalty").
 
     An agent on an unconsumed resource consumes it for ``+resource_reward``. Then, with U the
     resources left, every agent not standing on a resource cell (consumed or not) gets

@@ -10,23 +10,26 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 
 from coadapt.agents import agent_index, agent_label
-from coadapt.config.bridge import host_schedule
+from coadapt.config.bridge import host_schedule, make_trainer
 from coadapt.config.model import ExperimentConfig
 from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS, MAX_EVALUATION_EPISODES
+from coadapt.env import render
+from coadapt.env.malfunctions import describe, is_stochastic
+from coadapt.env.rollout import episode_states, rollout
 from coadapt.errors import CoadaptError
 from coadapt.evaluation.policies import Policy, load_policies, read_policy_file
-from coadapt.io import write_gif
+from coadapt.io import atomic_write_text, write_gif
+from coadapt.report.stats import mean_ci
 from coadapt.store.checkpoints import config_fingerprint
 from coadapt.store.provenance import read_run_config
-
-if TYPE_CHECKING:
-    import pandas as pd
-
 
 #: Base of the keys of evaluation episodes (distinct from every training key).
 _EVALUATION_KEY = 2**20
@@ -34,10 +37,6 @@ _EVALUATION_KEY = 2**20
 
 def _evaluation_env(config: ExperimentConfig, algorithm: str, episodes_done: int) -> Any:
     """The trainer and the environment as it is at the last episode the policy trained."""
-    import jax.numpy as jnp
-
-    from coadapt.config.bridge import make_trainer
-
     trainer = make_trainer(config, algorithm)
     n = trainer.spec.n_agents
     episode = jnp.int32(max(0, episodes_done - 1))
@@ -55,11 +54,6 @@ def _greedy_episodes(config: ExperimentConfig, algorithm: str) -> Any:
     own policy at ``eps = 0``, as in its greedy test. The acting networks are the same for
     every algorithm of a config (algorithms differ in mixer and relational network only), so
     one compilation serves them all, and ``evaluate`` and ``render`` share it."""
-    import jax
-
-    from coadapt.config.bridge import make_trainer
-    from coadapt.env.rollout import rollout
-
     key = config_fingerprint(config)
     if key not in _EVALUATORS:
         trainer = make_trainer(config, algorithm)
@@ -75,8 +69,6 @@ def _greedy_episodes(config: ExperimentConfig, algorithm: str) -> Any:
 
 def _episode_keys(seeds: Sequence[int], episodes: int) -> Any:
     """``(seeds, episodes)`` keys ``fold_in(fold_in(K, seed), i)``."""
-    import jax
-
     base = jax.random.PRNGKey(_EVALUATION_KEY)
 
     def key(seed: jax.Array, i: jax.Array) -> jax.Array:
@@ -129,12 +121,6 @@ def evaluate_run(
     deterministic``. Without an ``erratic`` malfunction the greedy episodes are deterministic:
     every episode of a seed is the same, and the interval is the spread across seeds.
     """
-    import pandas as pd
-
-    from coadapt.env.malfunctions import describe, is_stochastic
-    from coadapt.io import atomic_write_text
-    from coadapt.report.stats import mean_ci
-
     _check_episodes(episodes)  # before any checkpoint is read
     out = Path(out_dir)
     config = read_run_config(out)
@@ -207,12 +193,6 @@ def render_episode(
     the final parameters under the malfunctions in force at the end of training. An existing
     ``gif`` is refused unless ``force``.
     """
-    import jax
-
-    from coadapt.env import render
-    from coadapt.env.malfunctions import describe
-    from coadapt.env.rollout import episode_states
-
     out = Path(out_dir)
     config = read_run_config(out)
     if seed not in config.seed_list:

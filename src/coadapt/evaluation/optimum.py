@@ -10,9 +10,14 @@ from collections.abc import Callable, Mapping, Sequence
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
+
+from coadapt import solver
 from coadapt.agents import agent_label
 from coadapt.config.bridge import host_schedule
 from coadapt.config.model import ExperimentConfig
+from coadapt.env import core
+from coadapt.env.malfunctions import is_stochastic
 from coadapt.errors import CoadaptError
 from coadapt.io import atomic_write_text
 
@@ -38,9 +43,6 @@ def _solve_cached(
 ) -> tuple[float, ...] | None:
     """The optimum's per-agent returns, or None (reason in ``_UNKNOWN``) past the budget; both
     cached, so the output step never repeats a solve that gave up before training."""
-    from coadapt import solver
-    from coadapt.env import core
-
     key = (layout, max_steps, resource_reward, step_penalty, malfunctions)
     params = core.make_params(layout, max_steps, dict(malfunctions), resource_reward, step_penalty)
     try:
@@ -119,8 +121,6 @@ def optimal_returns(config: ExperimentConfig) -> dict[str, dict[str, float]] | N
     (layout, malfunctions).
     """
 
-    from coadapt.env.malfunctions import is_stochastic
-
     env = config.env
     schedule = host_schedule(config)
     final = schedule.at_end()
@@ -182,11 +182,6 @@ def _solve_weighted_cached(
 ) -> tuple[float, tuple[float, ...], int] | str:
     """``(weighted return, per-agent returns, steps)`` of the best plan under ``weights``, or
     the reason it is unknown (past the budget; not kept on disk)."""
-    import numpy as np
-
-    from coadapt import solver
-    from coadapt.env import core
-
     key = json.dumps(
         [OPTIMA_CACHE_VERSION, layout, max_steps, resource_reward, step_penalty,
          malfunctions, weights]
@@ -229,8 +224,6 @@ def weighted_optimum(
     end of training: ``{"weighted": its weighted return, "team": its team return, "agents":
     {label: return}, "steps": n}``, ``{"unknown": reason}`` past the solver's budget, or None
     for a stochastic world."""
-    from coadapt.env.malfunctions import is_stochastic
-
     env = config.env
     final = host_schedule(config).at_end()
     if is_stochastic(final):

@@ -8,9 +8,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
-from coadapt.config.bridge import host_schedule, state_template
+from coadapt.config.bridge import host_schedule, make_trainer, state_template
 from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
 from coadapt.io import folder_holder
@@ -43,16 +44,12 @@ class Policy:
     recomputed: bool = False
 
     def for_seed(self, seed: int) -> Any:
-        import jax
-
         index = self.seeds.index(seed)
         return jax.tree_util.tree_map(lambda x: x[index], self.params)
 
 
 def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None = None) -> Policy:
     """A shard checkpoint (``seeds-*.npz``) or a parameter snapshot (``*.params-ep*.npz``)."""
-    import jax
-
     if not path.exists():
         raise CoadaptError(f"checkpoint {str(path)!r} does not exist; check the path")
     if not path.is_file():
@@ -97,8 +94,6 @@ def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None
 
 def _retrain_params(config: ExperimentConfig, algorithm: str, seeds: list[int], until: int) -> Any:
     """Train one shard from scratch to episode ``until`` (chunked like shards.run_shard)."""
-    from coadapt.config.bridge import make_trainer
-
     trainer = make_trainer(config, algorithm)
     state = trainer.init_batch(seeds)
     done = 0

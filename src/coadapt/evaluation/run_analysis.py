@@ -9,19 +9,25 @@ result is a :class:`coadapt.report.analysis.Analysis`: plain frames the reports 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+import pandas as pd
 
+from coadapt.adapt.trigger import detection_events
+from coadapt.agents import agent_label
 from coadapt.config.bridge import host_schedule
 from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError
-from coadapt.evaluation.optimum import optimal_returns, unknown_optimum
-
-if TYPE_CHECKING:
-    import pandas as pd
-
-    from coadapt.report.analysis import Analysis
+from coadapt.evaluation.optimum import optimal_returns, unknown_optimum, weighted_optimum
+from coadapt.report.analysis import Analysis
+from coadapt.report.claims import run_verdicts
+from coadapt.report.detections import DETECTION_COLUMNS
+from coadapt.report.names import TEAM
+from coadapt.report.stability import fidelity_verdicts
+from coadapt.report.stats import DEFAULT_REPS
+from coadapt.report.summaries import recovery_summary, recovery_table, robust_summary
+from coadapt.report.tables import agent_labels, per_run_scores, table_one, validate_metrics
 
 #: Table I's window W: each run's last W greedy test points before the malfunction ("before")
 #: and at the end of training ("after"). The paper does not give it; with a test every 50
@@ -35,12 +41,6 @@ def detections(metrics: pd.DataFrame, config: ExperimentConfig) -> pd.DataFrame:
     One row per ``(algorithm, seed, episode)`` where the trigger fired, with the columns of
     :data:`coadapt.report.detections.DETECTION_COLUMNS`; ``agents`` lists the named labels.
     """
-    import pandas as pd
-
-    from coadapt.adapt.trigger import detection_events
-    from coadapt.report.detections import DETECTION_COLUMNS
-    from coadapt.report.tables import agent_labels, validate_metrics
-
     validate_metrics(
         metrics,
         (
@@ -129,11 +129,6 @@ def objectives(
     (``score_weighted = sum_j c_j * score_j``) and as a team (``score_team``). ``note`` says
     why an optimum is missing.
     """
-    import pandas as pd
-
-    from coadapt.evaluation.optimum import weighted_optimum
-    from coadapt.report.tables import agent_labels
-
     labels = agent_labels(metrics)
     n = len(labels)
     acted_rows = metrics[metrics["trigger_acted"].astype(bool)]
@@ -198,16 +193,6 @@ def objectives(
 
 def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
     """The :class:`~coadapt.report.analysis.Analysis` of a run's metrics (see the module doc)."""
-    import pandas as pd
-
-    from coadapt.report.analysis import Analysis
-    from coadapt.report.claims import run_verdicts
-    from coadapt.report.names import TEAM
-    from coadapt.report.stability import fidelity_verdicts
-    from coadapt.report.stats import DEFAULT_REPS
-    from coadapt.report.summaries import recovery_summary, recovery_table, robust_summary
-    from coadapt.report.tables import per_run_scores, table_one
-
     split = host_schedule(config).first_malfunction()
     episode = split if split is not None else config.episodes
     optimum = optimal_returns(config)
@@ -265,8 +250,6 @@ def analyse(metrics: pd.DataFrame, config: ExperimentConfig) -> Analysis:
 
 def failed_labels(config: ExperimentConfig) -> list[str]:
     """The labels of the agents malfunctioning at the end of training, in agent order."""
-    from coadapt.agents import agent_label
-
     return [
         agent_label(int(agent.removeprefix("agent_")))
         for agent in sorted(host_schedule(config).at_end(), key=lambda a: int(a[6:]))

@@ -25,11 +25,18 @@ import numpy as np
 from coadapt.config.bridge import host_schedule
 from coadapt.config.model import ExperimentConfig
 from coadapt.config.paper import paper_departures
+from coadapt.env.malfunctions import describe
 from coadapt.errors import CoadaptError
 from coadapt.evaluation.run_analysis import analyse
 from coadapt.io import atomic_write_text, write_parquet
+from coadapt.pages.run_report import write_run_report
+from coadapt.relations import RelationalNetwork
+from coadapt.report.analysis import write_analysis
+from coadapt.report.figures import detection_figure, learning_curves, save_figure, table_bar_chart
+from coadapt.report.names import algorithm_name, algorithm_pairs
+from coadapt.report.tables import paper_table_one, write_table
 from coadapt.runtime.jobs import shard_name
-from coadapt.store.checkpoints import existing_shards, load_checkpoint, read_meta
+from coadapt.store.checkpoints import existing_shards, load_checkpoint, read_meta, snapshot_path
 from coadapt.store.metrics import AlgorithmResult, Results
 from coadapt.store.provenance import config_text, git_revision, package_version
 
@@ -51,9 +58,6 @@ FIGURE_FORMATS = ("png", "svg")
 def run_files(out: Path, config: ExperimentConfig, jobs: Sequence[Any]) -> list[Path]:
     """Every file a run of ``config`` writes into ``out`` (its manifest, for ``--force``):
     the outputs, the figures, and each job's checkpoint with its malfunction snapshots."""
-    from coadapt.report.names import algorithm_pairs
-    from coadapt.store.checkpoints import snapshot_path
-
     files = [out / name for name in OUTPUT_FILES]
     stems = ["curves-" + "-".join(pair) for pair in algorithm_pairs(config.algorithms)]
     for stem in [*stems, "detections", "table"]:
@@ -68,8 +72,6 @@ def run_files(out: Path, config: ExperimentConfig, jobs: Sequence[Any]) -> list[
 
 def final_network(results: Results, algorithm: str) -> tuple[Any, int, int]:
     """The relational network in force at the last episode in most seeds: (net, seeds, of)."""
-    from coadapt.relations import RelationalNetwork
-
     weights = np.asarray(results.algorithms[algorithm].metrics["relation_weights"][-1])
     flat = weights.reshape(weights.shape[0], -1)
     unique, counts = np.unique(flat, axis=0, return_counts=True)
@@ -89,18 +91,6 @@ def write_outputs(
 
     ``run_info`` adds facts to the report's "Run" section (workers, resumed shards, ...).
     """
-    from coadapt.env.malfunctions import describe
-    from coadapt.pages.run_report import write_run_report
-    from coadapt.report.analysis import write_analysis
-    from coadapt.report.figures import (
-        detection_figure,
-        learning_curves,
-        save_figure,
-        table_bar_chart,
-    )
-    from coadapt.report.names import algorithm_name, algorithm_pairs
-    from coadapt.report.tables import paper_table_one, write_table
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config = results.config

@@ -7,8 +7,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from coadapt.config.bridge import state_template
 from coadapt.config.model import ExperimentConfig
 from coadapt.errors import CoadaptError, RunFolderError, os_error_message
+from coadapt.pages.html import check_report_file
 from coadapt.runtime.jobs import shard_name, shard_seeds, worker_count
 from coadapt.store.checkpoints import (
     START_OVER,
@@ -95,7 +97,6 @@ def check_out_dir(
     ``dry``: check only (before the folder is locked), never delete."""
     if not guard_out_dir(out, RUN_FOLDER, resume=resume, force=force, dry=dry):
         return
-    from coadapt.pages.html import check_report_file
 
     # Found before training, not when the outputs are written at its end.
     check_report_file(out / "report.html", "remove or rename it, then rerun with --resume")
@@ -132,7 +133,6 @@ def resume_point(
                 f"the checkpoints in {str(root)!r} do not split the seeds {seeds[0]}..{seeds[-1]} "
                 "into shards of one run; use --force to start over"
             )
-    from coadapt.config.bridge import state_template
 
     fingerprint = config_fingerprint(config)
     done: dict[tuple[str, tuple[int, ...]], int] = {}

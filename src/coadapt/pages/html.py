@@ -30,6 +30,7 @@ from matplotlib.figure import Figure
 from coadapt.errors import CoadaptError
 from coadapt.io import atomic_write_text
 from coadapt.report.analysis import Verdict
+from coadapt.report.figures import figure_bytes
 
 # --------------------------------------------------------------------------------------------
 # Blocks
@@ -154,8 +155,6 @@ def _format_value(value: Any, float_format: str) -> str:
 def image_data_uri(image: Figure | bytes | str | os.PathLike[str]) -> str:
     """A ``data:`` URI of the image: PNG for figures and PNG bytes, SVG for ``.svg`` files."""
     if isinstance(image, Figure):
-        from coadapt.report.figures import figure_bytes
-
         return "data:image/png;base64," + base64.b64encode(figure_bytes(image, "png")).decode()
     if isinstance(image, bytes):
         data, mime = image, "image/png"

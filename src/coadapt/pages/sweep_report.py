@@ -15,11 +15,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import matplotlib
+import pandas as pd
+from matplotlib.figure import Figure
+
 from coadapt.errors import CoadaptError
 from coadapt.io import folder_holder
 from coadapt.pages.html import Image, KeyValues, Paragraph, Section, Table, build_report
 from coadapt.pages.run_report import detection_section, table_section
 from coadapt.report.analysis import read_analysis
+from coadapt.report.figures import algorithm_color
 from coadapt.report.format import format_duration, format_interval
 from coadapt.report.names import OPTIMAL, TEAM, agent_name, algorithm_name
 from coadapt.report.summaries import RECOVERY_METRICS, robust_summary
@@ -140,8 +145,6 @@ def _summary_rows(report: CellReport, scenario: str | None) -> list[dict[str, An
 
 def _overall_robust(reports: Sequence[CellReport]) -> Any:
     """IQM and P(CA > base) across all cells: runs x scenarios score matrices (rliable)."""
-    import pandas as pd
-
     parts = []
     for report in reports:
         team = report.scores[(report.scores["agent"] == TEAM)].copy()
@@ -166,8 +169,6 @@ def _robust_display(robust: Any) -> Any:
 
 def _recovery_display(recovery: Any) -> Any:
     """recovery_summary as one row per algorithm and agent, one column per metric."""
-    import pandas as pd
-
     rows = []
     for (algorithm, agent), group in recovery.groupby(["algorithm", "agent"], sort=False):
         by_metric = group.set_index("metric")
@@ -180,12 +181,7 @@ def _recovery_display(recovery: Any) -> Any:
 
 def _summary_figure(reports: Sequence[CellReport]) -> Any:
     """Team test reward after the malfunction per cell and algorithm (mean, 95% CI)."""
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
-
-    from coadapt.report.figures import algorithm_color
 
     algorithms: list[str] = []
     for report in reports:
@@ -239,8 +235,6 @@ def write_sweep_report(
     Cells whose shards have not all landed are listed but not analysed; rerun after
     ``coadapt sweep ... --resume``.
     """
-    import pandas as pd
-
     base = Path(root)
     cells = index.get("cells", [])
     shards = index.get("shards", [])

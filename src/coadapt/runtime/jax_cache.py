@@ -82,7 +82,7 @@ def enable() -> Path | None:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
         os.environ.update({name: str(value) for name, value in unset.items()})
         return folder
-    import jax
+    import jax  # here: JAX is already imported, so this costs nothing
 
     jax.config.update("jax_compilation_cache_dir", str(folder))
     for name, value in unset.items():
@@ -134,7 +134,7 @@ def adopt_unbounded_entries(folder: Path) -> int:
         entries = [e for e in folder.glob("*-cache") if _ENTRY.match(e.name)]
         if not unadopted():  # the usual case: no lock taken, no lock file made
             return 0
-        import filelock
+        import filelock  # here: only when an entry needs adopting (rare)
 
         adopted = 0
         with filelock.FileLock(str(folder / ".lockfile"), timeout=10):

@@ -6,22 +6,22 @@ import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn
+from rich.progress import TimeRemainingColumn as Remaining
+from rich.text import Text
 
 from coadapt.config.model import ExperimentConfig
 
-if TYPE_CHECKING:
-    from rich.console import Console
-
 
 def stderr_console() -> Console:
-    from rich.console import Console
-
     return Console(stderr=True)
 
 
 class ProgressDisplay:
-    """A rich progress bar per algorithm, fed by the shards' chunk events (shards.run_shard).
+    """A rich progress bar per algorithm, fed by the shards' chunk events (runtime.worker.run_shard).
 
     An algorithm's progress is the seed-weighted mean of its shards' ``episodes_done``; its
     reward is the seed-weighted mean of the shards' latest mean team test reward. On a console
@@ -57,9 +57,6 @@ class ProgressDisplay:
     def __enter__(self) -> ProgressDisplay:
         if not self.enabled or not self.console.is_terminal:
             return self
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-        from rich.progress import TimeRemainingColumn as Remaining
-
         self.progress = Progress(
             TextColumn("[bold]{task.description:>8}"),
             BarColumn(),
@@ -142,16 +139,9 @@ class ProgressDisplay:
         return (algorithm, shard)
 
 
-class _SpeedColumn:
+class _SpeedColumn(ProgressColumn):
     """Episodes per second (of every seed; seeds run in parallel) from rich's estimate."""
 
-    def __new__(cls) -> Any:
-        from rich.progress import ProgressColumn
-        from rich.text import Text
-
-        class SpeedColumn(ProgressColumn):
-            def render(self, task: Any) -> Text:
-                speed = task.finished_speed or task.speed
-                return Text("– ep/s" if speed is None else f"{speed:.0f} ep/s")
-
-        return SpeedColumn()
+    def render(self, task: Any) -> Text:
+        speed = task.finished_speed or task.speed
+        return Text("– ep/s" if speed is None else f"{speed:.0f} ep/s")

@@ -25,6 +25,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 from coadapt.config.model import ExperimentConfig
@@ -201,8 +202,6 @@ def check_algorithm(meta: Mapping[str, Any], algorithm: str, path: Path, *, fix:
 
 def check_leaves(path: Path, saved: Sequence[np.ndarray], template: Any, *, fix: str) -> None:
     """Refuse ``path`` unless its leaves have ``template``'s count and shapes."""
-    import jax
-
     leaves = jax.tree_util.tree_leaves(template)
     if len(saved) != len(leaves) or any(
         a.shape != b.shape for a, b in zip(saved, leaves, strict=True)
@@ -221,8 +220,6 @@ def restore_state(
     """``(meta, state, metrics)`` of a shard checkpoint, refused unless it was written for
     ``config`` (and ``seeds``) and its leaves have ``template``'s shapes (a trainer's state
     or its ``jax.eval_shape``)."""
-    import jax
-
     meta, saved, metrics = load_checkpoint(path)
     check_fingerprint(meta, config, path, seeds=seeds, fix=fix)
     check_leaves(path, saved, template, fix=fix)

@@ -30,6 +30,7 @@ from typing import IO
 
 from coadapt.errors import RunFolderError, os_error_message
 from coadapt.io import LOCK_FILE, TEMP_FILE, atomic_write_text
+from coadapt.store.checkpoints import metrics_chunk_owner
 
 MANIFEST = "manifest.json"
 LOCK = LOCK_FILE
@@ -120,8 +121,6 @@ def _run_folders(listed: set[str]) -> set[str]:
 def _owned(out: Path, path: Path, own: set[str]) -> bool:
     """Whether ``path`` is listed, or is a chunk-metrics file of a listed checkpoint (their
     starts depend on where runs were cut and resumed, so the manifest lists the checkpoint)."""
-    from coadapt.store.checkpoints import metrics_chunk_owner
-
     if path.relative_to(out).as_posix() in own:
         return True
     owner = metrics_chunk_owner(path)

@@ -16,6 +16,7 @@ from pydantic import BaseModel
 from coadapt.agents import agent_index
 from coadapt.config.load import load_toml, preset_text
 from coadapt.config.model import ExperimentConfig, MalfunctionSpec, validate
+from coadapt.env.layouts import get_layout
 from coadapt.errors import CoadaptError
 
 #: Keys of ``[base]`` that choose what the base config starts from.
@@ -102,8 +103,6 @@ def _expand_malfunctions(
     shorthand: Mapping[str, Any], template: Mapping[str, Any], layout: str
 ) -> list[dict[str, Any]]:
     """The ``malfunctions`` list of the ``malfunction.*`` shorthands (see the module doc)."""
-    from coadapt.env.layouts import get_layout
-
     n_agents = get_layout(layout).n_agents
     kind = shorthand.get("type", template.get("type", MalfunctionSpec().type))
     agent = shorthand.get("agent", template.get("agent", MalfunctionSpec().agent))

@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from coadapt.errors import CoadaptError
+from coadapt.experiment.outputs import run_files, write_outputs
 from coadapt.experiment.rundir import FolderKind, guard_out_dir
 from coadapt.experiment.sweep.spec import Cell, Sweep
 from coadapt.experiment.sweep.store import (
@@ -24,7 +27,10 @@ from coadapt.experiment.sweep.store import (
 )
 from coadapt.io import atomic_write_bytes, remove_temp_files
 from coadapt.pages.html import check_report_file
-from coadapt.runtime.jobs import worker_count
+from coadapt.pages.sweep_report import write_sweep_report
+from coadapt.report.analysis import read_analysis
+from coadapt.runtime.engines import Engine
+from coadapt.runtime.jobs import Progress, ShardJob, ShardOutcome, worker_count
 from coadapt.runtime.prefix import fork_order
 from coadapt.store.checkpoints import (
     check_fingerprint,
@@ -33,12 +39,7 @@ from coadapt.store.checkpoints import (
     save_shard_result,
 )
 from coadapt.store.manifest import lock_run_folder, undo_created
-
-if TYPE_CHECKING:
-    from coadapt.runtime.engines import Engine
-
-
-Progress = Callable[[dict[str, Any]], None]
+from coadapt.store.provenance import read_run_config
 
 
 def default_out(sweep: Sweep) -> Path:
@@ -47,8 +48,6 @@ def default_out(sweep: Sweep) -> Path:
 
 def write_cell(root: Path, sweep: Sweep, cell: Cell, index: SweepIndex) -> None:
     """Write a finished cell's outputs (``coadapt reproduce``'s format) and mark it done."""
-    from coadapt.experiment.outputs import write_outputs
-
     results = cell_results(root, sweep, cell)
     shards = sweep.shards_of(cell.cell_id)
     write_outputs(
@@ -134,13 +133,6 @@ def outputs_whole(folder: Path, cell: Cell) -> bool:
     :func:`~coadapt.experiment.outputs.write_outputs` writes is a file, and the ones read back
     (``config.toml``, ``analysis.json``, ``metrics.parquet``) parse. ``--resume`` rewrites a
     cell whose outputs are not (from its landed shard results)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from coadapt.experiment.outputs import run_files
-    from coadapt.report.analysis import read_analysis
-    from coadapt.store.provenance import read_run_config
-
     # evaluation.csv is `coadapt evaluate`'s, never written with the cell.
     expected = [p for p in run_files(folder, cell.config, []) if p.name != "evaluation.csv"]
     if not all(path.is_file() for path in expected):
@@ -190,8 +182,6 @@ def run_sweep(
     ``coadapt evaluate`` and ``render``. The folder is locked for the whole sweep, as a run
     folder is (:mod:`~coadapt.store.manifest`): a second writer is refused.
     """
-    from coadapt.runtime.jobs import ShardJob, ShardOutcome
-
     root = Path(out)
     check_keep_checkpoints(engine, keep_checkpoints)
     check_out(root, sweep, resume)  # refused before the engine starts: nothing written
@@ -366,7 +356,5 @@ def run_sweep(
 
 def sweep_report(root: str | Path, out: str | Path | None = None) -> Path:
     """``report.html`` of a sweep folder (see :mod:`coadapt.pages.sweep_report`)."""
-    from coadapt.pages.sweep_report import write_sweep_report
-
     base = Path(root)
     return write_sweep_report(base, read_index(base), out)
