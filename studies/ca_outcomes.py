@@ -11,13 +11,15 @@ final checkpoints:
   (the agents it acted on, or nothing);
 * the relational network at the end (the supported agents), the exact optimum under it
   (its team return), and Q_total(s0) of the final parameters against the discounted weighted
-  return of that optimal plan (Q_total(s0) estimates the discounted return under the weights).
+  return of that optimal plan (Q_total(s0) estimates the discounted return under the weights;
+  it needs the final checkpoints: a sweep keeps them with ``--keep-checkpoints``).
 
 Then per run folder and algorithm: the mean and Student-t 95% interval of each figure.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -27,6 +29,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
 
 from coadapt.config.bridge import (
     host_schedule,  # noqa: E402
@@ -51,13 +54,25 @@ def final_states(run: Path, config, algorithm: str) -> dict[int, tuple]:
         seeds = list(range(first, last + 1))
         _, leaves, _ = load_checkpoint(path, with_metrics=False)
         template = trainer.init_batch(seeds)
-        state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
+        # Only the fields before the trigger's are read, so that a checkpoint written before
+        # the trigger's state grew (an older run) still loads.
+        flat = jax.tree_util.tree_leaves
+        n_params = len(flat(template.params))
+        at_weights = sum(
+            len(flat(getattr(template, f.name)))
+            for f in dataclasses.fields(template)
+            if f.name not in ("weights", "trigger", "key")
+        )
+        params_all = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(template.params), leaves[:n_params]
+        )
+        weights_all = np.asarray(leaves[at_weights])
         for i, seed in enumerate(seeds):
-            params = jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x)[i], state.params)
+            params = jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x)[i], params_all)
             q = trainer.networks.apply(params["agents"], obs0)  # (n, A)
             q_taken = q.max(-1)
             q_total = trainer.mixer.apply(params["mixer"], q_taken, obs0)
-            out[seed] = (np.asarray(state.weights)[i], float(np.asarray(q_total)))
+            out[seed] = (weights_all[i], float(np.asarray(q_total)))
     return out
 
 
@@ -96,10 +111,16 @@ def main(folders: list[str]) -> None:
         recovery = analysis.recovery[analysis.recovery["agent"] == "team"]
         detections = analysis.detections
         plan_values: dict[bytes, float] = {}
+        metrics = pd.read_parquet(
+            run / "metrics.parquet", columns=["algorithm", "seed", "episode", "agent",
+                                              "relation_row"]
+        )  # fmt: skip
+        last_ep = int(metrics["episode"].max())
         print(f"== {folder}: rearm={config.trigger.rearm}, keep_total_weight="
               f"{config.relations.keep_total_weight}, malfunction at {split}")  # fmt: skip
         for algorithm in config.algorithms:
-            ends = final_states(run, config, algorithm)
+            ends = final_states(run, config, algorithm)  # empty without final checkpoints
+            last = metrics[(metrics["algorithm"] == algorithm) & (metrics["episode"] == last_ep)]
             rows = []
             for seed in config.seed_list:
                 mine = after[(after["algorithm"] == algorithm) & (after["seed"] == seed)]
@@ -110,7 +131,9 @@ def main(folders: list[str]) -> None:
                     (detections["algorithm"] == algorithm) & (detections["seed"] == seed)
                 ].sort_values("episode")
                 later = fired.iloc[1:]
-                weights, q0 = ends[seed]
+                mine_rows = last[last["seed"] == seed].sort_values("agent")
+                weights = np.stack(mine_rows["relation_row"].to_list()).astype(np.float32)
+                q0 = ends[seed][1] if seed in ends else np.nan
                 key = weights.tobytes()
                 if key not in plan_values:
                     plan_values[key] = discounted_plan_return(

@@ -51,8 +51,12 @@ malfunctioning agent, and assumes a malfunction strikes after convergence. A fir
   converged again: every agent's returns, collected while ``armed``, pass a two-sided
   Page-Hinkley test (below) without an alarm for ``buffer_length`` episodes in a row, so the
   whole ring then holds stationary returns. Agents already acted on are never named again.
-  Once the team has re-converged, a drop of any other agent, a supporter included, is a new
-  malfunction and acts.
+  Once the team has re-converged, a drop of any other agent, a supporter included, may be a
+  new malfunction, but a converged team can also lose a policy for a while and find it again
+  (docs/adaptation.md measured such dips lasting up to about 1,500 episodes). So a firing after
+  the first action is *pending*: it changes nothing, and ``confirm_episodes`` later the
+  trigger fires again and acts on those of its agents whose recent mean is still more than
+  ``threshold`` below their reference at the pending firing (a malfunction persists).
 
 The Page-Hinkley test (Page 1954; Hinkley 1971), per agent ``k``, restarted after every alarm
 and whenever ``armed`` is False: with ``m`` the running mean of the returns since the restart,
@@ -70,17 +74,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 from pydantic import Field, ValidationError
 
-from coadapt.env.core import agent_index
 from coadapt.errors import CoadaptError
 from coadapt.numerics import fixed_order_sum
 from coadapt.sections import Section, format_error
@@ -92,7 +93,6 @@ __all__ = [
     "MalfunctionTrigger",
     "TriggerConfig",
     "TriggerState",
-    "detection_events",
 ]
 
 Mode = Literal["detect", "oracle", "off"]
@@ -123,6 +123,8 @@ class TriggerConfig(Section):
     # alarm threshold, in reward units (docs/adaptation.md).
     converge_delta: float = Field(default=1.0, ge=0.0)
     converge_lambda: float = Field(default=100.0, ge=0.0)
+    # ``converged``: how long a later drop must persist before the trigger acts on it.
+    confirm_episodes: int = Field(default=2000, ge=0)
 
 
 #: The defaults of :class:`MalfunctionTrigger`'s settings: the section's.
@@ -148,6 +150,10 @@ class TriggerState:
     ph_rise_min: jax.Array  # (n,) float32, min U
     ph_fall: jax.Array  # (n,) float32, D_t (a fall of the mean)
     ph_fall_min: jax.Array  # (n,) float32, min D
+    # ``converged`` only: a later firing's drop, waiting to be confirmed by its persistence.
+    pending: jax.Array  # (n,) bool, the agents it named
+    pending_ref: jax.Array  # (n,) float32, their reference means at that firing
+    pending_at: jax.Array  # () int32, its episode
 
 
 @struct.dataclass
@@ -181,6 +187,7 @@ class MalfunctionTrigger:
     rearm: str = _DEFAULTS.rearm
     converge_delta: float = _DEFAULTS.converge_delta
     converge_lambda: float = _DEFAULTS.converge_lambda
+    confirm_episodes: int = _DEFAULTS.confirm_episodes
 
     def __post_init__(self) -> None:
         # The one check of these values, the config section's: a trigger built without a
@@ -220,6 +227,9 @@ class MalfunctionTrigger:
             ph_rise_min=zeros,
             ph_fall=zeros,
             ph_fall_min=zeros,
+            pending=jnp.zeros(n_agents, bool),
+            pending_ref=zeros,
+            pending_at=jnp.int32(-1),
         )
 
     def drop_statistics(self, state: TriggerState) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -285,6 +295,48 @@ class MalfunctionTrigger:
         }
         return fields, alarm
 
+    def _converged(
+        self,
+        state: TriggerState,
+        returns: jax.Array,
+        episode: jax.Array,
+        armed: jax.Array,
+        passes: jax.Array,
+        named: jax.Array,
+        eligible: jax.Array,
+        supported: jax.Array,
+    ) -> tuple[TriggerState, jax.Array, jax.Array, jax.Array]:
+        """The ``converged`` rule (module docstring): ``(state, fired, named, acted)``."""
+        fields, _ = self._page_hinkley(state, returns, armed)
+        settled = state.adapting & (fields["quiet"] >= self.buffer_length)
+        adapting = state.adapting & ~settled
+        state = dataclasses.replace(state, adapting=adapting, **fields)
+        # A drop that a firing left pending: confirmed if it persists `confirm_episodes`.
+        pending = state.pending
+        ref_mean, _, rec_mean = self.drop_statistics(state)
+        due = (
+            pending.any()
+            & (episode - state.pending_at >= self.confirm_episodes)
+            & (state.count >= self.window)
+        )
+        confirmed = pending & due & (rec_mean < state.pending_ref - self.threshold)
+        # New firings: not while adapting, nor while a drop waits for its confirmation.
+        eligible = eligible & ~adapting & ~pending.any()
+        first = (passes & eligible).any()
+        named_now = named & eligible & first
+        # The first action acts at once (the paper's detection); a later one waits.
+        tentative = first & supported.any() & (self.confirm_episodes > 0)
+        acted = jnp.where(tentative, False, named_now) | confirmed
+        fired = first | confirmed.any()
+        named = named_now | confirmed
+        state = dataclasses.replace(
+            state,
+            pending=jnp.where(due, False, pending) | (named_now & tentative),
+            pending_ref=jnp.where(tentative, ref_mean, state.pending_ref),
+            pending_at=jnp.where(tentative, episode, state.pending_at).astype(jnp.int32),
+        )
+        return state, fired, named, acted
+
     def update(
         self,
         state: TriggerState,
@@ -330,14 +382,9 @@ class MalfunctionTrigger:
                 # An agent already acted on is never named again.
                 eligible = ~supported
                 if self.rearm == "converged":
-                    fields, _ = self._page_hinkley(collected, returns, armed)
-                    settled = collected.adapting & (fields["quiet"] >= length)
-                    adapting = collected.adapting & ~settled
-                    collected = dataclasses.replace(collected, adapting=adapting, **fields)
-                    eligible = eligible & ~adapting
-                    fired = (passes & eligible).any()
-                    named = named & eligible & fired
-                    acted = named
+                    collected, fired, named, acted = self._converged(
+                        collected, returns, episode, armed, passes, named, eligible, supported
+                    )
                 else:  # per-agent
                     fired = (passes & eligible).any()
                     named = named & eligible & fired
@@ -374,82 +421,3 @@ class MalfunctionTrigger:
             last_agents=jnp.where(fired, named, collected.last_agents),
         )
         return new_state, Firing(fired=fired, named=named, acted=acted, acts=acts, drop=drop)
-
-
-def detection_events(
-    fired: np.ndarray,
-    agents: np.ndarray,
-    scheduled: Sequence[tuple[int, Iterable[int | str]]],
-    episodes: np.ndarray | None = None,
-) -> list[dict[str, Any]]:
-    """Classify each firing of one run against the malfunction schedule (host side).
-
-    ``fired`` is ``(T,)`` bool and ``agents`` ``(T, n)`` bool, one row per episode; row ``t``
-    is episode ``t`` unless ``episodes`` gives the episode numbers. ``scheduled`` lists
-    ``(episode, agents)`` malfunctions, which persist once they start.
-
-    A firing is a **detection** when it names at least one agent that is malfunctioning by
-    then; it is attributed to the latest scheduled malfunction (at or before it) that hits a
-    named agent, with ``delay = episode - scheduled_episode`` and ``agents_match`` (the named
-    set equals that malfunction's set). ``repeat`` marks a detection of a malfunction that an
-    earlier firing already detected. Any other firing (before every scheduled malfunction,
-    or naming only healthy agents) is a **false_alarm**. Returns one dict per firing, in
-    episode order, with keys ``episode, agents, kind, scheduled_episode, scheduled_agents,
-    delay, agents_match, repeat`` (the ``scheduled_*``/``delay`` keys are None for false
-    alarms).
-    """
-    fired = np.asarray(fired, bool)
-    agents = np.asarray(agents, bool)
-    if fired.ndim != 1 or agents.ndim != 2 or agents.shape[0] != fired.shape[0]:
-        raise CoadaptError(
-            f"detection_events: need fired (T,) and agents (T, n), got {fired.shape} and "
-            f"{agents.shape}"
-        )
-    n = agents.shape[1]
-    if episodes is None:
-        episode_numbers = np.arange(fired.shape[0])
-    else:
-        episode_numbers = np.asarray(episodes)
-        if episode_numbers.shape != fired.shape:
-            raise CoadaptError(
-                f"detection_events: episodes has shape {episode_numbers.shape}, "
-                f"fired has {fired.shape}; give one episode number per row"
-            )
-    schedule = sorted(
-        ((int(e), frozenset(agent_index(a, n) for a in hit)) for e, hit in scheduled),
-        key=lambda item: item[0],
-    )
-    detected: set[int] = set()  # indices into `schedule` already detected
-    events: list[dict[str, Any]] = []
-    for t in np.nonzero(fired)[0]:
-        episode = int(episode_numbers[t])
-        named = frozenset(int(k) for k in np.nonzero(agents[t])[0])
-        match = None
-        for index in range(len(schedule) - 1, -1, -1):
-            start, hit = schedule[index]
-            if start <= episode and hit & named:
-                match = index
-                break
-        event: dict[str, Any] = {"episode": episode, "agents": sorted(named)}
-        if match is None:
-            event.update(
-                kind="false_alarm",
-                scheduled_episode=None,
-                scheduled_agents=None,
-                delay=None,
-                agents_match=False,
-                repeat=False,
-            )
-        else:
-            start, hit = schedule[match]
-            event.update(
-                kind="detection",
-                scheduled_episode=start,
-                scheduled_agents=sorted(hit),
-                delay=episode - start,
-                agents_match=named == hit,
-                repeat=match in detected,
-            )
-            detected.add(match)
-        events.append(event)
-    return events

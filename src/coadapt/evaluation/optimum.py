@@ -1,4 +1,4 @@
-"""The exact optimum of a run's world, before and after its malfunctions (``env.solver``)."""
+"""The exact optimum of a run's world, before and after its malfunctions (``coadapt.solver``)."""
 
 from __future__ import annotations
 

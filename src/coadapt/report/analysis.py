@@ -31,9 +31,16 @@ class Verdict:
     holds: bool | None
     evidence: str
     numbers: Mapping[str, float] = field(default_factory=dict)
+    #: False: the run cannot test the claim (too short an after phase); ``evidence`` says why.
+    judged: bool = True
+    #: True for a claim about the learned strategy at the end of training, which a run judges
+    #: only when its after phase is long enough (``evaluation.min_after_episodes``).
+    at_end: bool = False
 
     @property
     def verdict(self) -> str:
+        if not self.judged:
+            return "not judged"
         return {True: "yes", False: "no", None: "cannot tell"}[self.holds]
 
 
@@ -93,7 +100,8 @@ class Analysis:
             }
         data["verdicts"] = [
             {"claim": v.claim, "holds": v.holds, "evidence": v.evidence,
-             "numbers": {k: _plain(x) for k, x in v.numbers.items()}}
+             "numbers": {k: _plain(x) for k, x in v.numbers.items()}, "judged": v.judged,
+             "at_end": v.at_end}
             for v in self.verdicts
         ]  # fmt: skip
         return data
@@ -119,6 +127,8 @@ class Analysis:
                     v["holds"],
                     v["evidence"],
                     {k: _restore(x) for k, x in v["numbers"].items()},
+                    bool(v.get("judged", True)),
+                    bool(v.get("at_end", False)),
                 )
                 for v in data["verdicts"]
             ],  # fmt: skip

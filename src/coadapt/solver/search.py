@@ -1,21 +1,20 @@
 """The exact solver's search: uniform-cost (Dijkstra) or A* over ``(state, time)`` nodes,
 in numpy batches, with the admissible tour bound of weighted searches (see
-``coadapt.env.solver``'s docstring for the cost rewriting that makes it exact)."""
+``coadapt.solver``'s docstring for the cost rewriting that makes it exact)."""
 
 from __future__ import annotations
 
 import itertools
 import time as clock
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from coadapt.env import core
-from coadapt.errors import SolverBudgetError
-from coadapt.solver.instance import _Instance
+from coadapt.solver.instance import Budget, _Instance
 
 # Costs are rounded to this many decimals so that equal-cost paths compare equal despite
 # floating-point summation order (weights need not be integers).
@@ -24,42 +23,6 @@ _COST_DECIMALS = 9
 _NEGATIVE_COST_TOLERANCE = 1e-4
 # Device calls in flight while the host processes the previous results.
 _LOOKAHEAD = 2
-
-
-@dataclass
-class Budget:
-    """What one solve may spend, over all its searches: expanded states and wall seconds;
-    ``progress(states, seconds)`` is called about every ``every`` seconds (first after
-    ``every``: a quick solve says nothing)."""
-
-    max_states: int
-    max_seconds: float | None = None
-    progress: Callable[[int, float], None] | None = None
-    every: float = 10.0
-    visited: int = 0
-    began: float = field(default_factory=clock.perf_counter)
-    last_report: float = 0.0
-
-    def spend(self, states: int) -> None:
-        self.visited += states
-        if self.visited > self.max_states:
-            raise SolverBudgetError(
-                f"the exact search passed max_states={self.max_states} expanded states; use a "
-                "smaller layout or max_steps, or raise max_states (--max-states)"
-            )
-        self.tick()
-
-    def tick(self) -> None:
-        elapsed = clock.perf_counter() - self.began
-        if self.max_seconds is not None and elapsed > self.max_seconds:
-            raise SolverBudgetError(
-                f"the exact search ran out of its {self.max_seconds:g} s budget after "
-                f"{self.visited} expanded states; use a smaller layout or max_steps, or raise "
-                "the budget (--max-seconds)"
-            )
-        if self.progress is not None and elapsed - self.last_report >= self.every:
-            self.last_report = elapsed
-            self.progress(self.visited, elapsed)
 
 
 class _Table:
@@ -132,7 +95,9 @@ class _TourBound:
     The bound is the least total over ``m`` and over the top agents' shares of ``m``.
     """
 
-    def __init__(self, inst: _Instance, coeff: np.ndarray) -> None:
+    def __init__(
+        self, inst: _Instance, coeff: np.ndarray, tick: Callable[[], None] | None = None
+    ) -> None:
         params = inst.params
         self.inst = inst
         self.rho = float(params.resource_reward)
@@ -141,50 +106,75 @@ class _TourBound:
         self.top = np.flatnonzero(coeff >= c_max)
         self.top_coeff = coeff[self.top]
         self.consume_gap = self.rho * (c_max - float(coeff[coeff < c_max].max()))
-        self.table = self._tour_table(params)  # [cell, mask, k, steps left] -> weighted offs
+        # [cell, mask, k, steps left] -> weighted offs
+        self.table = self._tour_table(params, tick)
 
     @staticmethod
-    def _tour_table(params: core.EnvParams) -> np.ndarray:
+    def _off_from(source: int, is_resource: np.ndarray, height: int, width: int) -> np.ndarray:
+        """``off[source, b]`` for every cell ``b``: the fewest non-resource cells entered on a
+        4-neighbour path from ``source`` to ``b`` (a 0-1 breadth-first search)."""
+        dist = np.full(height * width, np.inf)
+        dist[source] = 0.0
+        frontier = deque([source])
+        while frontier:
+            cell = frontier.popleft()
+            r, c = divmod(cell, width)
+            for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+                if 0 <= nr < height and 0 <= nc < width:
+                    nxt = nr * width + nc
+                    step = 0.0 if is_resource[nxt] else 1.0
+                    if dist[cell] + step < dist[nxt]:
+                        dist[nxt] = dist[cell] + step
+                        # 0-1 BFS: free steps go first.
+                        frontier.appendleft(nxt) if step == 0.0 else frontier.append(nxt)
+        return dist
+
+    @staticmethod
+    def _tour_table(params: core.EnvParams, tick: Callable[[], None] | None = None) -> np.ndarray:
+        """``[start cell, consumed mask, k, steps left]``: the least ``sum_i off(r_{i-1}, r_i)
+        * (k - i + 1)`` over the orders of ``k`` resources left whose Manhattan tour from the
+        start fits in the steps left (``inf`` where none fits); ``tick`` is called often."""
         height, width, n_res = params.height, params.width, params.n_resources
         n_cells, horizon = height * width, params.max_steps + 1
+        check = tick if tick is not None else (lambda: None)
         resources = [int(r) * width + int(c) for r, c in np.asarray(params.resources).tolist()]
         is_resource = np.zeros(n_cells, bool)
         is_resource[resources] = True
         rows, cols = np.divmod(np.arange(n_cells), width)
-        manhattan = np.abs(rows[:, None] - rows[None, :]) + np.abs(cols[:, None] - cols[None, :])
-        # off[a, b]: the fewest non-resource cells entered on a 4-neighbour path (0-1 costs).
-        off = np.full((n_cells, n_cells), np.inf)
-        for source in range(n_cells):
-            dist = off[source]
-            dist[source] = 0.0
-            frontier = deque([source])
-            while frontier:
-                cell = frontier.popleft()
-                r, c = divmod(cell, width)
-                for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
-                    if 0 <= nr < height and 0 <= nc < width:
-                        nxt = nr * width + nc
-                        step = 0.0 if is_resource[nxt] else 1.0
-                        if dist[cell] + step < dist[nxt]:
-                            dist[nxt] = dist[cell] + step
-                            # 0-1 BFS: free steps go first.
-                            frontier.appendleft(nxt) if step == 0.0 else frontier.append(nxt)
+        res_rows, res_cols = rows[resources], cols[resources]
+        # [cell, i]: Manhattan distance from a cell to resource i.
+        to_res = np.abs(rows[:, None] - res_rows[None, :]) + np.abs(cols[:, None] - res_cols)
+        # Only legs that end on a resource are needed. Reversing a path swaps which end is
+        # entered, so off(a, r) = off(r, a) - [a is no resource]: one search per resource.
+        from_res = np.empty((n_res, n_cells))
+        for i, cell in enumerate(resources):
+            from_res[i] = _TourBound._off_from(cell, is_resource, height, width)
+            check()
+        off_to = from_res.T - (~is_resource)[:, None]  # [cell, i] = off(cell, resource i)
+        between = from_res[:, resources]  # [i, j] = off(resource i, resource j)
+        starts = np.arange(n_cells)
         table = np.full((n_cells, 2**n_res, n_res + 1, horizon), np.inf)
         table[:, :, 0, :] = 0.0
         for mask in range(2**n_res):
             left = [i for i in range(n_res) if not (mask >> i) & 1]
             for k in range(1, len(left) + 1):
+                # [start, length]: the least cost of a visit of k resources in that many steps.
+                exact = np.full((n_cells, horizon), np.inf)
                 for order in itertools.permutations(left, k):
-                    cells = [resources[i] for i in order]
-                    for start in range(n_cells):
-                        length, cost, here = 0, 0.0, start
-                        for i, cell in enumerate(cells):
-                            length += int(manhattan[here, cell])
-                            cost += off[here, cell] * (k - i)
-                            here = cell
-                        if length < horizon:
-                            slot = table[start, mask, k, length:]
-                            np.minimum(slot, cost, out=slot)
+                    length = to_res[:, order[0]].copy()
+                    cost = off_to[:, order[0]] * k
+                    for i in range(1, k):
+                        a, b = order[i - 1], order[i]
+                        length += abs(int(res_rows[a] - res_rows[b])) + abs(
+                            int(res_cols[a] - res_cols[b])
+                        )
+                        cost = cost + between[a, b] * (k - i)
+                    fits = length < horizon
+                    where = (starts[fits], length[fits])
+                    exact[where] = np.minimum(exact[where], cost[fits])
+                # A visit that fits in t steps fits in every longer horizon too.
+                table[:, mask, k, :] = np.minimum.accumulate(exact, axis=1)
+                check()
         return table
 
     def __call__(self, codes: np.ndarray, times: np.ndarray) -> np.ndarray:
@@ -213,6 +203,53 @@ class _TourBound:
         rest = self.consume_gap * (left[:, None] - m)
         total = np.where(m <= left[:, None], shares + rest, np.inf)
         return np.round(total.min(axis=1), _COST_DECIMALS)
+
+
+def _device_calls(
+    inst: _Instance, size: int, unit: int
+) -> Iterator[tuple[int, int, int, int, int]]:
+    """The device calls of a level of ``size`` states, in order: ``(unit lo, unit hi, lo, hi,
+    block)``, each of at most ``inst.rows_per_call`` states (read as each call is made, so a
+    shrink takes effect at once) times one block of joint actions."""
+    for lo in range(0, size, unit):
+        hi = min(lo + unit, size)
+        sub_lo = lo
+        while sub_lo < hi:
+            sub_hi = min(sub_lo + inst.rows_per_call, hi)
+            for block in range(inst.n_blocks):
+                yield lo, hi, sub_lo, sub_hi, block
+            sub_lo = sub_hi
+
+
+_Pending = deque[tuple[tuple[int, int, int, int, int], tuple[Any, ...]]]
+
+
+def _dispatch(
+    inst: _Instance,
+    pending: _Pending,
+    calls: Iterator[tuple[int, int, int, int, int]],
+    codes: np.ndarray,
+    times: np.ndarray,
+) -> None:
+    """Keep ``_LOOKAHEAD`` device calls in flight: JAX dispatch is asynchronous, so the device
+    works on the next calls while the host processes a unit."""
+    while len(pending) < _LOOKAHEAD:
+        call = next(calls, None)
+        if call is None:
+            return
+        states = slice(call[2], call[3])
+        pending.append((call, inst.expand(codes[states], times[states], call[4])))
+
+
+def _join(parts: list[tuple[np.ndarray, ...]], n_blocks: int) -> list[np.ndarray]:
+    """One unit's outputs ``(states, joint actions, ...)`` from its calls' (in call order)."""
+    if len(parts) == 1:
+        return list(parts[0])
+    groups = [parts[i : i + n_blocks] for i in range(0, len(parts), n_blocks)]
+    return [
+        np.concatenate([np.concatenate([p[f] for p in g], axis=1) for g in groups], axis=0)
+        for f in range(len(parts[0]))
+    ]
 
 
 def _search(
@@ -284,28 +321,37 @@ def _search(
         budget.spend(b_code.size)
         b_left = n_res - inst.decode(b_code)[1].sum(axis=1)
 
-        chunk = inst.batch_sizes[-1]
-        chunk_starts = list(range(0, b_code.size, chunk))
-        pending: deque[tuple[int, tuple[Any, ...]]] = deque()
-        dispatched = 0
-        while dispatched < len(chunk_starts) or pending:
-            # JAX dispatch is asynchronous: the device works on the next chunks meanwhile.
-            while dispatched < len(chunk_starts) and len(pending) < _LOOKAHEAD:
-                start = chunk_starts[dispatched]
-                stop = start + chunk
-                pending.append((start, inst.expand(b_code[start:stop], b_time[start:stop])))
-                dispatched += 1
-            budget.tick()  # a level of the search can be large: check the clock per batch
-            lo, outputs = pending.popleft()
-            hi = min(lo + chunk, b_code.size)
+        # The host takes the states in units of inst.batch_sizes[-1] states times every joint
+        # action, whatever the device calls (fewer states, or a block of the joint actions,
+        # each call checked against the clock): the same units, so the same order and ties.
+        unit = inst.batch_sizes[-1]
+        calls = _device_calls(inst, b_code.size, unit)
+        pending: _Pending = deque()
+        parts: list[tuple[np.ndarray, ...]] = []
+
+        _dispatch(inst, pending, calls, b_code, b_time)
+        while pending:
+            budget.tick()  # a level of the search can be large: check the clock per call
+            (lo, hi, sub_lo, sub_hi, block), outputs = pending.popleft()
+            waited = clock.perf_counter()
+            n_act = min(inst.block, n_joint - block * inst.block)  # the last block is padded
+            parts.append(tuple(np.asarray(x)[: sub_hi - sub_lo, :n_act] for x in outputs))
+            if clock.perf_counter() - waited > budget.call_allowance():
+                inst.shrink()  # one call took too long a share of the time
+            _dispatch(inst, pending, calls, b_code, b_time)
+            if sub_hi < hi or block < inst.n_blocks - 1:
+                continue  # the unit is not complete yet
+            budget.tick()  # and again between the device's work and the host's
+            cells_d, mask_d, rewards_d, term_d, trunc_d, left_d = _join(parts, inst.n_blocks)
+            parts = []
             rows = hi - lo
-            cells_d, mask_d, rewards_d, term_d, trunc_d, left_d = outputs
-            cells = np.asarray(cells_d)[:rows].reshape(rows * n_joint, n)
-            mask = np.asarray(mask_d)[:rows].reshape(-1)
-            rewards = np.asarray(rewards_d, dtype=np.float64)[:rows].reshape(rows * n_joint, n)
-            terminated = np.asarray(term_d)[:rows].reshape(-1)
-            truncated = np.asarray(trunc_d)[:rows].reshape(-1)
-            left = np.asarray(left_d)[:rows].reshape(-1).astype(np.int64)
+            budget.advance(rows)
+            cells = cells_d.reshape(rows * n_joint, n)
+            mask = mask_d.reshape(-1)
+            rewards = rewards_d.astype(np.float64).reshape(rows * n_joint, n)
+            terminated = term_d.reshape(-1)
+            truncated = trunc_d.reshape(-1)
+            left = left_d.reshape(-1).astype(np.int64)
             slot = np.repeat(np.arange(lo, hi), n_joint)  # the parent's index in the batch
             action = np.tile(np.arange(n_joint, dtype=np.int64), rows)
             phi = rho * c_max * left
@@ -317,7 +363,7 @@ def _search(
             ):
                 raise RuntimeError(
                     "a step cost is negative: the rewards no longer fit the solver's cost "
-                    "rewriting (see coadapt.env.solver's docstring)"
+                    "rewriting (see coadapt.solver's docstring)"
                 )
             cost = np.round(b_cost[slot] + np.maximum(step_cost, 0.0), _COST_DECIMALS)
             plain = np.round(b_plain[slot] + np.maximum(step_plain, 0.0), _COST_DECIMALS)
@@ -360,6 +406,7 @@ def _search(
                     pick, key_pick = pick[promising], key_pick[promising]
             if pick.size == 0:
                 continue
+            budget.tick()  # storing grows with the table: a check before it
             exact.store(key[pick], np.stack([cost[pick], plain[pick]], axis=1))
             node_parent.append(b_id[slot[pick]])
             node_action.append(action[pick])
