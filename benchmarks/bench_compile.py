@@ -20,6 +20,8 @@ import sys
 import tempfile
 import time
 
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
 
 def child(args: list[str]) -> None:
     """One run in this process, with JAX's compile events counted."""
@@ -76,9 +78,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="coadapt-bench-compile-") as tmp:
         env = dict(os.environ, COADAPT_COMPILE_CACHE=os.path.join(tmp, "cache"))
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        env.setdefault(
-            "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-        )
+        env.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
         env.setdefault("JAX_PLATFORMS", "cpu")
         for label in ("cold cache", "warm cache"):
             out = os.path.join(tmp, f"run-{label.split()[0]}")

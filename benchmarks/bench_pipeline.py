@@ -29,7 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
-SINGLE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
+SINGLE = SINGLE_THREAD_XLA
 
 
 def _floor_worker(seeds: int, episodes: int, network: str) -> None:

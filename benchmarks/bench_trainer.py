@@ -16,9 +16,9 @@ import argparse
 import os
 import time
 
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-)
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
+os.environ.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -27,9 +27,9 @@ import re
 import tempfile
 import time
 
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-)
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
+os.environ.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
 
 import jax  # noqa: E402
 

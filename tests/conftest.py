@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
 os.environ.setdefault("MPLBACKEND", "Agg")
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-)
+os.environ.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One cache folder per session: pytest-xdist's workers inherit the controller's.
 _OWNS_CACHE = "COADAPT_TEST_JAX_CACHE" not in os.environ
@@ -66,8 +66,6 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 @pytest.fixture(scope="session")
 def cli_env() -> dict:
     """Environment of a CLI subprocess: CPU, headless, single-threaded XLA, the shared cache."""
-    from coadapt.runtime.jobs import SINGLE_THREAD_XLA
-
     env = dict(os.environ)
     env.update(
         JAX_PLATFORMS="cpu",

@@ -319,3 +319,21 @@ def test_the_readme_map_of_the_code_matches_the_tree() -> None:
                 stale.append(f"{top}{name}")
     assert not missing, f"the README's map of the code does not name: {missing}"
     assert not stale, f"the README's map of the code names files that do not exist: {stale}"
+
+
+#: The single-thread XLA flags have one home; every script, benchmark and test imports it.
+XLA_HOME = SRC / "runtime" / "jobs.py"
+
+
+def test_the_single_thread_xla_flags_are_spelled_once() -> None:
+    root = SRC.parents[1]
+    spelled = sorted(
+        str(p.relative_to(root))
+        for folder in ("src", "tests", "benchmarks", "studies")
+        for p in (root / folder).rglob("*.py")
+        if p != XLA_HOME
+        and "xla_cpu_multi_thread_eigen" in p.read_text()
+        and p != Path(__file__).resolve()
+    )
+    assert "xla_cpu_multi_thread_eigen" in XLA_HOME.read_text()
+    assert not spelled, f"import coadapt.runtime.jobs.SINGLE_THREAD_XLA instead: {spelled}"
