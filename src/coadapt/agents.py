@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 #: Figure labels and colours of the paper's agents (Fig. 1a, Figs. 2-3).
 AGENT_LABELS = ("blue", "red", "orange", "green", "purple", "brown", "pink", "gray")
@@ -40,14 +40,14 @@ def _digits(text: str) -> bool:
 def agent_index(agent: str | int, n_agents: int) -> int:
     """``agent_k`` (or ``k``) to ``k``, with a clear error for a wrong id."""
     if isinstance(agent, bool):  # an int to Python, but never an agent id
-        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
+        raise UserError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
     # ASCII digits only: str.isdigit() also takes '²', which int() refuses.
     if isinstance(agent, int) or (isinstance(agent, str) and _digits(agent)):
         k = int(agent)
     elif isinstance(agent, str) and agent.startswith("agent_") and _digits(agent[6:]):
         k = int(agent[6:])
     else:
-        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
+        raise UserError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
     if not 0 <= k < n_agents:
-        raise CoadaptError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
+        raise UserError(f"unknown agent id {agent!r}; use agent_0 .. agent_{n_agents - 1}")
     return k

@@ -1,7 +1,14 @@
-"""The exception types that user-facing code raises for bad input and failed runs.
+"""The exception types that coadapt raises on purpose, named by who is at fault.
 
-Every one is a :class:`CoadaptError`: the CLI prints its one-line message to stderr without a
-traceback and exits with status 2; the Python API raises it as is.
+Every one is a :class:`CoadaptError` with a one-line message naming the problem and the fix.
+It is one of two kinds:
+
+* :class:`UserError`: bad input from a user (a config, a path, an option); the user fixes it.
+  The CLI prints the line to stderr without a traceback and exits with status 2.
+* :class:`RunError`: the input was fine, but a run failed (a worker died, training went
+  non-finite). The CLI prints the line likewise and exits with status 1.
+
+The Python API raises them as they are.
 """
 
 from __future__ import annotations
@@ -10,22 +17,37 @@ import errno
 import os
 
 
-class CoadaptError(ValueError):
+class CoadaptError(Exception):
+    """An error raised on purpose, its message one line; a :class:`UserError` or a
+    :class:`RunError`."""
+
+
+class UserError(CoadaptError, ValueError):
     """Bad input from a user: the message names the problem and the fix, on one line.
 
     The CLI prints it to stderr without a traceback and exits with status 2.
     """
 
 
-class ConfigError(CoadaptError):
+class RunError(CoadaptError, RuntimeError):
+    """A run that failed on good input: the message says what failed and how to go on (often
+    ``--resume``). The CLI prints it without a traceback and exits with status 1."""
+
+
+class ConfigError(UserError):
     """An experiment config that does not validate (a key, a type, a value, a schedule)."""
 
 
-class RunFolderError(CoadaptError):
+class RunFolderError(UserError):
     """An ``--out`` folder that cannot be used: not a run, not empty, locked, not writable."""
 
 
-class ShardFailed(CoadaptError):
+class SolverBudgetError(UserError):
+    """The exact solver ran out of its state or time budget (the fix: a larger budget, or a
+    smaller instance)."""
+
+
+class ShardFailed(RunError):
     """A shard of a run failed: its worker died, or training stopped (see the message)."""
 
 
@@ -33,8 +55,9 @@ class NonFiniteError(ShardFailed):
     """Training produced a non-finite loss or Q-value (the numerical guard)."""
 
 
-class SolverBudgetError(CoadaptError):
-    """The exact solver ran out of its state or time budget."""
+#: The CLI's exit status for each kind of error.
+EXIT_USER_ERROR = 2
+EXIT_RUN_ERROR = 1
 
 
 def os_error_message(exc: OSError | UnicodeError, what: str | None = None) -> str:

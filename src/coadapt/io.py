@@ -19,7 +19,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -157,9 +157,9 @@ def write_gif(frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: i
     from PIL import Image  # here: a worker writes no GIF, so it never loads Pillow
 
     if len(frames) == 0:
-        raise CoadaptError("write_gif needs at least one frame; render some states first")
+        raise UserError("write_gif needs at least one frame; render some states first")
     if fps <= 0:
-        raise CoadaptError(f"fps must be a positive number of frames per second, got {fps}")
+        raise UserError(f"fps must be a positive number of frames per second, got {fps}")
     images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
     return atomic_write(
         path,

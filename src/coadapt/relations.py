@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from coadapt.env.core import agent_color, agent_index
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.numerics import fixed_order_sum
 
 if TYPE_CHECKING:
@@ -53,23 +53,23 @@ def _validated(matrix: Any) -> np.ndarray:
     try:
         m = np.array(matrix, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise CoadaptError(
+        raise UserError(
             f"relational network: weights must be an (n, n) matrix of numbers ({exc})"
         ) from None
     if m.ndim != 2 or m.shape[0] != m.shape[1] or m.shape[0] < 1:
-        raise CoadaptError(
+        raise UserError(
             f"relational network: weights must be a square (n, n) matrix with n >= 1, "
             f"got shape {m.shape}"
         )
     bad = np.argwhere(~np.isfinite(m) | (m < 0.0) | (m > 1.0))
     if len(bad):
         i, j = bad[0]
-        raise CoadaptError(
+        raise UserError(
             f"relational network: edge {_name(int(i))} -> {_name(int(j))} has weight "
             f"{m[i, j]:g}; weights must lie in [0, 1]"
         )
     if not (m > 0.0).any():
-        raise CoadaptError(
+        raise UserError(
             "relational network: every weight is 0, so the team reward would be 0; "
             "give at least one edge a positive weight (e.g. the self-loops of 'self')"
         )
@@ -82,13 +82,11 @@ def _weight(value: Any, where: str) -> float:
     try:
         w = float(value)
     except (TypeError, ValueError):
-        raise CoadaptError(
+        raise UserError(
             f"relational network: {where} has weight {value!r}; use a number in [0, 1]"
         ) from None
     if not (math.isfinite(w) and 0.0 <= w <= 1.0):
-        raise CoadaptError(
-            f"relational network: {where} has weight {w:g}; weights must lie in [0, 1]"
-        )
+        raise UserError(f"relational network: {where} has weight {w:g}; weights must lie in [0, 1]")
     return w
 
 
@@ -126,14 +124,14 @@ class RelationalNetwork:
         error.
         """
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise CoadaptError(f"relational network: n must be an integer >= 1, got {n!r}")
+            raise UserError(f"relational network: n must be an integer >= 1, got {n!r}")
         m = np.zeros((n, n), np.float64)
         seen: set[tuple[int, int]] = set()
         for edge in edges:
             if isinstance(edge, Mapping):
                 unknown = set(edge) - {"from", "to", "weight"}
                 if unknown or "from" not in edge or "to" not in edge:
-                    raise CoadaptError(
+                    raise UserError(
                         f"relational network: bad edge {dict(edge)!r}; use "
                         '{"from": "agent_i", "to": "agent_j", "weight": w}'
                     )
@@ -142,14 +140,14 @@ class RelationalNetwork:
                 src, dst = edge[0], edge[1]
                 raw = edge[2] if len(edge) == 3 else 1.0
             else:
-                raise CoadaptError(
+                raise UserError(
                     f"relational network: bad edge {edge!r}; use [i, j, w] or "
                     '{"from": "agent_i", "to": "agent_j", "weight": w}'
                 )
             i, j = agent_index(src, n), agent_index(dst, n)
             where = f"edge {_name(i)} -> {_name(j)}"
             if (i, j) in seen:
-                raise CoadaptError(f"relational network: {where} is listed twice; keep one")
+                raise UserError(f"relational network: {where} is listed twice; keep one")
             seen.add((i, j))
             m[i, j] = _weight(raw, where)
         return cls(m)
@@ -159,14 +157,14 @@ class RelationalNetwork:
         """From a networkx graph with nodes ``0..n-1`` or ``"agent_k"`` and edge attribute
         ``weight`` (default 1). An undirected graph means both directions for each edge."""
         if graph.is_multigraph():
-            raise CoadaptError("relational network: multigraphs are not supported; use nx.DiGraph")
+            raise UserError("relational network: multigraphs are not supported; use nx.DiGraph")
         nodes = list(graph.nodes)
         n = len(nodes)
         if n < 1:
-            raise CoadaptError("relational network: the graph has no nodes; add one per agent")
+            raise UserError("relational network: the graph has no nodes; add one per agent")
         index = {node: agent_index(node, n) for node in nodes}
         if len(set(index.values())) != n:
-            raise CoadaptError(
+            raise UserError(
                 f"relational network: graph nodes {nodes!r} name some agent twice; "
                 f"use 0..{n - 1} or agent_0..agent_{n - 1} once each"
             )
@@ -185,7 +183,7 @@ class RelationalNetwork:
     def self_interested(cls, n: int) -> RelationalNetwork:
         """Fig. 1b: only self-loops of weight 1, i.e. VDN's equally weighted team reward."""
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise CoadaptError(f"relational network: n must be an integer >= 1, got {n!r}")
+            raise UserError(f"relational network: n must be an integer >= 1, got {n!r}")
         return cls(np.eye(n))
 
     @classmethod
@@ -284,9 +282,9 @@ class RelationalNetwork:
 
         n = self.n_agents
         if labels is not None and len(labels) != n:
-            raise CoadaptError(f"draw: got {len(labels)} labels for {n} agents; give one each")
+            raise UserError(f"draw: got {len(labels)} labels for {n} agents; give one each")
         if colors is not None and len(colors) != n:
-            raise CoadaptError(f"draw: got {len(colors)} colours for {n} agents; give one each")
+            raise UserError(f"draw: got {len(colors)} colours for {n} agents; give one each")
         pos = self.positions()
         node_r = 0.17
         centre = pos.mean(axis=0)
@@ -372,7 +370,7 @@ def parse_relations(spec: str, n: int) -> RelationalNetwork:
     if text in ("self", "self-interested", "self_interested"):
         return RelationalNetwork.self_interested(n)
     if not text.startswith("support:"):
-        raise CoadaptError(f"unknown relational network {spec!r}; {usage}")
+        raise UserError(f"unknown relational network {spec!r}; {usage}")
     body = text.split(":", 1)[1]
     weight: float = 1.0
     if "@" in body:
@@ -380,7 +378,7 @@ def parse_relations(spec: str, n: int) -> RelationalNetwork:
         weight = _weight(raw.strip(), f"{spec!r}: a support edge")
     names = [part.strip() for part in body.split(",")]
     if not body.strip() or any(not part for part in names):
-        raise CoadaptError(f"relational network {spec!r} names no agent; {usage}")
+        raise UserError(f"relational network {spec!r} names no agent; {usage}")
     return RelationalNetwork.support(n, names, weight)
 
 

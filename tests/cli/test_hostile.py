@@ -35,7 +35,16 @@ import pytest
 import coadapt
 from coadapt.cli import main
 from coadapt.config.load import load_config, preset_text
-from coadapt.errors import CoadaptError, ConfigError, NonFiniteError, SolverBudgetError
+from coadapt.errors import (
+    CoadaptError,
+    ConfigError,
+    NonFiniteError,
+    RunError,
+    RunFolderError,
+    ShardFailed,
+    SolverBudgetError,
+    UserError,
+)
 from coadapt.evaluation import optimum
 from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
 from coadapt.runtime.worker import check_finite
@@ -122,6 +131,16 @@ def test_python_api_raises_coadapt_errors() -> None:
     with pytest.raises(ConfigError, match="seeds"):
         coadapt.train({"seeds": True})
     assert issubclass(ConfigError, CoadaptError)
+
+
+def test_the_error_types_say_who_is_at_fault() -> None:
+    """The user's errors (exit 2) and the run's (exit 1) are two branches of CoadaptError."""
+    for user in (ConfigError, RunFolderError, SolverBudgetError):
+        assert issubclass(user, UserError) and not issubclass(user, RunError), user
+    for run in (ShardFailed, NonFiniteError):
+        assert issubclass(run, RunError) and not issubclass(run, UserError), run
+    assert issubclass(UserError, CoadaptError) and issubclass(RunError, CoadaptError)
+    assert not issubclass(RunError, ValueError)  # a failed run is not a bad value
 
 
 # ----- files: every OSError and UnicodeError is one line -------------------------------------
@@ -294,7 +313,7 @@ def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpo
     code, _, err = run_main(
         monkeypatch, capsys, "train", *SMALL_ARGS, *extra, "--out", out, "--workers", "1"
     )
-    assert code == 2 and "Traceback" not in err, err
+    assert code == 1 and "Traceback" not in err, err  # the run's error, not the user's
     last = err.strip().splitlines()[-1]
     assert re.fullmatch(
         r"coadapt: error: vdn seed [01]: the TD loss became non-finite \(NaN or inf\) at episode "
@@ -455,7 +474,7 @@ def test_every_worker_killed_is_retried_then_a_killed_worker_fails_in_one_line(
     fault_run: FaultRun,
 ) -> None:
     err = fault_run.stderr
-    assert fault_run.returncode == 2, err[-3000:]
+    assert fault_run.returncode == 1, err[-3000:]  # the run's error, not the user's
     assert "was killed (SIGKILL" in err and "retrying the unfinished shards (1 of 1)" in err
     last = err.strip().splitlines()[-1]
     assert last.startswith("coadapt: error: shard vdn/seeds-") and "--resume" in last

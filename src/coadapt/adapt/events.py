@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from coadapt.env.core import agent_index
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 __all__ = ["detection_events"]
 
@@ -42,7 +42,7 @@ def detection_events(
     fired = np.asarray(fired, bool)
     agents = np.asarray(agents, bool)
     if fired.ndim != 1 or agents.ndim != 2 or agents.shape[0] != fired.shape[0]:
-        raise CoadaptError(
+        raise UserError(
             f"detection_events: need fired (T,) and agents (T, n), got {fired.shape} and "
             f"{agents.shape}"
         )
@@ -52,7 +52,7 @@ def detection_events(
     else:
         episode_numbers = np.asarray(episodes)
         if episode_numbers.shape != fired.shape:
-            raise CoadaptError(
+            raise UserError(
                 f"detection_events: episodes has shape {episode_numbers.shape}, "
                 f"fired has {fired.shape}; give one episode number per row"
             )

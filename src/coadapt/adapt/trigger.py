@@ -82,7 +82,7 @@ import jax.numpy as jnp
 from flax import struct
 from pydantic import Field, ValidationError
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.numerics import fixed_order_sum
 from coadapt.sections import Section, format_error
 
@@ -196,7 +196,7 @@ class MalfunctionTrigger:
         try:
             TriggerConfig.model_validate(settings)
         except ValidationError as exc:
-            raise CoadaptError(format_error(exc, "malfunction trigger")) from None
+            raise UserError(format_error(exc, "malfunction trigger")) from None
 
     @classmethod
     def of(cls, config: TriggerConfig) -> MalfunctionTrigger:
@@ -210,7 +210,7 @@ class MalfunctionTrigger:
     def init(self, n_agents: int) -> TriggerState:
         """An empty state for ``n_agents`` agents."""
         if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-            raise CoadaptError(f"malfunction trigger: n_agents must be >= 1, got {n_agents!r}")
+            raise UserError(f"malfunction trigger: n_agents must be >= 1, got {n_agents!r}")
         zeros = jnp.zeros(n_agents, jnp.float32)
         return TriggerState(
             buffer=jnp.zeros((self.buffer_length, n_agents), jnp.float32),

@@ -1,7 +1,8 @@
 """The ``coadapt`` command line. Each command group lives in its own module and registers itself.
 
-Bad input raises :class:`coadapt.errors.CoadaptError`; :func:`main` prints its one-line message
-to stderr and exits with status 2, with no traceback.
+Bad input raises :class:`coadapt.errors.UserError` and a run that fails raises
+:class:`coadapt.errors.RunError`; :func:`main` prints the one-line message to stderr, with no
+traceback, and exits with status 2 for the user's error, 1 for the run's.
 
 The command modules import what a command runs inside its function, on purpose: ``coadapt
 --help`` and every command start without the JAX layers, and :func:`main` sets up JAX's
@@ -22,7 +23,14 @@ try:  # typer >= 0.2x runs on its own copy of click
 except ImportError:  # older typer runs on click itself
     import click as typer_click  # type: ignore[no-redef]
 
-from coadapt.errors import CoadaptError, os_error_message
+from coadapt.errors import (
+    EXIT_RUN_ERROR,
+    EXIT_USER_ERROR,
+    CoadaptError,
+    RunError,
+    UserError,
+    os_error_message,
+)
 
 app = typer.Typer(
     name="coadapt",
@@ -43,12 +51,13 @@ def _register() -> None:
 _register()
 
 
-def fail(message: str) -> None:
-    """Print one line to stderr and exit 2 (a line break in what the user gave, say a path or
-    an address, is shown escaped, so the message stays one line)."""
+def fail(message: str, status: int = EXIT_USER_ERROR) -> None:
+    """Print one line to stderr and exit with ``status``, 2 (the user's error) unless told (a
+    line break in what the user gave, say a path or an address, is shown escaped, so the
+    message stays one line)."""
     one_line = message.replace("\r", "\\r").replace("\n", "\\n")
     typer.echo(f"coadapt: error: {one_line}", err=True)
-    raise SystemExit(2)
+    raise SystemExit(status)
 
 
 #: JAX's variables that a run commonly sets, each read here as JAX reads it (``None``: any
@@ -81,7 +90,7 @@ def check_jax_environment(user_set: list[str]) -> None:
             break
     if bad is not None:
         name, value = bad
-        raise CoadaptError(
+        raise UserError(
             f"the environment variable {name}={value!r} is not a value JAX takes; fix it or "
             "unset it"
         )
@@ -99,7 +108,7 @@ def _jax_flag(exc: ValueError) -> tuple[str, str]:
     truth = re.search(r"invalid truth value '(.*)' for environment '(\w+)'", str(exc))
     found = flag or truth
     if found is None:
-        raise CoadaptError(f"JAX refused its environment ({exc}); fix or unset it") from None
+        raise UserError(f"JAX refused its environment ({exc}); fix or unset it") from None
     value, name = found.groups()
     return name.upper(), value
 
@@ -127,7 +136,9 @@ def main() -> None:
     except typer.Abort:
         # typer turns an EOFError (an input or a pipe that closed early) into Abort.
         fail("aborted (an input ended early or a prompt was interrupted); rerun the command")
-    except CoadaptError as exc:
+    except RunError as exc:
+        fail(str(exc), EXIT_RUN_ERROR)
+    except CoadaptError as exc:  # a UserError
         fail(str(exc))
     except RuntimeError as exc:
         # JAX_PLATFORMS naming a backend this machine lacks surfaces at the first JAX op.

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import typer
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 cache_app = typer.Typer(
     help="The compiled-program cache that lets a repeated run skip its compiles.",
@@ -50,7 +50,7 @@ def clear() -> None:
         typer.echo(f"compile cache: {folder} does not exist yet; nothing to clear")
         return
     if not folder.is_dir():
-        raise CoadaptError(f"nothing to clear: {_unusable(folder)}")
+        raise UserError(f"nothing to clear: {_unusable(folder)}")
     removed = jax_cache.clear(folder)
     typer.echo(f"compile cache: removed {removed} compiled programs from {folder}")
 

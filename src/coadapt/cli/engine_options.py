@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from coadapt.defaults import CONNECT_TIMEOUT, MAX_RETRIES
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 if TYPE_CHECKING:
     from coadapt.runtime.engines import Engine
@@ -65,9 +65,9 @@ def make_engine(
     if engine == "local":
         check_engine_options(num_gpus, max_retries, connect_timeout)  # RayEngine checks its own
         if address is not None:
-            raise CoadaptError("--address needs --engine ray")
+            raise UserError("--address needs --engine ray")
         if num_gpus != 0:
-            raise CoadaptError("--gpus-per-shard needs --engine ray (local workers use the CPUs)")
+            raise UserError("--gpus-per-shard needs --engine ray (local workers use the CPUs)")
         return LocalEngine(workers)
     if engine == "ray":
         return RayEngine(
@@ -77,4 +77,4 @@ def make_engine(
             max_retries=max_retries,
             connect_timeout=connect_timeout,
         )
-    raise CoadaptError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")
+    raise UserError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")

@@ -14,7 +14,7 @@ from typing import Any
 
 import typer
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, UserError
 
 env_app = typer.Typer(
     name="env",
@@ -42,20 +42,20 @@ def layout_spec(text: str) -> str:
     if text in PRESETS:
         return text
     if not text.strip():  # as a path, "" is the current folder
-        raise CoadaptError("--layout is empty; give a layout file, a preset or a text layout")
+        raise UserError("--layout is empty; give a layout file, a preset or a text layout")
     try:
         is_file, is_dir = Path(text).is_file(), Path(text).is_dir()
     except (OSError, ValueError):  # not a usable file name, e.g. far too long
         is_file = is_dir = False
     if is_dir:
-        raise CoadaptError(
+        raise UserError(
             f"--layout {text!r} is a folder; give a layout file, a preset or a text layout"
         )
     if is_file:
         try:
             return Path(text).read_bytes().decode("utf-8")
         except UnicodeDecodeError:
-            raise CoadaptError(f"--layout file {text!r} is not UTF-8 text") from None
+            raise UserError(f"--layout file {text!r} is not UTF-8 text") from None
     return text.replace("\\n", "\n").replace("/", "\n")
 
 
@@ -67,13 +67,13 @@ def parse_malfunctions(specs: list[str], n_agents: int) -> dict[str, str]:
     for spec in specs:
         agent, sep, kind = spec.partition(":")
         if not sep or not agent.strip() or not kind.strip():
-            raise CoadaptError(
+            raise UserError(
                 f"bad --malfunction {spec!r}; use AGENT:KIND, e.g. agent_3:immobile, "
                 "agent_1:one-way:up or agent_2:erratic:0.3"
             )
         name = f"agent_{core.agent_index(agent.strip(), n_agents)}"
         if name in out:
-            raise CoadaptError(f"--malfunction names {name} twice; give one malfunction per agent")
+            raise UserError(f"--malfunction names {name} twice; give one malfunction per agent")
         out[name] = kind.strip()
     return out
 
@@ -209,10 +209,10 @@ def solve(
     solver.check_deterministic(params)
     limit = solver.DEFAULT_MAX_STATES if max_states is None else max_states
     if limit < 1:
-        raise CoadaptError(f"--max-states must be at least 1, got {limit}")
+        raise UserError(f"--max-states must be at least 1, got {limit}")
     seconds_limit = solver.DEFAULT_MAX_SECONDS if max_seconds is None else max_seconds
     if not seconds_limit > 0:
-        raise CoadaptError(f"--max-seconds must be a positive number, got {seconds_limit}")
+        raise UserError(f"--max-seconds must be a positive number, got {seconds_limit}")
 
     def progress(states: int, seconds: float, phase: str) -> None:
         typer.echo(
@@ -277,7 +277,7 @@ def demo(
 
     if not 0 <= seed < 2**32:
         # jax.random.PRNGKey takes at most 64 bits; one range for every seed on the CLI.
-        raise CoadaptError(f"--seed must be between 0 and {2**32 - 1}, got {seed}")
+        raise UserError(f"--seed must be between 0 and {2**32 - 1}, got {seed}")
     params = make_instance(layout, None, [])
     n = params.n_agents
     _, state = core.reset(jax.random.PRNGKey(seed), params)

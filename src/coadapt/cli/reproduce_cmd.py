@@ -27,7 +27,7 @@ from coadapt.cli.engine_options import (
 )
 from coadapt.cli.paths import checked_path
 from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, UserError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 
 def _positive(value: int | None, option: str, least: int = 1) -> None:
     if value is not None and value < least:
-        raise CoadaptError(f"{option} must be at least {least}, got {value}")
+        raise UserError(f"{option} must be at least {least}, got {value}")
 
 
 def preset_config(
@@ -62,7 +62,7 @@ def preset_config(
         data["episodes"] = episodes
     if malfunction_at is not None:
         if not data.get("malfunctions"):
-            raise CoadaptError(
+            raise UserError(
                 f"preset {preset!r} schedules no malfunction to move; drop --malfunction-at"
             )
         for spec in data["malfunctions"]:
@@ -72,7 +72,7 @@ def preset_config(
         return validate(data)
     except CoadaptError as exc:
         if malfunction_at is not None and ".episode:" in str(exc):
-            raise CoadaptError(f"--malfunction-at {malfunction_at}: {exc}") from None
+            raise UserError(f"--malfunction-at {malfunction_at}: {exc}") from None
         raise
 
 

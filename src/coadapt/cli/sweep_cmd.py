@@ -22,7 +22,7 @@ from coadapt.cli.engine_options import (
     make_engine,
 )
 from coadapt.cli.paths import checked_path
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 
 def _echo(message: str) -> None:
@@ -181,15 +181,15 @@ def report_command(
     from coadapt.pages.html import check_report_file
 
     if not directory.is_dir():
-        raise CoadaptError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
+        raise UserError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
     if out is not None and out.is_dir():
-        raise CoadaptError(f"--out {str(out)!r} is a folder; give the report's file name")
+        raise UserError(f"--out {str(out)!r} is a folder; give the report's file name")
     own = directory / "report.html"
     if out is None:
         check_report_file(own, "remove or rename it, or give --out FILE")
     # lexists: a dangling link is the user's too.
     if out is not None and os.path.lexists(out) and not force and out.resolve() != own.resolve():
-        raise CoadaptError(
+        raise UserError(
             f"--out {str(out)!r} exists; add --force to overwrite it, or choose another --out"
         )
     typer.echo(str(sweep_report(directory, out)))

@@ -21,7 +21,7 @@ from coadapt.cli.engine_options import (
     Retries,
 )
 from coadapt.cli.paths import checked_path
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 config_app = typer.Typer(
     help="Show, list and validate experiment configs.",
@@ -68,7 +68,7 @@ def train(
     from coadapt.config.load import load_config
 
     if (config is None) == (preset is None):
-        raise CoadaptError("give exactly one of --config FILE or --preset NAME")
+        raise UserError("give exactly one of --config FILE or --preset NAME")
     experiment = load_config(config, set_, preset=preset)
     target = out if out is not None else Path("runs") / experiment.name
     run_and_report(

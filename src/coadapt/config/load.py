@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from coadapt.config.model import ExperimentConfig, validate
-from coadapt.errors import CoadaptError, ConfigError, os_error_message
+from coadapt.errors import ConfigError, UserError, os_error_message
 
 
 def _parse_value(raw: str) -> Any:
@@ -27,16 +27,16 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[s
     out = _deep_copy(data)
     for item in overrides or []:
         if "=" not in item:
-            raise CoadaptError(f"--set {item!r}: expected key=value, e.g. --set learning.lr=3e-4")
+            raise UserError(f"--set {item!r}: expected key=value, e.g. --set learning.lr=3e-4")
         key, raw = item.split("=", 1)
         parts = [p for p in key.strip().split(".") if p]
         if not parts:
-            raise CoadaptError(f"--set {item!r}: empty key")
+            raise UserError(f"--set {item!r}: empty key")
         node = out
         for part in parts[:-1]:
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
-                raise CoadaptError(f"--set {item!r}: {part} is not a section")
+                raise UserError(f"--set {item!r}: {part} is not a section")
             node = child
         node[parts[-1]] = _parse_value(raw.strip())
     return out
@@ -58,7 +58,7 @@ def preset_names() -> list[str]:
 def preset_text(name: str) -> str:
     path = resources.files("coadapt") / "configs" / f"{name}.toml"
     if not path.is_file():
-        raise CoadaptError(f"unknown preset {name!r}; use one of {', '.join(preset_names())}")
+        raise UserError(f"unknown preset {name!r}; use one of {', '.join(preset_names())}")
     return path.read_text()
 
 

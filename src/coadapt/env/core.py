@@ -38,7 +38,7 @@ from coadapt.env.malfunctions import DIRECTION_NAMES as DIRECTION_NAMES
 from coadapt.env.malfunctions import Malfunctions as Malfunctions
 from coadapt.env.malfunctions import malfunctions_from as malfunctions_from
 from coadapt.env.malfunctions import parse_malfunction as parse_malfunction
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 
 @struct.dataclass
@@ -92,7 +92,7 @@ def _whole(value: Any, name: str) -> int:
     if whole is None and isinstance(value, float) and value.is_integer():
         whole = int(value)
     if whole is None:
-        raise CoadaptError(f"{name} must be a whole number, got {value!r}")
+        raise UserError(f"{name} must be a whole number, got {value!r}")
     return whole
 
 
@@ -108,7 +108,7 @@ def _finite(value: Any, name: str) -> None:
     except (TypeError, ValueError):
         number = math.nan
     if not math.isfinite(number):
-        raise CoadaptError(f"{name} must be a finite number, got {value!r}")
+        raise UserError(f"{name} must be a finite number, got {value!r}")
 
 
 def make_params(
@@ -124,9 +124,9 @@ def make_params(
     for name, value in (("resource_reward", resource_reward), ("step_penalty", step_penalty)):
         _finite(value, name)
     if steps < 1:
-        raise CoadaptError(f"max_steps must be at least 1, got {steps}")
+        raise UserError(f"max_steps must be at least 1, got {steps}")
     if steps > MAX_STEPS:
-        raise CoadaptError(f"max_steps must be at most {MAX_STEPS:,} (an int32 count), got {steps}")
+        raise UserError(f"max_steps must be at most {MAX_STEPS:,} (an int32 count), got {steps}")
     return EnvParams(
         height=lay.height,
         width=lay.width,
@@ -165,12 +165,12 @@ def _joint_actions(actions: Any, n_agents: int) -> jax.Array:
     rather than index the move table from its end."""
     joint = jnp.asarray(actions)
     if joint.shape != (n_agents,):
-        raise CoadaptError(
+        raise UserError(
             f"actions have shape {joint.shape}; give one integer action 0..4 per agent, shape "
             f"({n_agents},)"
         )
     if not jnp.issubdtype(joint.dtype, jnp.integer):
-        raise CoadaptError(
+        raise UserError(
             f"actions have dtype {joint.dtype}; give integers 0 up, 1 down, 2 left, 3 right or "
             "4 idle"
         )

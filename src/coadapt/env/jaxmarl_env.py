@@ -35,7 +35,7 @@ from flax import struct
 
 import coadapt
 from coadapt.env import core, rules
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 
 class Discrete:
@@ -200,14 +200,14 @@ class GridWorldJaxMARL(_Base):
     ]:
         """One :func:`coadapt.env.core.step` under the state's malfunctions, no reset."""
         if not isinstance(actions, Mapping):
-            raise CoadaptError(
+            raise UserError(
                 f"actions must be a dict of agent to action, e.g. {{'{self.agents[0]}': 4, ...}}; "
                 f"got {'an array' if hasattr(actions, 'shape') else type(actions).__name__}"
             )
         missing = [a for a in self.agents if a not in actions]
         unknown = [str(a) for a in actions if a not in self.agents]
         if missing or unknown:
-            raise CoadaptError(
+            raise UserError(
                 f"no action for {', '.join(missing)}; " * bool(missing)
                 + f"no agent {', '.join(unknown)}; " * bool(unknown)
                 + f"give an action 0..4 for every agent ({', '.join(self.agents)})"
@@ -217,7 +217,7 @@ class GridWorldJaxMARL(_Base):
         values = [jnp.asarray(actions[a]) for a in self.agents]
         for agent, value in zip(self.agents, values, strict=True):
             if value.shape != () or not jnp.issubdtype(value.dtype, jnp.integer):
-                raise CoadaptError(
+                raise UserError(
                     f"the action of {agent} is a {value.dtype} of shape {value.shape}; give one "
                     "integer 0 up, 1 down, 2 left, 3 right or 4 idle"
                 )
@@ -296,7 +296,7 @@ class GridWorldJaxMARL(_Base):
         ):
             inner = self.set_malfunctions(state.env_state, malfunctions)
             return dataclasses.replace(state, env_state=inner)
-        raise CoadaptError(
+        raise UserError(
             f"set_malfunctions got a {type(state).__name__}, which holds no JaxMARLState; "
             "pass the state that reset or step returned"
         )
@@ -322,14 +322,14 @@ def make(env_id: str = "coadapt/GridWorld-v0", **kwargs: Any) -> Any:
         return GridWorldJaxMARL(**{**coadapt.GYM_IDS[env_id], **kwargs})
     ours = ", ".join(coadapt.GYM_IDS)
     if not HAVE_JAXMARL:
-        raise CoadaptError(
+        raise UserError(
             f"unknown env id {env_id!r}: coadapt's are {ours}; other ids go to jaxmarl.make, "
             "and jaxmarl is not installed (pip install 'coadapt[jaxmarl]')"
         )
     import jaxmarl
 
     if env_id not in jaxmarl.registered_envs:
-        raise CoadaptError(
+        raise UserError(
             f"unknown env id {env_id!r}: coadapt's are {ours}, JaxMARL's are listed in "
             "jaxmarl.registered_envs"
         )

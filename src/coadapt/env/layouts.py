@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 Cell = tuple[int, int]
 
@@ -48,22 +48,22 @@ class Layout:
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
-            raise CoadaptError(f"layout {self.name!r}: the grid must be at least 1x1")
+            raise UserError(f"layout {self.name!r}: the grid must be at least 1x1")
         if not self.agent_starts:
-            raise CoadaptError(f"layout {self.name!r}: it has no agents; add a digit 0..9")
+            raise UserError(f"layout {self.name!r}: it has no agents; add a digit 0..9")
         if not self.resources:
-            raise CoadaptError(f"layout {self.name!r}: it has no resources; add at least one '*'")
+            raise UserError(f"layout {self.name!r}: it has no resources; add at least one '*'")
         for kind, cells in (("agent", self.agent_starts), ("resource", self.resources)):
             for r, c in cells:
                 if not (0 <= r < self.height and 0 <= c < self.width):
-                    raise CoadaptError(
+                    raise UserError(
                         f"layout {self.name!r}: {kind} cell ({r}, {c}) lies outside the "
                         f"{self.height}x{self.width} grid"
                     )
         if len(set(self.agent_starts)) != len(self.agent_starts):
-            raise CoadaptError(f"layout {self.name!r}: two agents start on the same cell")
+            raise UserError(f"layout {self.name!r}: two agents start on the same cell")
         if len(set(self.resources)) != len(self.resources):
-            raise CoadaptError(f"layout {self.name!r}: two resources share a cell")
+            raise UserError(f"layout {self.name!r}: two resources share a cell")
 
     def to_text(self) -> str:
         """The text form; an agent standing on a resource is shown by its digit."""
@@ -80,13 +80,13 @@ def parse_layout(text: str, name: str = "custom") -> Layout:
     rows = [line.rstrip("\r") for line in text.strip("\n").split("\n")]
     rows = [row.strip() for row in rows]
     if not rows or not rows[0]:
-        raise CoadaptError(f"layout {name!r}: it is empty; give rows of '.', '*' and agent digits")
+        raise UserError(f"layout {name!r}: it is empty; give rows of '.', '*' and agent digits")
     width = len(rows[0])
     agents: dict[int, Cell] = {}
     resources: list[Cell] = []
     for r, row in enumerate(rows):
         if len(row) != width:
-            raise CoadaptError(
+            raise UserError(
                 f"layout {name!r}: row {r} has {len(row)} cells but row 0 has {width}; "
                 "all rows must have the same length"
             )
@@ -98,24 +98,24 @@ def parse_layout(text: str, name: str = "custom") -> Layout:
             elif ch in "0123456789":  # str.isdigit() would also accept '²' or '٣'
                 k = int(ch)
                 if k in agents:
-                    raise CoadaptError(
+                    raise UserError(
                         f"layout {name!r}: row {r}, column {c}: agent digit {k} appears twice"
                     )
                 agents[k] = (r, c)
             else:
-                raise CoadaptError(
+                raise UserError(
                     f"layout {name!r}: row {r}, column {c}: unknown cell {ch!r}; "
                     "use '.', '*' or an agent digit"
                 )
     if not agents:
-        raise CoadaptError(f"layout {name!r}: it has no agents; add digits 0, 1, ...")
+        raise UserError(f"layout {name!r}: it has no agents; add digits 0, 1, ...")
     missing = [k for k in range(max(agents) + 1) if k not in agents]
     if missing:
-        raise CoadaptError(
+        raise UserError(
             f"layout {name!r}: agent digit {missing[0]} is missing; number agents 0..{len(agents) - 1}"
         )
     if not resources:
-        raise CoadaptError(f"layout {name!r}: it has no resources; add at least one '*'")
+        raise UserError(f"layout {name!r}: it has no resources; add at least one '*'")
     starts = tuple(agents[k] for k in range(len(agents)))
     return Layout(len(rows), width, starts, tuple(resources), name=name)
 
@@ -125,7 +125,7 @@ def get_layout(spec: str | Layout) -> Layout:
     if isinstance(spec, Layout):
         return spec
     if not isinstance(spec, str):
-        raise CoadaptError(
+        raise UserError(
             f"layout {spec!r} is not text; use a preset ({', '.join(sorted(PRESETS))}) or a "
             "text layout (rows separated by newlines)"
         )
@@ -133,7 +133,7 @@ def get_layout(spec: str | Layout) -> Layout:
         return parse_layout(PRESETS[spec], name=spec)
     if "\n" in spec or "*" in spec or all(ch in ".0123456789" for ch in spec):
         return parse_layout(spec)
-    raise CoadaptError(
+    raise UserError(
         f"unknown layout {spec!r}; use a preset ({', '.join(sorted(PRESETS))}) or a text layout"
     )
 

@@ -22,7 +22,7 @@ from flax import struct
 
 from coadapt.agents import agent_index, agent_label
 from coadapt.env import rules
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 DIRECTION_NAMES = {"up": rules.UP, "down": rules.DOWN, "left": rules.LEFT, "right": rules.RIGHT}
 #: Malfunction types that mean "healthy" (a schedule entry that breaks nothing).
@@ -56,7 +56,7 @@ def parse_malfunction(spec: str) -> tuple[int, int, float]:
     if text.startswith("one-way:"):
         direction = text.split(":", 1)[1]
         if direction not in DIRECTION_NAMES:
-            raise CoadaptError(
+            raise UserError(
                 f"malfunction {spec!r}: unknown direction {direction!r}; use up, down, left or right"
             )
         return rules.ONE_WAY, DIRECTION_NAMES[direction], 0.0
@@ -67,11 +67,9 @@ def parse_malfunction(spec: str) -> tuple[int, int, float]:
         except ValueError:
             p = -1.0
         if not 0.0 <= p <= 1.0:
-            raise CoadaptError(
-                f"malfunction {spec!r}: p must be a number in [0, 1], e.g. erratic:0.3"
-            )
+            raise UserError(f"malfunction {spec!r}: p must be a number in [0, 1], e.g. erratic:0.3")
         return rules.ERRATIC, 0, p
-    raise CoadaptError(
+    raise UserError(
         f"unknown malfunction {spec!r}; use immobile, one-way:<up|down|left|right> or erratic:<p>"
     )
 
@@ -83,13 +81,11 @@ def malfunctions_from(spec: Mapping[str, str] | None, n_agents: int) -> Malfunct
     prob = np.zeros(n_agents, np.float32)
     form = "give a mapping such as {'agent_3': 'immobile'}"
     if spec is not None and not isinstance(spec, Mapping):
-        raise CoadaptError(
-            f"malfunctions {spec!r} is not a mapping of agent to malfunction; {form}"
-        )
+        raise UserError(f"malfunctions {spec!r} is not a mapping of agent to malfunction; {form}")
     for agent, text in (spec or {}).items():
         k = agent_index(agent, n_agents)
         if not isinstance(text, str):
-            raise CoadaptError(
+            raise UserError(
                 f"malfunction {text!r} of {agent} is not text; use none, immobile, "
                 "one-way:<up|down|left|right> or erratic:<p>"
             )

@@ -18,7 +18,7 @@ from PIL import Image, ImageDraw, ImageFont
 from coadapt.env import core, rules
 from coadapt.env.malfunctions import describe_device
 from coadapt.env.rollout import Trajectory, episode_states, plan_policy, rollout
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 # GIFs are written by the one io layer (atomic, with the mode a plain open gives).
 from coadapt.io import write_gif as write_gif
@@ -110,7 +110,7 @@ def render_rgb(params: core.EnvParams, state: core.EnvState, cell_px: int = 48) 
     outline and a red cross in its cell's corner.
     """
     if cell_px < 8:
-        raise CoadaptError(f"cell_px must be at least 8 pixels, got {cell_px}")
+        raise UserError(f"cell_px must be at least 8 pixels, got {cell_px}")
     height_px, width_px = params.height * cell_px, params.width * cell_px
     image = Image.new("RGB", (width_px, height_px), _BACKGROUND)
     draw = ImageDraw.Draw(image)
@@ -155,23 +155,23 @@ def _action_plan(actions_seq: Any, n_agents: int) -> np.ndarray:
     try:
         array = np.asarray(actions_seq)
     except (TypeError, ValueError) as error:
-        raise CoadaptError(
+        raise UserError(
             f"actions must be a list of joint actions of {n_agents} integers 0..4: {error}"
         ) from None
     if array.size and array.dtype.kind not in "iu":  # a float is never cut to a move
-        raise CoadaptError(
+        raise UserError(
             f"actions must be a list of joint actions of {n_agents} integers 0..4; got "
             f"{array.dtype} values"
         )
     if array.size == 0:
         return np.zeros((0, n_agents), np.int32)
     if array.ndim != 2 or array.shape[1] != n_agents:
-        raise CoadaptError(
+        raise UserError(
             f"actions must have shape (steps, {n_agents}), one action per agent per step; "
             f"got shape {array.shape}"
         )
     if array.min() < 0 or array.max() >= rules.N_ACTIONS:
-        raise CoadaptError("actions must be 0 up, 1 down, 2 left, 3 right or 4 idle")
+        raise UserError("actions must be 0 up, 1 down, 2 left, 3 right or 4 idle")
     return array.astype(np.int32)
 
 

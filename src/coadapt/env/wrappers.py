@@ -25,7 +25,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 import coadapt
 from coadapt.env import core, render, rules
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 #: ``human`` prints the text frame (:func:`render.render_text`) to stdout on every reset and
 #: step, so a team evaluated by another library (EPyMARL's ``evaluate=True``) can be watched.
@@ -118,7 +118,7 @@ def _seed_key(seed: int | None) -> jax.Array:
         seed = int(np.random.SeedSequence().generate_state(1)[0])
     value = core.integer_value(seed)
     if value is None or value < 0:
-        raise CoadaptError(f"seed must be a non-negative integer or None, got {seed!r}")
+        raise UserError(f"seed must be a non-negative integer or None, got {seed!r}")
     key = jax.random.key(value & 0xFFFFFFFF)
     high = value >> 32
     while high:
@@ -131,7 +131,7 @@ def _check_action(agent: Any, action: Any) -> int:
     """An action as a Python int in 0..4, or a CoadaptError naming the agent and the value."""
     value = core.integer_value(action)
     if value is None or not 0 <= value < rules.N_ACTIONS:
-        raise CoadaptError(
+        raise UserError(
             f"action {action!r} for {agent} is not valid; "
             "use an integer 0 up, 1 down, 2 left, 3 right or 4 idle"
         )
@@ -149,7 +149,7 @@ class _GridWorldCore:
         render_mode: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in RENDER_MODES:
-            raise CoadaptError(
+            raise UserError(
                 f"unknown render_mode {render_mode!r}; use None, 'ansi', 'rgb_array' or 'human'"
             )
         self.render_mode = render_mode
@@ -185,7 +185,7 @@ class _GridWorldCore:
 
     def _step_core(self, joint: list[int]) -> _Unpacked:
         if self._state is None:
-            raise CoadaptError("step() before reset(); call reset() first")
+            raise UserError("step() before reset(); call reset() first")
         self._key, self._state, packed = _jit_step(
             self._key, self._state, np.asarray(joint, np.int32), self.params
         )
@@ -202,20 +202,20 @@ class _GridWorldCore:
     def state(self) -> np.ndarray:
         """The global state for mixers: the same flat vector as every agent's observation."""
         if self._obs is None:
-            raise CoadaptError("state() before reset(); call reset() first")
+            raise UserError("state() before reset(); call reset() first")
         return self._obs.copy()
 
     @property
     def env_state(self) -> core.EnvState:
         """The core's :class:`~coadapt.env.core.EnvState` (positions, consumed, time)."""
         if self._state is None:
-            raise CoadaptError("no episode yet; call reset() first")
+            raise UserError("no episode yet; call reset() first")
         return self._state
 
     def positions(self) -> list[tuple[int, int]]:
         """Each agent's ``(row, col)``, as Python ints."""
         if self._state is None:
-            raise CoadaptError("no episode yet; call reset() first")
+            raise UserError("no episode yet; call reset() first")
         return list(self._positions)
 
     def render(self) -> str | np.ndarray | None:
@@ -319,20 +319,20 @@ class GridWorldParallelEnv(_GridWorldCore, ParallelEnv):
     ]:
         """One joint step; ``actions`` maps every live agent to an action 0..4."""
         if not self.agents:
-            raise CoadaptError("the episode is over (or never started); call reset() first")
+            raise UserError("the episode is over (or never started); call reset() first")
         if not isinstance(actions, Mapping):
-            raise CoadaptError(
+            raise UserError(
                 f"actions must be a dict of agent to action, e.g. {{'{self.agents[0]}': 4, ...}}; "
                 f"got {type(actions).__name__}"
             )
         for agent in actions:
             if agent not in self.possible_agents:
-                raise CoadaptError(
+                raise UserError(
                     f"unknown agent id {agent!r}; use {', '.join(self.possible_agents)}"
                 )
         missing = [a for a in self.agents if a not in actions]
         if missing:
-            raise CoadaptError(
+            raise UserError(
                 f"no action for {', '.join(missing)}; give an action 0..4 for every live agent"
             )
         joint = [_check_action(a, actions[a]) for a in self.possible_agents]
@@ -433,20 +433,20 @@ class GridWorldGymEnv(_GridWorldCore, gymnasium.Env):
         self, actions: Sequence[Any]
     ) -> tuple[tuple[np.ndarray, ...], list[float], bool, bool, dict[str, Any]]:
         if self._state is not None and self._over:
-            raise CoadaptError("the episode is over; call reset() to start the next one")
+            raise UserError("the episode is over; call reset() to start the next one")
         if isinstance(actions, Mapping):  # its keys would be read as the actions
-            raise CoadaptError(
+            raise UserError(
                 f"actions must be a sequence of {self.n_agents} actions, one per agent in "
                 "order, not a mapping"
             )
         try:
             values = list(actions)
         except TypeError:
-            raise CoadaptError(
+            raise UserError(
                 f"actions must be a sequence of {self.n_agents} actions, one per agent"
             ) from None
         if len(values) != self.n_agents:
-            raise CoadaptError(
+            raise UserError(
                 f"got {len(values)} actions for {self.n_agents} agents; give one per agent"
             )
         joint = [_check_action(self.agent_ids[k], a) for k, a in enumerate(values)]

@@ -24,7 +24,7 @@ from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS, MAX_EVALUATION_EPISOD
 from coadapt.env import render
 from coadapt.env.malfunctions import describe, is_stochastic
 from coadapt.env.rollout import episode_states, rollout
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.evaluation.policies import Policy, load_policies, read_policy_file
 from coadapt.io import atomic_write_text, write_gif
 from coadapt.report.stats import mean_ci
@@ -82,7 +82,7 @@ def _episode_keys(seeds: Sequence[int], episodes: int) -> Any:
 
 def _check_episodes(episodes: int) -> None:
     if not 1 <= episodes <= MAX_EVALUATION_EPISODES:
-        raise CoadaptError(
+        raise UserError(
             f"--episodes must be between 1 and {MAX_EVALUATION_EPISODES:,} (one batch in "
             f"memory), got {episodes}"
         )
@@ -196,25 +196,25 @@ def render_episode(
     out = Path(out_dir)
     config = read_run_config(out)
     if seed not in config.seed_list:
-        raise CoadaptError(
+        raise UserError(
             f"seed {seed} is not in this run; choose one of "
             f"{config.seed_list[0]}..{config.seed_list[-1]}"
         )
     target = Path(gif) if gif is not None else out / f"{algorithm}-seed{seed}-{when}.gif"
     if target.is_dir():
-        raise CoadaptError(f"--gif {str(target)!r} is a folder; give a file name such as run.gif")
+        raise UserError(f"--gif {str(target)!r} is a folder; give a file name such as run.gif")
     if target.suffix.lower() != ".gif":
         # What is written is a GIF; and so --force can never overwrite a run's own files
         # (config.toml, a checkpoint, the metrics), none of which ends in .gif.
-        raise CoadaptError(
+        raise UserError(
             f"--gif {str(target)!r} does not end in .gif; give a file name such as run.gif"
         )
     if os.path.lexists(target) and not force:  # a dangling link is the user's too
-        raise CoadaptError(f"{str(target)!r} exists; pass --force to overwrite it or another --gif")
+        raise UserError(f"{str(target)!r} exists; pass --force to overwrite it or another --gif")
     policies = load_policies(out, algorithm, when, config=config, log=log, seed=seed)
     policy = next((p for p in policies if seed in p.seeds), None)
     if policy is None:
-        raise CoadaptError(f"{str(out)!r} has no checkpoint of {algorithm} for seed {seed}")
+        raise UserError(f"{str(out)!r} has no checkpoint of {algorithm} for seed {seed}")
     _, env_params = _evaluation_env(config, algorithm, policy.episodes_done)
     # Evaluation episode 0 of this seed: the evaluator of evaluate_policies, on the policy's
     # seeds as `evaluate --episodes 1` runs it, so the GIF is that episode by construction.

@@ -13,7 +13,7 @@ import numpy as np
 
 from coadapt.config.bridge import host_schedule, make_trainer, state_template
 from coadapt.config.model import ExperimentConfig
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.io import folder_holder
 from coadapt.learn.chunk import run_chunk
 from coadapt.runtime.jobs import shard_name
@@ -51,19 +51,19 @@ class Policy:
 def read_policy_file(path: Path, config: ExperimentConfig, algorithm: str | None = None) -> Policy:
     """A shard checkpoint (``seeds-*.npz``) or a parameter snapshot (``*.params-ep*.npz``)."""
     if not path.exists():
-        raise CoadaptError(f"checkpoint {str(path)!r} does not exist; check the path")
+        raise UserError(f"checkpoint {str(path)!r} does not exist; check the path")
     if not path.is_file():
-        raise CoadaptError(
+        raise UserError(
             f"checkpoint {str(path)!r} is not a file; give a checkpoint (.npz) in the run's "
             "checkpoints/ folder"
         )
     if path.suffix != ".npz":
-        raise CoadaptError(
+        raise UserError(
             f"{str(path)!r} is not a checkpoint; give a .npz file from the run's checkpoints/ "
             "folder (seeds-<a>-<b>.npz, or seeds-<a>-<b>.params-ep<M>.npz)"
         )
     if metrics_chunk_owner(path) is not None:
-        raise CoadaptError(
+        raise UserError(
             f"{str(path)!r} holds a chunk of a shard's metrics, not a policy; give the shard's "
             "checkpoint (seeds-<a>-<b>.npz) or a parameter snapshot (*.params-ep<M>.npz)"
         )
@@ -121,15 +121,15 @@ def load_policies(
     out = Path(out_dir)
     config = config if config is not None else read_run_config(out)
     if algorithm not in config.algorithms:
-        raise CoadaptError(
+        raise UserError(
             f"this run has no {algorithm!r}; choose one of {', '.join(config.algorithms)}"
         )
     if when not in ("before", "after"):
-        raise CoadaptError(f"--when must be 'before' or 'after', got {when!r}")
+        raise UserError(f"--when must be 'before' or 'after', got {when!r}")
     shards = existing_shards(out / "checkpoints", algorithm)
     holder = folder_holder(out)
     if not shards:
-        raise CoadaptError(
+        raise UserError(
             f"{str(out)!r} has no checkpoints of {algorithm} yet; "
             + (
                 f"it is being trained (PID {holder}): wait for its first checkpoint"
@@ -143,7 +143,7 @@ def load_policies(
     def named_seeds(seeds: list[int], path: Path, first: int, last: int) -> list[int]:
         # A file copied over another would count its seeds twice in every statistic.
         if list(seeds) != list(range(first, last + 1)):
-            raise CoadaptError(
+            raise UserError(
                 f"{str(path)!r} holds seeds {shard_name(list(seeds))}, but its name says "
                 f"seeds {shard_name(list(range(first, last + 1)))}: it was copied or renamed; "
                 "restore the run's own file (or train again)"
@@ -157,7 +157,7 @@ def load_policies(
             policy = read_policy_file(path, config, algorithm)
             named_seeds(list(policy.seeds), path, first, last)
             if policy.episodes_done < config.episodes:
-                raise CoadaptError(
+                raise UserError(
                     f"{algorithm} seeds {shard_name(policy.seeds)} trained only "
                     f"{policy.episodes_done} of {config.episodes} episodes; "
                     + (
@@ -169,7 +169,7 @@ def load_policies(
             policies.append(policy)
             continue
         if split is None:
-            raise CoadaptError(
+            raise UserError(
                 "this run schedules no malfunction during training, so there is no 'before'; "
                 "use --when after"
             )

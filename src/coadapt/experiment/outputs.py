@@ -26,7 +26,7 @@ from coadapt.config.bridge import host_schedule
 from coadapt.config.model import ExperimentConfig
 from coadapt.config.paper import paper_departures
 from coadapt.env.malfunctions import describe
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.evaluation.run_analysis import analyse
 from coadapt.io import atomic_write_text, write_parquet
 from coadapt.pages.run_report import write_run_report
@@ -162,10 +162,10 @@ def results_from_checkpoints(out_dir: str | os.PathLike[str], config: Experiment
     for algorithm in config.algorithms:
         paths = list(existing_shards(Path(out_dir) / "checkpoints", algorithm).values())
         if not paths:
-            raise CoadaptError(f"{str(out_dir)!r} has no checkpoints of {algorithm}")
+            raise UserError(f"{str(out_dir)!r} has no checkpoints of {algorithm}")
         for meta in map(read_meta, paths):
             if int(meta["episodes_done"]) < config.episodes:
-                raise CoadaptError(
+                raise UserError(
                     f"{algorithm} seeds {shard_name(meta['seeds'])} trained only "
                     f"{meta['episodes_done']} of {config.episodes} episodes; resume the run"
                 )

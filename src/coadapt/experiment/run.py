@@ -17,7 +17,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from coadapt.config.model import ExperimentConfig, validate
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.evaluation.optimum import solver_note
 from coadapt.experiment.outputs import results_from_checkpoints, run_files, write_outputs
 from coadapt.experiment.rundir import check_out_dir, effective_workers, resume_point
@@ -66,7 +66,7 @@ def run_experiment(
     out = Path(out_dir)
     if retries and engine is not None:
         # Only the local engine built here reruns a dead worker's shards; never ignored.
-        raise CoadaptError(
+        raise UserError(
             f"--retries is the local engine's; on --engine {engine.name} a shard whose worker "
             "died is rerun by the engine itself (Ray: --max-retries)"
         )

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from coadapt.config.bridge import state_template
 from coadapt.config.model import ExperimentConfig
-from coadapt.errors import CoadaptError, RunFolderError, os_error_message
+from coadapt.errors import RunFolderError, UserError, os_error_message
 from coadapt.pages.html import check_report_file
 from coadapt.runtime.jobs import shard_name, shard_seeds, worker_count
 from coadapt.store.checkpoints import (
@@ -129,7 +129,7 @@ def resume_point(
                 workers = k
                 break
         else:
-            raise CoadaptError(
+            raise UserError(
                 f"the checkpoints in {str(root)!r} do not split the seeds {seeds[0]}..{seeds[-1]} "
                 "into shards of one run; use --force to start over"
             )
@@ -143,7 +143,7 @@ def resume_point(
             seeds = list(range(first, last + 1))
             restore = "restore it, or use --force to start over"
             if [int(s) for s in meta["seeds"]] != seeds:
-                raise CoadaptError(
+                raise UserError(
                     f"checkpoint {str(path)!r} holds seeds {shard_name(meta['seeds'])}, not the "
                     f"seeds its name says: it was copied or renamed; {restore}"
                 )

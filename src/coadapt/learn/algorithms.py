@@ -6,7 +6,7 @@ collaborative adaptation (the relational network switches to support on a detect
 
 from __future__ import annotations
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 ALGORITHMS = ("iql", "vdn", "qmix", "ca-iql", "ca-vdn", "ca-qmix")
 #: Mixer of each base algorithm; the CA- variants share their base's mixer (one trainer).
@@ -17,6 +17,6 @@ def algorithm_parts(name: str) -> tuple[str, bool]:
     """``"ca-vdn"`` -> ``("sum", True)``: the mixer and whether collaborative adaptation is on."""
     key = name.lower()
     if key not in ALGORITHMS:
-        raise CoadaptError(f"unknown algorithm {name!r}; use one of {', '.join(ALGORITHMS)}")
+        raise UserError(f"unknown algorithm {name!r}; use one of {', '.join(ALGORITHMS)}")
     ca = key.startswith("ca-")
     return MIXERS[key.removeprefix("ca-")], ca

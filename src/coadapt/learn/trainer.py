@@ -34,7 +34,7 @@ from coadapt.adapt.trigger import MalfunctionTrigger, TriggerConfig, TriggerStat
 from coadapt.env import core, rules
 from coadapt.env import rollout as env_rollout
 from coadapt.env.malfunctions import Schedule
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.learn.algorithms import algorithm_parts
 from coadapt.learn.mixers import Mixer
 from coadapt.learn.networks import AgentNetworks
@@ -148,7 +148,7 @@ class Trainer:
         try:  # the one check of a chunk's length, the config's (run.chunk_episodes)
             _CHUNK_EPISODES.validate_python(chunk_length)
         except ValidationError as exc:
-            raise CoadaptError(format_error(exc, "chunk_length")) from None
+            raise UserError(format_error(exc, "chunk_length")) from None
         self.chunk_length = chunk_length
 
     # ----- state -------------------------------------------------------------------------

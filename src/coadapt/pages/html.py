@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.io import atomic_write_text
 from coadapt.report.analysis import Verdict
 from coadapt.report.figures import figure_bytes
@@ -161,11 +161,11 @@ def image_data_uri(image: Figure | bytes | str | os.PathLike[str]) -> str:
     else:
         path = Path(image)
         if not path.is_file():
-            raise CoadaptError(f"image file {path} does not exist; save the figure first")
+            raise UserError(f"image file {path} does not exist; save the figure first")
         data = path.read_bytes()
         mime = "image/svg+xml" if path.suffix.lower() == ".svg" else "image/png"
     if mime == "image/png" and not data.startswith(_PNG_SIGNATURE):
-        raise CoadaptError("an image block holds bytes that are not a PNG; pass a Figure or PNG")
+        raise UserError("an image block holds bytes that are not a PNG; pass a Figure or PNG")
     return f"data:{mime};base64," + base64.b64encode(data).decode()
 
 
@@ -218,7 +218,7 @@ def _render_block(block: Block, level: int, used: set[str]) -> str:
             "<table class='verdicts'><thead><tr><th>Claim</th><th>Verdict</th><th>Evidence"
             f"</th></tr></thead><tbody>{rows}</tbody></table>"
         )
-    raise CoadaptError(
+    raise UserError(
         f"unknown report block {type(block).__name__}; use the blocks of coadapt.pages.html"
     )
 
@@ -257,7 +257,7 @@ def check_report_file(path: Path, fix: str) -> None:
     """Refuse a folder where a report file goes (it is never written into, nor replaced);
     ``fix`` is the fix that fits the caller's command."""
     if path.is_dir():
-        raise CoadaptError(f"{str(path)!r} is a folder, not a report file; {fix}")
+        raise UserError(f"{str(path)!r} is a folder, not a report file; {fix}")
 
 
 def build_report(
@@ -274,5 +274,5 @@ def build_report(
     target = Path(path)
     check_report_file(target, "remove or rename it, or write the report to another file")
     if not sections:
-        raise CoadaptError("a report needs at least one section; pass sections=[Section(...)]")
+        raise UserError("a report needs at least one section; pass sections=[Section(...)]")
     return atomic_write_text(target, render_report(title, sections, subtitle))

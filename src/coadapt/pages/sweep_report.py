@@ -19,7 +19,7 @@ import matplotlib
 import pandas as pd
 from matplotlib.figure import Figure
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, UserError
 from coadapt.io import folder_holder
 from coadapt.pages.html import Image, KeyValues, Paragraph, Section, Table, build_report
 from coadapt.pages.run_report import detection_section, table_section
@@ -54,7 +54,7 @@ def analyse_cell(root: Path, cell_id: str) -> CellReport:
     try:
         config = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise CoadaptError(
+        raise UserError(
             f"cell {cell_id!r}: {str(path)!r} is unreadable ({type(exc).__name__}); rerun the "
             "sweep with --resume"
         ) from None
@@ -241,7 +241,7 @@ def write_sweep_report(
     done = [c for c in cells if c.get("status") == "done"]
     if not done:
         holder = folder_holder(base)
-        raise CoadaptError(
+        raise UserError(
             f"{str(base)!r}: no cell of the sweep has finished yet; "
             + (
                 f"the sweep is still running (PID {holder}): wait for a cell to finish"

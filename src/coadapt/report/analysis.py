@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.io import atomic_write_text
 
 
@@ -164,7 +164,7 @@ def read_analysis(folder: str | os.PathLike[str], *, fix: str | None = None) -> 
     --resume``)."""
     path = Path(folder) / ANALYSIS_FILE
     if not path.is_file():
-        raise CoadaptError(
+        raise UserError(
             f"{str(folder)!r} has no {ANALYSIS_FILE}; "
             + (
                 fix
@@ -180,7 +180,7 @@ def read_analysis(folder: str | os.PathLike[str], *, fix: str | None = None) -> 
             raise ValueError(f"version {data.get('version')!r}")
         return Analysis.from_json(data)
     except (ValueError, KeyError, TypeError) as exc:
-        raise CoadaptError(
+        raise UserError(
             f"{str(path)!r} is not a coadapt analysis ({exc}); "
             + (fix or "rewrite the run's outputs with --resume")
         ) from None

@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.report.analysis import Verdict
 from coadapt.report.format import format_number
 from coadapt.report.names import OPTIMAL, TEAM, algorithm_name, algorithm_pairs
@@ -91,7 +91,7 @@ def verdicts_vs_paper(
     """
     check_table(table)
     if margin < 0 or not 0.0 < recovery_fraction <= 1.0:
-        raise CoadaptError(
+        raise UserError(
             f"margin must be >= 0 and recovery_fraction in (0, 1], got {margin} and "
             f"{recovery_fraction}"
         )

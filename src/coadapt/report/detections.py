@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.report.names import algorithm_sort_key
 from coadapt.report.stats import mean_ci
 
@@ -52,13 +52,13 @@ def check_detections(detections: pd.DataFrame) -> None:
     if not isinstance(detections, pd.DataFrame) or any(
         c not in detections.columns for c in required
     ):
-        raise CoadaptError(
+        raise UserError(
             f"detections must be a DataFrame with the columns {', '.join(required)} (and "
             "delay); take it from the trainer's trigger log"
         )
     kinds = set(detections["kind"].unique()) - {"detection", "false_alarm"}
     if kinds:
-        raise CoadaptError(
+        raise UserError(
             f"detections has unknown kind(s) {sorted(map(str, kinds))}; use 'detection' or "
             "'false_alarm'"
         )

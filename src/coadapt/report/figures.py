@@ -31,7 +31,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from coadapt.agents import AGENT_LABELS, agent_color
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.io import atomic_write_bytes
 from coadapt.report.detections import check_detections
 from coadapt.report.names import (
@@ -156,7 +156,7 @@ def save_figure(
 ) -> dict[str, Path]:
     """Write ``<out_dir>/<stem>.png`` and ``.svg`` atomically; returns ``{format: path}``."""
     if not stem or os.sep in stem or stem.startswith("."):
-        raise CoadaptError(f"invalid figure name {stem!r}; use a plain file stem like 'curves'")
+        raise UserError(f"invalid figure name {stem!r}; use a plain file stem like 'curves'")
     return {
         fmt: atomic_write_bytes(Path(out_dir) / f"{stem}.{fmt}", figure_bytes(fig, fmt, dpi))
         for fmt in formats
@@ -196,7 +196,7 @@ def _check_algorithms(metrics: pd.DataFrame, algorithms: Sequence[str]) -> list[
     available = sorted(set(map(str, metrics["algorithm"].unique())), key=algorithm_sort_key)
     missing = [a for a in algorithms if a not in available]
     if missing or not algorithms:
-        raise CoadaptError(
+        raise UserError(
             f"metrics has no runs of {missing or 'any algorithm'}; choose among {available}"
         )
     return list(algorithms)
@@ -250,7 +250,7 @@ def learning_curves(
         metrics, ("algorithm", "seed", "episode", "agent", "label", "train_reward", "test_reward")
     )
     if smooth < 1 or max_points < 2:
-        raise CoadaptError(
+        raise UserError(
             f"smooth must be >= 1 episode and max_points >= 2, got {smooth} and {max_points}"
         )
     algorithms = _check_algorithms(metrics, algorithms)
@@ -317,14 +317,14 @@ def _draw_optimum(
 ) -> None:
     unknown = set(optimum) - set(PHASES)
     if unknown:
-        raise CoadaptError(f"optimum has the phase(s) {sorted(unknown)}; use 'before' and 'after'")
+        raise UserError(f"optimum has the phase(s) {sorted(unknown)}; use 'before' and 'after'")
     split = x_high if malfunction_episode is None else float(malfunction_episode)
     spans = {"before": (x_low, split), "after": (split, x_high)}
     for phase, values in optimum.items():
         start, stop = spans[phase]
         for label, value in values.items():
             if label not in colors:
-                raise CoadaptError(
+                raise UserError(
                     f"optimum[{phase!r}] names unknown agent {label!r}; use {list(labels)}"
                 )
             ax.plot(

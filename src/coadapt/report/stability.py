@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.report.analysis import Verdict
 from coadapt.report.format import format_number
 from coadapt.report.names import TEAM, algorithm_name, algorithm_sort_key
@@ -30,10 +30,10 @@ def stability_per_run(
     ``start <= e < end`` that score ``optimum_team``, their ``mean_team``, the number of
     ``tests``, and ``false_alarms``: trigger firings at episodes ``< end``."""
     if not start < end:
-        raise CoadaptError(f"stability: need start < end, got {start} and {end}")
+        raise UserError(f"stability: need start < end, got {start} and {end}")
     team = _phase_team(metrics, start, end)
     if team.empty:
-        raise CoadaptError(
+        raise UserError(
             f"stability: no greedy tests between episodes {start} and {end}; train longer"
         )
     return _per_run(metrics, team, optimum_team, end)

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.stats
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 ArrayLike = npt.ArrayLike
 FloatArray = npt.NDArray[np.float64]
@@ -59,7 +59,7 @@ class Estimate(NamedTuple):
 
 def _check_confidence(confidence: float) -> None:
     if not 0.0 < confidence < 1.0:
-        raise CoadaptError(
+        raise UserError(
             f"confidence must lie strictly between 0 and 1, got {confidence}; use e.g. 0.95"
         )
 
@@ -97,7 +97,7 @@ def normal_ci(values: ArrayLike, z: float = 1.96) -> MeanCI:
     For ten runs the Student-t interval is ``t_{0.975,9} / 1.96 = 1.15`` times wider.
     """
     if not z > 0:
-        raise CoadaptError(f"z must be positive, got {z}; use 1.96 for a 95% interval")
+        raise UserError(f"z must be positive, got {z}; use 1.96 for a 95% interval")
     finite = _finite_1d(values)
     n = int(finite.size)
     if n == 0:
@@ -128,11 +128,11 @@ def _score_matrix(scores: ArrayLike, name: str = "scores") -> FloatArray:
     if matrix.ndim == 1:
         matrix = matrix[:, None]
     if matrix.ndim != 2 or matrix.shape[0] == 0 or matrix.shape[1] == 0:
-        raise CoadaptError(
+        raise UserError(
             f"{name} must be a non-empty (num_runs, num_tasks) matrix, got shape {matrix.shape}"
         )
     if not np.all(np.isfinite(matrix)):
-        raise CoadaptError(f"{name} contains NaN or inf; drop the incomplete runs first")
+        raise UserError(f"{name} contains NaN or inf; drop the incomplete runs first")
     return matrix
 
 
@@ -189,7 +189,7 @@ def stratified_bootstrap_ci(
     """
     _check_confidence(confidence)
     if reps < 1:
-        raise CoadaptError(f"reps must be at least 1, got {reps}; rliable uses 50000")
+        raise UserError(f"reps must be at least 1, got {reps}; rliable uses 50000")
     matrix = _score_matrix(scores)
     rng = np.random.default_rng(seed)
     point = float(np.asarray(statistic(matrix[None]))[0])
@@ -251,7 +251,7 @@ def probability_of_improvement(scores_x: ArrayLike, scores_y: ArrayLike) -> floa
 
 def _check_same_tasks(x: FloatArray, y: FloatArray) -> None:
     if x.shape[1] != y.shape[1]:
-        raise CoadaptError(
+        raise UserError(
             f"scores_x has {x.shape[1]} tasks but scores_y has {y.shape[1]}; "
             "give both algorithms the same task columns"
         )
@@ -272,7 +272,7 @@ def probability_of_improvement_ci(
     """
     _check_confidence(confidence)
     if reps < 1:
-        raise CoadaptError(f"reps must be at least 1, got {reps}; rliable uses 50000")
+        raise UserError(f"reps must be at least 1, got {reps}; rliable uses 50000")
     x = _score_matrix(scores_x, "scores_x")
     y = _score_matrix(scores_y, "scores_y")
     _check_same_tasks(x, y)
@@ -360,16 +360,16 @@ def recovery_metrics(
     Values that cannot be computed (no pre or no post points) are NaN.
     """
     if window < 1 or early_points < 1 or sustain < 1:
-        raise CoadaptError(
+        raise UserError(
             f"window, early_points and sustain must be at least 1, got {window}, "
             f"{early_points}, {sustain}"
         )
     if tolerance < 0:
-        raise CoadaptError(f"tolerance must be non-negative, got {tolerance}; use 0.1 for 90%")
+        raise UserError(f"tolerance must be non-negative, got {tolerance}; use 0.1 for 90%")
     x = np.asarray(episodes, dtype=np.float64).ravel()
     y = np.asarray(values, dtype=np.float64).ravel()
     if x.shape != y.shape:
-        raise CoadaptError(
+        raise UserError(
             f"episodes and values differ in length ({x.size} vs {y.size}); pass one test curve"
         )
     keep = np.isfinite(x) & np.isfinite(y)

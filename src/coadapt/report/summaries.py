@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.report.detections import first_detection_delays
 from coadapt.report.names import PHASES, TEAM, algorithm_sort_key
 from coadapt.report.stats import (
@@ -120,7 +120,7 @@ def _score_matrix(
     wide = part.pivot(index="seed", columns="agent", values="value")
     missing = [task for task in tasks if task not in wide.columns]
     if missing:
-        raise CoadaptError(
+        raise UserError(
             f"{algorithm} has no scores for {missing}; choose tasks among {list(wide.columns)}"
         )
     return wide[list(tasks)].dropna().to_numpy(np.float64)
@@ -145,7 +145,7 @@ def robust_summary(
     algorithm, estimate, ci_low, ci_high, n_runs`` (``n_runs`` of X for a pair).
     """
     if phase not in PHASES:
-        raise CoadaptError(f"phase must be 'before' or 'after', got {phase!r}")
+        raise UserError(f"phase must be 'before' or 'after', got {phase!r}")
     algorithms = sorted(set(scores["algorithm"]), key=algorithm_sort_key)
     if pairs is None:
         pairs = [(a, a[3:]) for a in algorithms if a.startswith("ca-") and a[3:] in algorithms]
@@ -162,7 +162,7 @@ def robust_summary(
         )  # fmt: skip
     for x, y in pairs:
         if x not in matrices or y not in matrices:
-            raise CoadaptError(f"cannot compare {x} with {y}: the scores hold {algorithms}")
+            raise UserError(f"cannot compare {x} with {y}: the scores hold {algorithms}")
         if matrices[x].shape[0] == 0 or matrices[y].shape[0] == 0:
             continue
         estimate = probability_of_improvement_ci(

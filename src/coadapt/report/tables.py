@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.io import atomic_write_text
 from coadapt.report.format import format_interval
 from coadapt.report.names import (
@@ -49,18 +49,18 @@ def _agent_index(agent: str) -> tuple[int, str]:
 def validate_metrics(metrics: pd.DataFrame, required: Iterable[str]) -> None:
     """Raise :class:`CoadaptError` unless ``metrics`` is a DataFrame with ``required`` columns."""
     if not isinstance(metrics, pd.DataFrame):
-        raise CoadaptError(
+        raise UserError(
             f"metrics must be a pandas DataFrame, got {type(metrics).__name__}; load the "
             "trainer's metrics file with pandas first"
         )
     missing = [column for column in required if column not in metrics.columns]
     if missing:
-        raise CoadaptError(
+        raise UserError(
             f"metrics lacks the column(s) {', '.join(missing)}; pass the trainer's long-format "
             "metrics (one row per algorithm, seed, episode and agent)"
         )
     if metrics.empty:
-        raise CoadaptError("metrics is empty; train at least one run before reporting")
+        raise UserError("metrics is empty; train at least one run before reporting")
 
 
 def agent_labels(metrics: pd.DataFrame) -> list[str]:
@@ -68,7 +68,7 @@ def agent_labels(metrics: pd.DataFrame) -> list[str]:
     validate_metrics(metrics, ("agent", "label"))
     pairs = metrics[["agent", "label"]].drop_duplicates()
     if pairs["agent"].duplicated().any() or pairs["label"].duplicated().any():
-        raise CoadaptError(
+        raise UserError(
             "metrics maps an agent to several labels (or a label to several agents); every "
             "agent_k must keep the label coadapt.env.core.agent_label(k)"
         )
@@ -90,7 +90,7 @@ def wide_test_rewards(metrics: pd.DataFrame) -> pd.DataFrame:
         metrics["test_reward"].notna(), ["algorithm", "seed", "episode", "label", "test_reward"]
     ]
     if tests.empty:
-        raise CoadaptError(
+        raise UserError(
             "metrics has no test episodes (test_reward is NaN everywhere); the trainer tests "
             "every 50 episodes, so train for at least one test interval"
         )
@@ -99,7 +99,7 @@ def wide_test_rewards(metrics: pd.DataFrame) -> pd.DataFrame:
             index=["algorithm", "seed", "episode"], columns="label", values="test_reward"
         )
     except ValueError as error:
-        raise CoadaptError(
+        raise UserError(
             "metrics has several rows for one (algorithm, seed, episode, agent); drop the "
             "duplicated rows (e.g. from a resumed run) first"
         ) from error
@@ -122,7 +122,7 @@ def per_run_scores(
     before averaging).
     """
     if window < 1:
-        raise CoadaptError(f"window must be at least 1 test point, got {window}; Table I uses 10")
+        raise UserError(f"window must be at least 1 test point, got {window}; Table I uses 10")
     wide = wide_test_rewards(metrics)
     episodes = wide.index.get_level_values("episode")
     parts = []
@@ -148,7 +148,7 @@ def _optimal_rows(
 ) -> pd.DataFrame:
     unknown = set(optimal) - set(PHASES)
     if unknown:
-        raise CoadaptError(
+        raise UserError(
             f"optimal has the phase(s) {sorted(unknown)}; use the keys 'before' and 'after'"
         )
     rows = []
@@ -158,7 +158,7 @@ def _optimal_rows(
         values = {str(k): float(v) for k, v in optimal[phase].items()}
         extra = set(values) - set(labels) - {TEAM}
         if extra:
-            raise CoadaptError(
+            raise UserError(
                 f"optimal[{phase!r}] names unknown agent(s) {sorted(extra)}; use the labels "
                 f"{list(labels)}"
             )
@@ -266,7 +266,7 @@ def format_table_one(
     ``"normal"`` converts it to the paper's ``1.96 * sd / sqrt(n)``.
     """
     if interval not in ("t", "normal"):
-        raise CoadaptError(f"interval must be 't' or 'normal', got {interval!r}")
+        raise UserError(f"interval must be 't' or 'normal', got {interval!r}")
     check_table(table)
     agents = list(dict.fromkeys(table["agent"]))
     algorithms = sorted(dict.fromkeys(table["algorithm"]), key=algorithm_sort_key)
@@ -309,7 +309,7 @@ def markdown_table(frame: pd.DataFrame) -> str:
 
 def check_table(table: pd.DataFrame) -> None:
     if not isinstance(table, pd.DataFrame) or any(c not in table.columns for c in TABLE_COLUMNS):
-        raise CoadaptError(
+        raise UserError(
             f"expected a Table I DataFrame with the columns {', '.join(TABLE_COLUMNS)}; "
             "build it with coadapt.report.tables.table_one"
         )

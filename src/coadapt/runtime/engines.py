@@ -39,7 +39,7 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from typing import Any, Protocol
 
-from coadapt.errors import CoadaptError, ShardFailed, os_error_message
+from coadapt.errors import ShardFailed, UserError, os_error_message
 from coadapt.runtime import jax_cache
 from coadapt.runtime.jobs import (
     SINGLE_THREAD_XLA,
@@ -166,7 +166,7 @@ class LocalEngine:
     ) -> None:
         worker_count(workers, 1)  # the one rule of --workers
         if retries < 0:
-            raise CoadaptError(f"--retries must be 0 or more, got {retries}")
+            raise UserError(f"--retries must be 0 or more, got {retries}")
         self.workers = workers
         self.in_process = in_process
         self.retries = retries
@@ -359,13 +359,13 @@ def check_engine_options(num_gpus: float, max_retries: int, connect_timeout: flo
     if not (math.isfinite(num_gpus) and num_gpus >= 0) or (
         num_gpus > 1 and not float(num_gpus).is_integer()
     ):
-        raise CoadaptError(
+        raise UserError(
             f"--gpus-per-shard must be a fraction in [0, 1] or a whole number of GPUs (as Ray "
             f"requires), got {num_gpus}"
         )
     if not (math.isfinite(connect_timeout) and connect_timeout > 0):
-        raise CoadaptError(
+        raise UserError(
             f"--connect-timeout must be a positive number of seconds, got {connect_timeout}"
         )
     if max_retries < 0:
-        raise CoadaptError(f"--max-retries must be >= 0, got {max_retries}")
+        raise UserError(f"--max-retries must be >= 0, got {max_retries}")

@@ -22,7 +22,7 @@ import sys
 import zlib
 from pathlib import Path
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 #: Environment variable: a cache folder, or one of OFF to disable the cache.
 ENV = "COADAPT_COMPILE_CACHE"
@@ -50,13 +50,13 @@ def cache_dir() -> Path | None:
         return None
     if raw is not None and not chosen:
         # Read as unset, a blank value would point `cache clear` at the default folder.
-        raise CoadaptError(f"{ENV} is set but blank; set it to a folder or to off, or unset it")
+        raise UserError(f"{ENV} is set but blank; set it to a folder or to off, or unset it")
     try:
         if chosen:
             return Path(chosen).expanduser()
         base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     except RuntimeError as exc:  # "~nosuchuser/...", or no home directory at all
-        raise CoadaptError(
+        raise UserError(
             f"the compile cache folder cannot be found ({exc}); set {ENV} to a folder or to off"
         ) from None
     return Path(base) / "coadapt" / "jax"

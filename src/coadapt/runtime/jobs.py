@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import ShardFailed, UserError
 
 #: XLA settings for worker processes: one thread each, since seeds are sharded across cores.
 SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -82,7 +82,7 @@ def check_workers(workers: int | None) -> None:
     """The one rule of a worker count (``--workers``, ``workers=``, ``RayEngine(workers=)``): at
     least 1, or None for the default (a config's ``run.workers``, where 0 means that default)."""
     if workers is not None and workers < 1:
-        raise CoadaptError(f"--workers must be at least 1, got {workers}")
+        raise UserError(f"--workers must be at least 1, got {workers}")
 
 
 def worker_count(requested: int | None, n_items: int) -> int:
@@ -113,4 +113,4 @@ def raise_failure(outcome: Any) -> None:
     if outcome.exception is not None:
         raise outcome.exception
     if outcome.error is not None or outcome.metrics is None:
-        raise CoadaptError(f"shard {outcome.shard_id} failed: {outcome.error}")
+        raise ShardFailed(f"shard {outcome.shard_id} failed: {outcome.error}")

@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from coadapt.defaults import CONNECT_TIMEOUT, MAX_RETRIES
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.runtime.engines import check_engine_options, error_text, execute_shard
 from coadapt.runtime.jobs import OnResult, Progress, ShardJob, ShardOutcome, check_workers
 
@@ -27,7 +27,7 @@ def import_ray() -> Any:
     try:
         import ray
     except ImportError:
-        raise CoadaptError(
+        raise UserError(
             "--engine ray needs Ray, an optional extra: pip install 'coadapt[ray]' (or use "
             "--engine local)"
         ) from None
@@ -51,7 +51,7 @@ def ray_endpoint(address: str) -> tuple[str, int] | None:
         try:
             resolved = canonicalize_bootstrap_address("auto")
         except ConnectionError:
-            raise CoadaptError(
+            raise UserError(
                 "--address auto: no running Ray cluster found on this machine; start one with "
                 "`ray start --head`, or pass --address HEAD:6379 (or leave --address out to "
                 "start a local Ray instance)"
@@ -71,15 +71,11 @@ def ray_endpoint(address: str) -> tuple[str, int] | None:
     else:
         host, port_text = text, ""
     if not host:
-        raise CoadaptError(
-            f"--address {address!r}: no host; use HOST:6379, ray://HOST:10001 or auto"
-        )
+        raise UserError(f"--address {address!r}: no host; use HOST:6379, ray://HOST:10001 or auto")
     try:
         port = int(port_text) if port_text else default_port
     except ValueError:
-        raise CoadaptError(
-            f"--address {address!r}: the port {port_text!r} is not a number"
-        ) from None
+        raise UserError(f"--address {address!r}: the port {port_text!r} is not a number") from None
     return host, port
 
 
@@ -100,7 +96,7 @@ def check_reachable(address: str, timeout: float) -> None:
         reason = exc.strerror or type(exc).__name__
         if isinstance(exc, TimeoutError | socket.timeout):
             reason = "timed out"
-        raise CoadaptError(
+        raise UserError(
             f"cannot reach the Ray cluster at {address} ({host}:{port}: {reason.lower()}, "
             f"waited up to {timeout:g} s); start its head with `ray start --head`, or check "
             "--address"
@@ -164,7 +160,7 @@ class RayEngine:
                 return
             # A local instance never grows: Ray would queue every task forever, silently.
             self.close()
-            raise CoadaptError(
+            raise UserError(
                 f"{asked} this machine has ({gpus:g}); lower it (0 runs on CPUs), or give "
                 "--address of a cluster with GPU nodes"
             )
@@ -186,7 +182,7 @@ class RayEngine:
             with contextlib.suppress(Exception):
                 ray.shutdown()  # do not leave half-started daemons behind
             where = f"the Ray cluster at {self.address}" if self.address else "a local Ray instance"
-            raise CoadaptError(f"could not start or reach {where}: {error_text(exc)}") from None
+            raise UserError(f"could not start or reach {where}: {error_text(exc)}") from None
         self._owns_ray = True
 
     def close(self) -> None:

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from coadapt.env import core, rules
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.solver.instance import (
     MAX_TRANSITIONS_PER_CALL,
     Budget,
@@ -105,11 +105,11 @@ def reward_coefficients(weights: Any, n_agents: int) -> np.ndarray:
         return np.ones(n_agents, np.float64)
     matrix = np.asarray(getattr(weights, "weights", weights), dtype=np.float64)
     if matrix.shape != (n_agents, n_agents):
-        raise CoadaptError(
+        raise UserError(
             f"relational weights have shape {matrix.shape}; give an {n_agents}x{n_agents} matrix"
         )
     if not np.all(np.isfinite(matrix)) or np.any(matrix < 0):
-        raise CoadaptError("relational weights must be finite and nonnegative (paper: in [0, 1])")
+        raise UserError("relational weights must be finite and nonnegative (paper: in [0, 1])")
     return matrix.sum(axis=0)
 
 
@@ -120,7 +120,7 @@ def check_deterministic(params: core.EnvParams) -> None:
     erratic = np.flatnonzero((kind == rules.ERRATIC) & (prob > 0))
     if erratic.size:
         agents = ", ".join(f"agent_{k}" for k in erratic)
-        raise CoadaptError(
+        raise UserError(
             f"the exact solver needs a deterministic environment but {agents} is erratic; "
             "use immobile, one-way or no malfunction"
         )
@@ -152,7 +152,7 @@ def solve(
     100k with ``agent_3`` immobile (about 15 s of CPU) and far more with every agent healthy.
     """
     if max_seconds is not None and not max_seconds > 0:
-        raise CoadaptError(f"max_seconds must be a positive number, got {max_seconds}")
+        raise UserError(f"max_seconds must be a positive number, got {max_seconds}")
     budget = Budget(
         max_states,
         max_seconds,
@@ -163,7 +163,7 @@ def solve(
     check_deterministic(params)
     coeff = reward_coefficients(weights, params.n_agents)
     if float(params.resource_reward) < 0 or float(params.step_penalty) < 0:
-        raise CoadaptError("the exact solver needs a nonnegative resource reward and step penalty")
+        raise UserError("the exact solver needs a nonnegative resource reward and step penalty")
     inst = _Instance(params, budget)
     ones = np.ones(params.n_agents)
     budget.enter("searching")

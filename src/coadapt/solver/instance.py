@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from coadapt.env import core, rules
-from coadapt.errors import CoadaptError, SolverBudgetError
+from coadapt.errors import SolverBudgetError, UserError
 
 #: Transitions (states x joint actions) per device call, at most. Joint actions are split in
 #: blocks when one state has more (seven or more healthy agents).
@@ -215,7 +215,7 @@ class _Instance:
         self.horizon = params.max_steps + 1
         capacity = float(self.cells) ** self.n * 2.0**self.r * self.horizon
         if self.r > 30 or capacity >= 2.0**62:
-            raise CoadaptError(
+            raise UserError(
                 f"the {params.height}x{params.width} grid with {self.n} agents and {self.r} "
                 "resources is too large for the exact solver; use a smaller layout"
             )

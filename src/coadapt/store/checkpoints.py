@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 from coadapt.config.model import ExperimentConfig
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.io import write_npz_with_meta
 
 _SHARD_FILE = re.compile(r"^seeds-(\d+)-(\d+)\.npz$")
@@ -63,7 +63,7 @@ def check_fingerprint(
         or (seeds is not None and [int(s) for s in meta.get("seeds", [])] != list(seeds))
         or any(meta.get(k) != v for k, v in (also or {}).items())
     ):
-        raise CoadaptError(f"{what} {str(path)!r} belongs to another config or seed set; {fix}")
+        raise UserError(f"{what} {str(path)!r} belongs to another config or seed set; {fix}")
 
 
 def shard_checkpoint_path(root: Path, algorithm: str, seeds: Sequence[int]) -> Path:
@@ -87,14 +87,12 @@ def existing_shards(checkpoints: Path, algorithm: str) -> dict[tuple[int, ...], 
     return out
 
 
-def _unreadable(path: Path, exc: BaseException, what: str, fix: str) -> CoadaptError:
+def _unreadable(path: Path, exc: BaseException, what: str, fix: str) -> UserError:
     if isinstance(exc, PermissionError):  # a sound file: never advise deleting it
-        return CoadaptError(
+        return UserError(
             f"{what} {str(path)!r} cannot be read (permission denied); fix its permissions"
         )
-    return CoadaptError(
-        f"{what} {str(path)!r} is corrupt or unreadable ({type(exc).__name__}); {fix}"
-    )
+    return UserError(f"{what} {str(path)!r} is corrupt or unreadable ({type(exc).__name__}); {fix}")
 
 
 def save_checkpoint(
@@ -194,7 +192,7 @@ def check_algorithm(meta: Mapping[str, Any], algorithm: str, path: Path, *, fix:
     """Refuse ``path`` unless it holds ``algorithm``: a base algorithm and its CA- variant share
     one config (so one fingerprint), and a checkpoint copied across their folders passes that."""
     if meta.get("algorithm") != algorithm:
-        raise CoadaptError(
+        raise UserError(
             f"checkpoint {str(path)!r} holds {meta.get('algorithm')}, not {algorithm}: it was "
             f"copied or renamed; {fix}"
         )
@@ -206,7 +204,7 @@ def check_leaves(path: Path, saved: Sequence[np.ndarray], template: Any, *, fix:
     if len(saved) != len(leaves) or any(
         a.shape != b.shape for a, b in zip(saved, leaves, strict=True)
     ):
-        raise CoadaptError(f"checkpoint {str(path)!r} does not match this trainer; {fix}")
+        raise UserError(f"checkpoint {str(path)!r} does not match this trainer; {fix}")
 
 
 def restore_state(
@@ -274,7 +272,7 @@ def load_shard_result(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]
             meta = json.loads(str(data["meta"]))
             metrics = {k[8:]: data[k] for k in data.files if k.startswith("metrics/")}
     except Exception as exc:
-        raise CoadaptError(
+        raise UserError(
             f"shard result {str(path)!r} is unreadable ({type(exc).__name__}); delete it and "
             "rerun with --resume to recompute that shard"
         ) from None

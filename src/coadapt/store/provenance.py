@@ -15,7 +15,7 @@ from typing import Any
 
 from coadapt.config.load import load_toml
 from coadapt.config.model import ExperimentConfig, validate
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.store.checkpoints import config_fingerprint
 
 
@@ -67,13 +67,13 @@ def read_run_config(out_dir: str | os.PathLike[str]) -> ExperimentConfig:
     """The config of a run folder (its ``config.toml``)."""
     path = Path(out_dir) / "config.toml"
     if not path.is_file():
-        raise CoadaptError(
+        raise UserError(
             f"{str(out_dir)!r} holds no coadapt run (no config.toml); pass the --out folder of "
             "`coadapt reproduce` or `coadapt train`"
         )
     data = load_toml(path)
     if not data:  # coadapt writes every key; read as defaults, it would be another config
-        raise CoadaptError(
+        raise UserError(
             f"{str(path)!r} is empty; restore the run's config (every run writes it whole), or "
             "rerun it with --force"
         )

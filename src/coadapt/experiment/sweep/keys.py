@@ -17,7 +17,7 @@ from coadapt.agents import agent_index
 from coadapt.config.load import load_toml, preset_text
 from coadapt.config.model import ExperimentConfig, MalfunctionSpec, validate
 from coadapt.env.layouts import get_layout
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, UserError
 
 #: Keys of ``[base]`` that choose what the base config starts from.
 BASE_SOURCES = ("preset", "file")
@@ -61,10 +61,10 @@ def check_key(key: str, where: str) -> None:
     """Refuse a dotted key that names no config field, before anything is expanded."""
     parts = key.split(".")
     if not all(parts):
-        raise CoadaptError(f"{where} key {key!r}: empty part in the dotted key")
+        raise UserError(f"{where} key {key!r}: empty part in the dotted key")
     if parts[0] == "malfunction":
         if len(parts) != 2 or parts[1] not in MALFUNCTION_KEYS:
-            raise CoadaptError(
+            raise UserError(
                 f"{where} key {key!r}: unknown malfunction shorthand; use malfunction."
                 + ", malfunction.".join(MALFUNCTION_KEYS)
             )
@@ -72,19 +72,19 @@ def check_key(key: str, where: str) -> None:
     model: type[BaseModel] | None = ExperimentConfig
     for depth, part in enumerate(parts):
         if model is None:
-            raise CoadaptError(
+            raise UserError(
                 f"{where} key {key!r}: {'.'.join(parts[:depth])} is a value, not a section"
             )
         fields = model.model_fields
         if part not in fields:
             section = ".".join(parts[:depth]) or "the config"
-            raise CoadaptError(
+            raise UserError(
                 f"{where} key {key!r}: unknown key {part!r} in {section}; use one of "
                 f"{', '.join(fields)}" + (" (or malfunction.*)" if depth == 0 else "")
             )
         model = _section_model(fields[part].annotation)
     if model is not None:
-        raise CoadaptError(
+        raise UserError(
             f"{where} key {key!r}: {key} is a section; set one of its keys, e.g. "
             f"{key}.{next(iter(model.model_fields))}"
         )
@@ -110,11 +110,11 @@ def _expand_malfunctions(
     stagger = shorthand.get("stagger", 0)
     count = shorthand.get("count")
     if not isinstance(stagger, int) or isinstance(stagger, bool) or stagger < 0:
-        raise CoadaptError(f"malfunction.stagger must be a whole number >= 0, got {stagger!r}")
+        raise UserError(f"malfunction.stagger must be a whole number >= 0, got {stagger!r}")
     if isinstance(agent, list):
         agents = [f"agent_{agent_index(a, n_agents)}" for a in agent]
         if count is not None and count != len(agents):
-            raise CoadaptError(
+            raise UserError(
                 f"malfunction.count = {count!r} but malfunction.agent lists {len(agents)} "
                 "agents; drop count or make them agree"
             )
@@ -122,7 +122,7 @@ def _expand_malfunctions(
         if count is None:
             count = 1
         if not isinstance(count, int) or isinstance(count, bool) or not 1 <= count <= n_agents:
-            raise CoadaptError(
+            raise UserError(
                 f"malfunction.count must be a whole number in 1..{n_agents} (the layout's "
                 f"agents), got {count!r}"
             )
@@ -130,7 +130,7 @@ def _expand_malfunctions(
         agents = [f"agent_{(first + i) % n_agents}" for i in range(count)]
     if isinstance(episode, list):
         if len(episode) != len(agents):
-            raise CoadaptError(
+            raise UserError(
                 f"malfunction.episode lists {len(episode)} episodes for {len(agents)} agents; "
                 "give one episode per failing agent (or one for all)"
             )
@@ -143,11 +143,11 @@ def _expand_malfunctions(
 
 def base_data(base: Mapping[str, Any], where: str, base_dir: Path | None) -> dict[str, Any]:
     if "preset" in base and "file" in base:
-        raise CoadaptError(f"{where}: give preset or file, not both")
+        raise UserError(f"{where}: give preset or file, not both")
     data: dict[str, Any] = {}
     if "preset" in base:
         if not isinstance(base["preset"], str):
-            raise CoadaptError(f"{where} key 'preset': expected a preset name, e.g. \"paper\"")
+            raise UserError(f"{where} key 'preset': expected a preset name, e.g. \"paper\"")
         data = tomllib.loads(preset_text(base["preset"]))
     elif "file" in base:
         path = Path(str(base["file"]))
@@ -178,7 +178,7 @@ def cell_config(
     own = {k[12:]: v for k, v in overrides.items() if k.startswith("malfunction.")}
     if "malfunctions" in overrides:
         if own:
-            raise CoadaptError(
+            raise UserError(
                 f"{where}: both malfunctions and malfunction.* are set; use one of them"
             )
         # An explicit list in a scenario or the grid replaces the base's shorthands.
@@ -193,8 +193,8 @@ def cell_config(
         try:
             data["malfunctions"] = _expand_malfunctions(shorthand, template, layout)
         except CoadaptError as exc:
-            raise CoadaptError(f"{where}: {exc}") from None
+            raise UserError(f"{where}: {exc}") from None
     try:
         return validate(data)
     except CoadaptError as exc:
-        raise CoadaptError(f"{where}: {exc}") from None
+        raise UserError(f"{where}: {exc}") from None

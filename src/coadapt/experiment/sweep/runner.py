@@ -12,7 +12,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, RunError, UserError
 from coadapt.experiment.outputs import run_files, write_outputs
 from coadapt.experiment.rundir import FolderKind, guard_out_dir
 from coadapt.experiment.sweep.spec import Cell, Sweep
@@ -77,7 +77,7 @@ SWEEP_FOLDER = FolderKind("sweep", INDEX_JSON)
 def check_keep_checkpoints(engine: Engine, keep_checkpoints: bool) -> None:
     """Checkpoints are kept only where the engine's workers write to this machine's disk."""
     if keep_checkpoints and not engine.shares_disk:
-        raise CoadaptError(
+        raise UserError(
             f"--keep-checkpoints needs --engine local (--engine {engine.name}'s tasks may run "
             "on other machines and write no checkpoints here); drop it, or run the sweep locally"
         )
@@ -89,7 +89,7 @@ def check_out(root: Path, sweep: Sweep, resume: bool) -> dict[str, Any] | None:
         return None
     previous = read_index(root)
     if previous.get("fingerprint") != sweep.fingerprint:
-        raise CoadaptError(
+        raise UserError(
             f"{str(root)!r} holds a sweep started from a different sweep file (its cells, "
             "seeds or configs changed); restore the file or choose another --out"
         )
@@ -270,7 +270,7 @@ def run_sweep(
             entry = index.shards[shard.shard_id]
             if entry["status"] == "done":
                 # A task can only land once; a duplicate (never expected) must not overwrite.
-                raise CoadaptError(f"shard {shard.shard_id} landed twice; this is a bug")
+                raise RunError(f"shard {shard.shard_id} landed twice; this is a bug")
             if outcome.error is not None or outcome.metrics is None:
                 entry.update(status="failed", error=outcome.error, host=outcome.host)
                 failed.append(shard.shard_id)

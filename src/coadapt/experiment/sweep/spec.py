@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from coadapt.config.model import ExperimentConfig
-from coadapt.errors import CoadaptError
+from coadapt.errors import CoadaptError, UserError
 from coadapt.experiment.sweep.keys import (
     BASE_SOURCES,
     base_data,
@@ -138,22 +138,22 @@ def shipped_sweep_names() -> list[str]:
 def sweep_source(name_or_path: str | Path) -> tuple[str, str, Path | None]:
     """The text, a label and the folder of a sweep file, or of a shipped sweep by name."""
     if not str(name_or_path).strip():  # as a path, "" is the current folder
-        raise CoadaptError(
+        raise UserError(
             f"the sweep is empty; give a TOML file or one of {', '.join(shipped_sweep_names())}"
         )
     path = Path(name_or_path)
     if path.is_dir():
-        raise CoadaptError(f"sweep file {str(path)!r} is a folder; give a TOML file")
+        raise UserError(f"sweep file {str(path)!r} is a folder; give a TOML file")
     if path.is_file():
         try:
             return path.read_bytes().decode("utf-8"), str(path), path.parent
         except UnicodeDecodeError:
-            raise CoadaptError(f"sweep file {str(path)!r} is not UTF-8 text") from None
+            raise UserError(f"sweep file {str(path)!r} is not UTF-8 text") from None
     name = str(name_or_path)
     shipped = resources.files("coadapt") / "configs" / "sweeps" / f"{name}.toml"
     if "/" not in name and not name.endswith(".toml") and shipped.is_file():
         return shipped.read_text(), name, None
-    raise CoadaptError(
+    raise UserError(
         f"sweep {name!r} is neither a file nor a shipped sweep; give a path or one of "
         f"{', '.join(shipped_sweep_names()) or '(none)'}"
     )
@@ -185,37 +185,35 @@ def parse_sweep(
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise CoadaptError(f"{label} is not valid TOML: {exc}") from None
+        raise UserError(f"{label} is not valid TOML: {exc}") from None
     except RecursionError:  # Python's TOML parser recurses once per nesting level
-        raise CoadaptError(f"{label} nests its values too deeply; flatten it") from None
+        raise UserError(f"{label} nests its values too deeply; flatten it") from None
     unknown = [k for k in raw if k not in SWEEP_TABLES]
     if unknown:
-        raise CoadaptError(f"{label}: unknown table {unknown[0]!r}; use {', '.join(SWEEP_TABLES)}")
+        raise UserError(f"{label}: unknown table {unknown[0]!r}; use {', '.join(SWEEP_TABLES)}")
     meta = raw.get("sweep", {})
     if not isinstance(meta, dict):
-        raise CoadaptError(f"{label}: [sweep] must be a table")
+        raise UserError(f"{label}: [sweep] must be a table")
     bad = [k for k in meta if k not in SWEEP_KEYS]
     if bad:
-        raise CoadaptError(
-            f"{label}: [sweep] key {bad[0]!r} is unknown; use {', '.join(SWEEP_KEYS)}"
-        )
+        raise UserError(f"{label}: [sweep] key {bad[0]!r} is unknown; use {', '.join(SWEEP_KEYS)}")
     default_name = Path(source).stem if source.endswith(".toml") else source
     name = meta.get("name", default_name)
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
-        raise CoadaptError(f"{label}: [sweep] name must be letters, digits, '.', '_' or '-'")
+        raise UserError(f"{label}: [sweep] name must be letters, digits, '.', '_' or '-'")
     description = str(meta.get("description", ""))
     per_shard = meta.get("seeds_per_shard") if seeds_per_shard is None else seeds_per_shard
     if per_shard is not None and (
         not isinstance(per_shard, int) or isinstance(per_shard, bool) or per_shard < 1
     ):
-        raise CoadaptError(
+        raise UserError(
             f"{label}: [sweep] seeds_per_shard must be a whole number >= 1, got {per_shard!r}"
         )
 
     # ----- base ---------------------------------------------------------------------------
     base = raw.get("base", {})
     if not isinstance(base, dict):
-        raise CoadaptError(f"{label}: [base] must be a table of config keys")
+        raise UserError(f"{label}: [base] must be a table of config keys")
     base_values = base_data(base, f"{label}: [base]", base_dir)
     base_flat = flatten({k: v for k, v in base.items() if k not in BASE_SOURCES})
     for key in base_flat:
@@ -226,36 +224,36 @@ def parse_sweep(
     grid: dict[str, list[Any]] = {}
     if grid_raw is not None:
         if not isinstance(grid_raw, dict):
-            raise CoadaptError(f"{label}: [grid] must be a table of key = [values]")
+            raise UserError(f"{label}: [grid] must be a table of key = [values]")
         grid = flatten(grid_raw)
         if not grid:
-            raise CoadaptError(
+            raise UserError(
                 f"{label}: [grid] is empty; add a key with a list of values, e.g. "
                 '"trigger.mode" = ["detect", "oracle"], or remove the table'
             )
     for key, values in grid.items():
         check_key(key, f"{label}: [grid]")
         if not isinstance(values, list):
-            raise CoadaptError(
+            raise UserError(
                 f"{label}: [grid] key {key!r}: expected a list of values, e.g. {key} = "
                 f"[{json.dumps(values)}]"
             )
         if not values:
-            raise CoadaptError(
+            raise UserError(
                 f"{label}: [grid] key {key!r} is an empty list; give at least one value"
             )
         seen = [json.dumps(v, sort_keys=True) for v in values]
         if len(set(seen)) != len(seen):
-            raise CoadaptError(f"{label}: [grid] key {key!r} lists a value twice")
+            raise UserError(f"{label}: [grid] key {key!r} lists a value twice")
     algorithms_axis = grid.pop("algorithms", None)
     if algorithms_axis is not None:
         for a in algorithms_axis:
             if not isinstance(a, str):
-                raise CoadaptError(f"{label}: [grid] key 'algorithms': {a!r} is not a name")
+                raise UserError(f"{label}: [grid] key 'algorithms': {a!r} is not a name")
             try:
                 algorithm_parts(a)
             except CoadaptError as exc:
-                raise CoadaptError(f"{label}: [grid] key 'algorithms': {exc}") from None
+                raise UserError(f"{label}: [grid] key 'algorithms': {exc}") from None
         algorithms_axis = [a.lower() for a in algorithms_axis]
 
     # ----- scenarios ----------------------------------------------------------------------
@@ -263,31 +261,31 @@ def parse_sweep(
     scenarios: list[_Scenario] = []
     if scenarios_raw is not None:
         if not isinstance(scenarios_raw, list) or not scenarios_raw:
-            raise CoadaptError(
+            raise UserError(
                 f"{label}: scenarios must be [[scenarios]] tables, each with a name and overrides"
             )
         for position, item in enumerate(scenarios_raw):
             where = f"{label}: scenario {position + 1}"
             if not isinstance(item, dict):
-                raise CoadaptError(f"{where}: expected a [[scenarios]] table")
+                raise UserError(f"{where}: expected a [[scenarios]] table")
             sc_name = item.get("name")
             if not isinstance(sc_name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", sc_name):
-                raise CoadaptError(
+                raise UserError(
                     f"{where}: give it a name of letters, digits, '.', '_' or '-' (name = \"...\")"
                 )
             if any(s.name == sc_name for s in scenarios):
-                raise CoadaptError(f"{label}: two scenarios are named {sc_name!r}")
+                raise UserError(f"{label}: two scenarios are named {sc_name!r}")
             overrides = flatten({k: v for k, v in item.items() if k != "name"})
             for key in overrides:
                 check_key(key, f"{label}: scenario {sc_name!r}")
                 if key in grid or (key == "algorithms" and algorithms_axis is not None):
-                    raise CoadaptError(
+                    raise UserError(
                         f"{label}: key {key!r} is set by both [grid] and scenario {sc_name!r}; "
                         "set it in one place"
                     )
             scenarios.append(_Scenario(sc_name, overrides))
     if not grid and algorithms_axis is None and not scenarios:
-        raise CoadaptError(
+        raise UserError(
             f"{label}: nothing to sweep; add a [grid] table (key = [values]) or [[scenarios]]"
         )
     if not scenarios:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ValidationError, field_validator
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.experiment.sweep.spec import Cell, Shard, Sweep
 from coadapt.io import atomic_write_bytes
 from coadapt.store.checkpoints import config_fingerprint, load_shard_result
@@ -160,24 +160,24 @@ class SweepIndex:
 def read_index(root: str | Path) -> dict[str, Any]:
     path = Path(root) / INDEX_JSON
     if not path.is_file():
-        raise CoadaptError(
+        raise UserError(
             f"{str(root)!r} holds no sweep ({INDEX_JSON} is missing); run `coadapt sweep FILE "
             "--out DIR` first"
         )
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
-        raise CoadaptError(
+        raise UserError(
             f"{str(path)!r} is not UTF-8 text, so not a sweep index; {_REBUILD}"
         ) from None
     except json.JSONDecodeError as exc:
-        raise CoadaptError(f"{str(path)!r} is not valid JSON ({exc}); {_REBUILD}") from None
+        raise UserError(f"{str(path)!r} is not valid JSON ({exc}); {_REBUILD}") from None
     try:
         _IndexShape.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err["loc"]) or "the file"
-        raise CoadaptError(
+        raise UserError(
             f"{str(path)!r} is not a coadapt sweep index ({where}: {err['msg']}); {_REBUILD}"
         ) from None
     return dict(data)
