@@ -109,3 +109,27 @@ def test_train_needs_a_config(
     assert_refused(code, err, "--config")
     code, _, err = run_main(monkeypatch, capsys, "train", "--config", tmp_path / "missing.toml")
     assert_refused(code, err, "does not exist")
+
+
+def test_train_and_reproduce_hand_the_same_run_options_on(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """Both commands build one RunOptions from the same flags (nothing trains here), and its
+    checks refuse a bad value for either command alike."""
+    from coadapt.cli import reproduce_cmd
+    from coadapt.cli.engine_options import RunOptions
+
+    seen: list[RunOptions] = []
+    monkeypatch.setattr(reproduce_cmd, "run_and_report", lambda c, out, o: seen.append(o))
+    flags = ["--out", str(tmp_path / "run"), "--resume", "--workers", "3", "--retries", "2"]
+    flags += ["--max-retries", "5", "--connect-timeout", "7"]
+    assert run_main(monkeypatch, capsys, "train", "--preset", "tiny", *flags)[0] == 0
+    assert run_main(monkeypatch, capsys, "reproduce", "--preset", "tiny", *flags)[0] == 0
+    expected = RunOptions(resume=True, workers=3, retries=2, max_retries=5, connect_timeout=7.0)
+    assert seen == [expected, expected]
+    for command in (["train", "--preset", "tiny"], ["reproduce", "--preset", "tiny"]):
+        for bad, needle in (("--workers=0", "--workers must be at least 1"),
+                            ("--retries=-1", "--retries must be at least 0")):  # fmt: skip
+            code, _, err = run_main(monkeypatch, capsys, *command, bad, "--out", tmp_path / "x")
+            assert_refused(code, err, needle)
+    assert not (tmp_path / "x").exists()

@@ -3,6 +3,7 @@ engine they name (:func:`make_engine`)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -14,7 +15,7 @@ if TYPE_CHECKING:
     from coadapt.runtime.engines import Engine
 
 __all__ = ["CONNECT_TIMEOUT", "ENGINES", "MAX_RETRIES", "Address", "ConnectTimeout"]
-__all__ += ["EngineName", "GpusPerShard", "MaxRetries", "Retries", "make_engine"]
+__all__ += ["EngineName", "GpusPerShard", "MaxRetries", "Retries", "RunOptions", "make_engine"]
 
 ENGINES = ("local", "ray")
 
@@ -46,6 +47,44 @@ Retries = Annotated[
         "a worker process dies (0: stop and say --resume).",
     ),
 ]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunOptions:
+    """How ``coadapt train`` and ``coadapt reproduce`` run a config into a run folder: the
+    options the two commands share, checked once here."""
+
+    resume: bool = False
+    force: bool = False
+    workers: int | None = None
+    engine: str = "local"
+    address: str | None = None
+    gpus_per_shard: float = 0.0
+    max_retries: int = MAX_RETRIES
+    connect_timeout: float = CONNECT_TIMEOUT
+    retries: int = 0
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and self.workers < 1:
+            raise UserError(f"--workers must be at least 1, got {self.workers}")
+        if self.retries < 0:
+            raise UserError(f"--retries must be at least 0, got {self.retries}")
+
+    @property
+    def named_engine(self) -> bool:
+        """Whether the options name an engine other than the local one run_experiment builds
+        itself (in the driver's process for one shard)."""
+        return self.engine != "local" or self.address is not None or self.gpus_per_shard != 0
+
+    def make_engine(self) -> Engine:
+        return make_engine(
+            self.engine,
+            workers=self.workers,
+            address=self.address,
+            num_gpus=self.gpus_per_shard,
+            max_retries=self.max_retries,
+            connect_timeout=self.connect_timeout,
+        )
 
 
 def make_engine(

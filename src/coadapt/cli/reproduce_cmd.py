@@ -23,7 +23,7 @@ from coadapt.cli.engine_options import (
     GpusPerShard,
     MaxRetries,
     Retries,
-    make_engine,
+    RunOptions,
 )
 from coadapt.cli.paths import checked_path
 from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS
@@ -120,42 +120,25 @@ def print_summary(out: Path, console: Console | None = None) -> None:
     )
 
 
-def run_and_report(
-    config: ExperimentConfig,
-    out: Path,
-    *,
-    resume: bool,
-    force: bool,
-    workers: int | None,
-    engine: str = "local",
-    address: str | None = None,
-    gpus_per_shard: float = 0.0,
-    max_retries: int = MAX_RETRIES,
-    connect_timeout: float = CONNECT_TIMEOUT,
-    retries: int = 0,
-) -> None:
-    """Run ``config`` into ``out`` on the engine named (default: local processes), then print
-    the summary."""
+def run_and_report(config: ExperimentConfig, out: Path, options: RunOptions) -> None:
+    """Run ``config`` into ``out`` as ``options`` say (default engine: local processes), then
+    print the summary."""
     from coadapt.experiment.run import run_experiment
     from coadapt.runtime.engines import check_engine_options
 
-    _positive(workers, "--workers")
-    _positive(retries, "--retries", 0)
     runner = None
-    if engine == "local" and address is None:
-        # run_experiment builds this engine itself (in the driver's process for one shard).
-        check_engine_options(gpus_per_shard, max_retries, connect_timeout)
-    if engine != "local" or address is not None or gpus_per_shard != 0:
-        runner = make_engine(
-            engine,
-            workers=workers,
-            address=address,
-            num_gpus=gpus_per_shard,
-            max_retries=max_retries,
-            connect_timeout=connect_timeout,
-        )
+    if options.named_engine:
+        runner = options.make_engine()
+    else:  # run_experiment builds the local engine itself; its options are checked here
+        check_engine_options(options.gpus_per_shard, options.max_retries, options.connect_timeout)
     run_experiment(
-        config, out, resume=resume, force=force, workers=workers, engine=runner, retries=retries
+        config,
+        out,
+        resume=options.resume,
+        force=options.force,
+        workers=options.workers,
+        engine=runner,
+        retries=options.retries,
     )
     print_summary(out)
 
@@ -194,11 +177,12 @@ def reproduce(
     """
     config = preset_config(preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at)
     target = out if out is not None else Path("runs") / preset
-    run_and_report(
-        config, target, resume=resume, force=force, workers=workers, engine=engine,
-        address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
+    options = RunOptions(
+        resume=resume, force=force, workers=workers, engine=engine, address=address,
+        gpus_per_shard=gpus_per_shard, max_retries=max_retries,
         connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
+    run_and_report(config, target, options)
 
 
 def evaluate(

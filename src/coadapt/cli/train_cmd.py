@@ -19,6 +19,7 @@ from coadapt.cli.engine_options import (
     GpusPerShard,
     MaxRetries,
     Retries,
+    RunOptions,
 )
 from coadapt.cli.paths import checked_path
 from coadapt.errors import UserError
@@ -71,11 +72,12 @@ def train(
         raise UserError("give exactly one of --config FILE or --preset NAME")
     experiment = load_config(config, set_, preset=preset)
     target = out if out is not None else Path("runs") / experiment.name
-    run_and_report(
-        experiment, target, resume=resume, force=force, workers=workers, engine=engine,
-        address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
+    options = RunOptions(
+        resume=resume, force=force, workers=workers, engine=engine, address=address,
+        gpus_per_shard=gpus_per_shard, max_retries=max_retries,
         connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
+    run_and_report(experiment, target, options)
 
 
 @config_app.command("show")
