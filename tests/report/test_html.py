@@ -192,3 +192,20 @@ def test_a_folder_where_the_report_goes_is_refused_and_left_alone(tmp_path: Path
         html.build_report(folder, title="R", sections=[html.Section("S")])
     assert [p.name for p in folder.iterdir()] == ["mine.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["report.html"]
+
+
+def test_the_page_is_its_shipped_template_with_the_style_sheet_inlined(tmp_path: Path) -> None:
+    """The template and its CSS ship with the package (package data), and the page holds the
+    style sheet itself, not a link to it."""
+    import importlib.resources
+    import tomllib
+
+    templates = importlib.resources.files("coadapt.pages") / "templates"
+    css = (templates / "report.css").read_text()
+    assert (templates / "report.html.j2").is_file() and "border-collapse" in css
+    root = Path(__file__).resolve().parents[2]
+    package_data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "pages/templates/*" in package_data["package-data"]["coadapt"]
+    text = html.render_report("T", [html.Section("S", [html.Paragraph("p")])])
+    assert f"<style>\n{css}</style>" in text and "<link" not in text
+    assert text.startswith("<!DOCTYPE html>\n<html lang='en'>") and text.endswith("</html>\n")

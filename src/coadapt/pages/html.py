@@ -7,8 +7,10 @@ reports themselves are assembled in :mod:`coadapt.pages.run_report` and
 :mod:`coadapt.pages.sweep_report`; the paper's claims are checked in
 :mod:`coadapt.report.claims` (each a :class:`coadapt.report.analysis.Verdict`).
 
-Every text is HTML-escaped; nothing in the output depends on the time unless a caller passes
-it in.
+The page is the jinja2 template ``templates/report.html.j2`` with ``templates/report.css``
+inlined; this module turns the blocks into the plain values it renders. Every text is
+HTML-escaped (as ``html.escape`` does); nothing in the output depends on the time unless a
+caller passes it in.
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
 
+import jinja2
 import numpy as np
 import pandas as pd
+from markupsafe import Markup
 from matplotlib.figure import Figure
 
 from coadapt.errors import UserError
@@ -98,39 +102,17 @@ Block = Union[Paragraph, Image, Table, Code, KeyValues, Verdicts, Section]  # no
 # Rendering
 # --------------------------------------------------------------------------------------------
 
-CSS = """
-body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #262626;
-       max-width: 1100px; margin: 2em auto; padding: 0 1.2em; line-height: 1.45; }
-h1 { font-size: 1.7em; margin-bottom: 0.2em; }
-h2 { font-size: 1.3em; border-bottom: 1px solid #ddd; padding-bottom: 0.2em; margin-top: 2em; }
-h3 { font-size: 1.1em; margin-top: 1.4em; }
-.subtitle { color: #666; margin-top: 0; }
-nav ul { columns: 2; padding-left: 1.2em; }
-table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.92em; }
-th, td { border: 1px solid #d0d0d8; padding: 0.3em 0.6em; text-align: right; }
-th { background: #EAEAF2; }
-td:first-child, th:first-child { text-align: left; }
-caption { caption-side: top; text-align: left; color: #555; padding-bottom: 0.3em; }
-figure { margin: 1em 0; }
-figure img { max-width: 100%; height: auto; border: 1px solid #eee; }
-figcaption { color: #555; font-size: 0.92em; }
-pre { background: #f6f6f9; border: 1px solid #e2e2ea; padding: 0.8em; overflow-x: auto;
-      font-size: 0.85em; }
-.verdict { display: inline-block; min-width: 6em; text-align: center; font-weight: bold;
-           border-radius: 3px; padding: 0.1em 0.4em; }
-.yes { background: #d9f2dc; color: #1d6b2a; }
-.no { background: #f8d7da; color: #8a1c25; }
-.cannot-tell { background: #ececec; color: #555; }
-dl.facts { display: grid; grid-template-columns: max-content auto; gap: 0.2em 1.2em; }
-dl.facts dt { font-weight: bold; }
-dl.facts dd { margin: 0; }
-"""
+#: The page's template and its style sheet, inlined into every page (pages/templates/).
+_PAGES = jinja2.Environment(
+    loader=jinja2.PackageLoader("coadapt.pages", "templates"),
+    autoescape=True,
+    keep_trailing_newline=True,
+    undefined=jinja2.StrictUndefined,
+    # Every text escaped as html.escape does (quotes too); the blocks it renders pass through.
+    finalize=lambda x: x if isinstance(x, Markup) else Markup(html.escape(str(x), quote=True)),
+)
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def _e(text: Any) -> str:
-    return html.escape(str(text), quote=True)
 
 
 def _slug(title: str, used: set[str]) -> str:
@@ -169,88 +151,66 @@ def image_data_uri(image: Figure | bytes | str | os.PathLike[str]) -> str:
     return f"data:{mime};base64," + base64.b64encode(data).decode()
 
 
-def _render_table(block: Table) -> str:
+def _table_view(block: Table) -> dict[str, Any]:
     frame = block.frame
-    parts = ["<table>"]
-    if block.caption:
-        parts.append(f"<caption>{_e(block.caption)}</caption>")
-    header = ([_e(frame.index.name or "")] if block.index else []) + [_e(c) for c in frame.columns]
-    parts.append("<thead><tr>" + "".join(f"<th>{h}</th>" for h in header) + "</tr></thead><tbody>")
+    header = ([frame.index.name or ""] if block.index else []) + [str(c) for c in frame.columns]
+    rows = []
     for index, row in zip(frame.index, frame.itertuples(index=False), strict=True):
         cells = [_format_value(index, block.float_format)] if block.index else []
         cells += [_format_value(value, block.float_format) for value in row]
-        parts.append("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>")
-    parts.append("</tbody></table>")
-    return "".join(parts)
+        rows.append(cells)
+    return {"kind": "table", "caption": block.caption, "header": header, "rows": rows}
 
 
-def _render_block(block: Block, level: int, used: set[str]) -> str:
+def _block_view(block: Block, level: int, used: set[str]) -> dict[str, Any]:
+    """What the template renders of ``block``: plain values, every text still unescaped."""
     if isinstance(block, Section):
-        return _render_section(block, level, used)
+        return _section_view(block, level, used)
     if isinstance(block, Paragraph):
         paragraphs = [p.strip() for p in re.split(r"\n\s*\n", block.text) if p.strip()]
-        return "".join(f"<p>{_e(p)}</p>" for p in paragraphs)
+        return {"kind": "paragraphs", "paragraphs": paragraphs}
     if isinstance(block, Image):
         alt = block.alt or block.caption or "figure"
-        caption = f"<figcaption>{_e(block.caption)}</figcaption>" if block.caption else ""
-        return (
-            f'<figure><img src="{image_data_uri(block.image)}" alt="{_e(alt)}">{caption}</figure>'
-        )
+        return {"kind": "image", "src": image_data_uri(block.image), "alt": alt,
+                "caption": block.caption}  # fmt: skip
     if isinstance(block, Table):
-        return _render_table(block)
+        return _table_view(block)
     if isinstance(block, Code):
-        caption = f"<p class='caption'>{_e(block.caption)}</p>" if block.caption else ""
-        return f"{caption}<pre><code>{_e(block.text)}</code></pre>"
+        return {"kind": "code", "caption": block.caption, "text": block.text}
     if isinstance(block, KeyValues):
-        caption = f"<p class='caption'>{_e(block.caption)}</p>" if block.caption else ""
-        rows = "".join(
-            f"<dt>{_e(k)}</dt><dd>{_e(_format_value(v, '{:g}'))}</dd>"
-            for k, v in block.items.items()
-        )
-        return f"{caption}<dl class='facts'>{rows}</dl>"
+        items = [(k, _format_value(v, "{:g}")) for k, v in block.items.items()]
+        return {"kind": "facts", "caption": block.caption, "pairs": items}
     if isinstance(block, Verdicts):
-        rows = "".join(
-            f"<tr><td>{_e(v.claim)}</td><td><span class='verdict {v.verdict.replace(' ', '-')}'>"
-            f"{_e(v.verdict)}</span></td><td>{_e(v.evidence)}</td></tr>"
+        verdicts = [
+            {"claim": v.claim, "verdict": v.verdict, "css": v.verdict.replace(" ", "-"),
+             "evidence": v.evidence}
             for v in block.verdicts
-        )
-        return (
-            "<table class='verdicts'><thead><tr><th>Claim</th><th>Verdict</th><th>Evidence"
-            f"</th></tr></thead><tbody>{rows}</tbody></table>"
-        )
+        ]  # fmt: skip
+        return {"kind": "verdicts", "verdicts": verdicts}
     raise UserError(
         f"unknown report block {type(block).__name__}; use the blocks of coadapt.pages.html"
     )
 
 
-def _render_section(section: Section, level: int, used: set[str], slug: str | None = None) -> str:
+def _section_view(
+    section: Section, level: int, used: set[str], slug: str | None = None
+) -> dict[str, Any]:
     slug = slug if slug is not None else _slug(section.title, used)
-    heading = min(level, 6)
-    body = "".join(_render_block(block, level + 1, used) for block in section.blocks)
-    return f'<section id="{slug}"><h{heading}>{_e(section.title)}</h{heading}>{body}</section>'
+    blocks = [_block_view(block, level + 1, used) for block in section.blocks]
+    return {"kind": "section", "slug": slug, "heading": min(level, 6), "title": section.title,
+            "blocks": blocks}  # fmt: skip
 
 
 def render_report(title: str, sections: Sequence[Section], subtitle: str = "") -> str:
-    """The report's HTML text (see :func:`build_report`)."""
+    """The report's HTML text (see :func:`build_report`), from ``templates/report.html.j2``."""
     used: set[str] = set()
     # The top-level sections take their anchors first: the contents list links them.
     slugs = [_slug(section.title, used) for section in sections]
-    body = "".join(
-        _render_section(section, 2, used, slug)
-        for section, slug in zip(sections, slugs, strict=True)
-    )
-    toc = "".join(
-        f'<li><a href="#{slug}">{_e(section.title)}</a></li>'
-        for section, slug in zip(sections, slugs, strict=True)
-    )
-    subtitle_html = f"<p class='subtitle'>{_e(subtitle)}</p>" if subtitle else ""
-    return (
-        "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
-        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
-        f"<title>{_e(title)}</title><style>{CSS}</style></head><body>"
-        f"<header><h1>{_e(title)}</h1>{subtitle_html}</header>"
-        f"<nav><ul>{toc}</ul></nav><main>{body}</main></body></html>\n"
-    )
+    views = [
+        _section_view(section, 2, used, slug) for section, slug in zip(sections, slugs, strict=True)
+    ]
+    page = _PAGES.get_template("report.html.j2")
+    return page.render(title=title, subtitle=subtitle, sections=views)
 
 
 def check_report_file(path: Path, fix: str) -> None:
