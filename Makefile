@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 OUT ?= runs/quick
 PRESET ?= quick
 
-.PHONY: run test lint typecheck pytest bench docs clean
+.PHONY: run test test-fast lint typecheck pytest bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "coadapt needs Python >= 3.11"'
@@ -34,6 +34,15 @@ pytest: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 test: lint typecheck pytest
+
+# The inner loop, at most 90 s on 2 cores: the env, the trainer on a tiny config, the trigger,
+# the config and the CLI's refusals. The tests marked slow (every test that trains a run end
+# to end, tests/conftest.py, and the few single tests over a few seconds) are left to
+# `make test`, which runs them all.
+FAST := tests/env tests/adapt tests/learn tests/cli tests/experiment/test_config_checks.py \
+	tests/experiment/test_config_departures.py tests/test_relations.py tests/test_numerics.py
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not slow and not ray" $(FAST)
 
 # The documentation site, strictly (a broken link or a docstring mkdocstrings cannot read
 # fails): build/site/index.html.

@@ -61,6 +61,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         group = next((g for name, g in _TRAINING_FIXTURES.items() if name in names), None)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
+            # A trained run (a CLI subprocess or a sweep) is end to end: not the inner loop.
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(scope="session")

@@ -65,6 +65,7 @@ def firings(fired: jax.Array) -> list[int]:
     return [int(t) for t in np.nonzero(np.asarray(fired))[0]]
 
 
+@pytest.mark.slow
 def test_detects_a_drop_in_the_right_agent_within_the_window() -> None:
     returns = with_drop(healthy_returns(0, 3000), agent=3, start=1000, level=-20.0, seed=0)
     state, fired, agents, counts = run(DEFAULT, jnp.asarray(returns))
@@ -83,6 +84,7 @@ def test_detects_a_drop_in_the_right_agent_within_the_window() -> None:
     assert int(counts[times[0]]) == 0 and int(counts[times[0] + 1]) == 1
 
 
+@pytest.mark.slow
 def test_names_every_agent_whose_return_drops() -> None:
     # Agents 1 and 2 break down together; agent 1's larger drop crosses the threshold first.
     returns = with_drop(healthy_returns(1, 1500), agent=1, start=800, level=-25.0, seed=1)
@@ -98,6 +100,7 @@ def test_names_every_agent_whose_return_drops() -> None:
     np.testing.assert_array_equal(agents[times[0]], [False, True, False, False])
 
 
+@pytest.mark.slow
 def test_silent_on_stationary_noise_with_rare_outliers() -> None:
     returns = healthy_returns(2, 20_000)
     state, fired, _, _ = run(DEFAULT, jnp.asarray(returns))
@@ -140,6 +143,7 @@ def square_wave(
     return np.repeat(wave[:, None], N, axis=1).astype(np.float32)
 
 
+@pytest.mark.slow
 def test_the_standard_error_test_suppresses_drops_within_the_noise() -> None:
     # A drop of 12 passes the threshold of 10; with returns of std 30 it is only
     # 12 / (30 / sqrt(50)) = 2.8 standard errors, below z = 4.
@@ -152,6 +156,7 @@ def test_the_standard_error_test_suppresses_drops_within_the_noise() -> None:
     assert firings(fired) and 500 <= firings(fired)[0] < 550
 
 
+@pytest.mark.slow
 def test_never_fires_unarmed_and_collects_only_while_armed() -> None:
     returns = jnp.asarray(with_drop(healthy_returns(5, 3000), 3, 1000, -20.0, seed=5))
     state, fired, _, counts = run(DEFAULT, returns, armed=jnp.zeros(3000, bool))
@@ -194,6 +199,7 @@ def test_rearming_after_a_firing_allows_a_second_detection() -> None:
     assert int(state.detections) == 2 and int(state.last_episode) == times[1]
 
 
+@pytest.mark.slow
 def test_oracle_fires_exactly_at_the_schedule_and_off_never_fires() -> None:
     steps = 4000
     returns = jnp.asarray(with_drop(healthy_returns(8, steps), 0, 2000, -20.0, seed=8))
@@ -231,6 +237,7 @@ def test_oracle_fires_exactly_at_the_schedule_and_off_never_fires() -> None:
     assert firings(fired) and 2000 <= firings(fired)[0] < 2050
 
 
+@pytest.mark.slow
 def test_vmap_over_seeds() -> None:
     steps = 2500
     drops = [(800, 3), (1000, 0), (1300, 2), (1800, 3)]
@@ -297,6 +304,7 @@ def test_init_state_shapes_and_validation() -> None:
         trigger.init(0)
 
 
+@pytest.mark.slow
 def test_drop_statistics_follow_the_ring_order() -> None:
     trigger = MalfunctionTrigger(window=2, reference_window=3, threshold=10.0)
     state = trigger.init(1)
@@ -359,6 +367,7 @@ def test_a_firing_at_the_scheduled_episode_is_a_detection_with_no_delay() -> Non
     assert event["kind"] == "detection" and event["delay"] == 0 and event["agents_match"]
 
 
+@pytest.mark.slow
 def test_detects_an_immobile_agent_in_the_paper_grid_world() -> None:
     """Converged team (each agent takes its nearest corner) with epsilon 0.05; at episode 450
     the green agent becomes immobile, as in the paper's experiment."""
@@ -426,6 +435,7 @@ def test_the_trigger_defaults_are_the_configs() -> None:
         assert fields[name].default == getattr(config, name), name
 
 
+@pytest.mark.slow
 def test_the_shipped_defaults_fire_after_the_delay_the_docs_predict() -> None:
     """docs/adaptation.md's table for the defaults (100/300/12; studies/trigger_delays.py):
     a drop of 26 fires about ceil(window * threshold / 26) - 1 = 46 episodes after it starts,
@@ -508,6 +518,7 @@ def test_the_clock_rule_acts_on_every_firing_healthy_agents_included() -> None:
     np.testing.assert_array_equal(out["supported"][-1], [False, True, False, True])
 
 
+@pytest.mark.slow
 def test_per_agent_a_firing_on_supporters_only_is_logged_and_changes_nothing() -> None:
     returns = with_drop(healthy_returns(20, 4000), agent=3, start=1000, level=-20.0, seed=20)
     returns = relearning_dip(returns, [1], start=1900, seed=20)
@@ -538,6 +549,7 @@ def test_per_agent_an_agent_acted_on_is_never_named_again() -> None:
     assert len(firings(clock["fired"])) == 2
 
 
+@pytest.mark.slow
 def test_converged_is_silent_while_adapting_and_acts_on_a_later_drop_once_it_persists() -> None:
     """Green breaks at 1000. Red then dips for 400 episodes at 1900 (re-learning), loses its
     policy for 600 episodes at 3500 (a transient the team recovers from), and breaks for real

@@ -55,6 +55,7 @@ def test_solve_json_schema_on_the_paper_layout(
     assert all(len(joint) == 4 and all(0 <= a <= 4 for a in joint) for joint in data["plan"])
 
 
+@pytest.mark.slow
 def test_solve_json_plan_replays_to_its_returns(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -96,6 +97,7 @@ def test_solve_weights_change_the_objective(
     assert objective(supported) > objective(plain)
 
 
+@pytest.mark.slow
 def test_solve_prints_frames_and_returns(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -123,6 +125,7 @@ def big_layout(size: int = 50) -> str:
     return "/".join("".join(row) for row in rows)
 
 
+@pytest.mark.slow
 def test_solve_refuses_within_its_time_budget(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -173,6 +176,7 @@ def test_show_prints_the_layout(
     assert out.startswith("*..*\n.01.\n.23.\n*..*\nstep 0/25")
 
 
+@pytest.mark.slow
 def test_demo_runs_on_a_small_layout(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -219,6 +223,7 @@ def test_bad_input_is_one_line_and_status_2(
     assert message in lines[0]
 
 
+@pytest.mark.slow
 def test_bad_input_through_the_real_entry_point() -> None:
     result = subprocess.run(
         [sys.executable, "-m", "coadapt", "env", "solve", "-m", "agent_3:erratic:0.5"],

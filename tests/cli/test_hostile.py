@@ -182,6 +182,7 @@ def test_file_system_errors_are_one_line(
     ]
 
 
+@pytest.mark.slow
 def test_refusals_through_the_real_entry_point(cli_env: dict, tmp_path: Path) -> None:
     """``python -m coadapt`` itself: exit status 2, one line, no traceback, nothing written,
     for one case of each class (the processes run side by side)."""
@@ -305,6 +306,7 @@ def test_the_numerical_guard_names_algorithm_seed_and_episode() -> None:
 HUGE_LR = ["learning.lr=1e30", "learning.updates_per_episode=1", "run.chunk_episodes=1"]
 
 
+@pytest.mark.slow
 def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpoint(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -326,6 +328,7 @@ def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpo
     assert not (out / "table.csv").exists() and not (out / "report.html").exists()
 
 
+@pytest.mark.slow
 def test_the_solver_budget_marks_the_optimum_unknown(monkeypatch: pytest.MonkeyPatch) -> None:
     from coadapt import solver
     from coadapt.env import core

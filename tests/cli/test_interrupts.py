@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 #: SIGINT sent from inside a gc callback, so that Python's handler runs there.
 IN_A_GC_CALLBACK = """
 import gc, os, signal, sys, time
@@ -47,6 +49,7 @@ def test_an_interrupt_inside_a_gc_callback_still_stops_the_command() -> None:
     assert handled.stderr == ""
 
 
+@pytest.mark.slow
 def test_ctrl_c_mid_training_stops_in_one_line(cli_env: dict, tmp_path: Path) -> None:
     """SIGINT to the whole process group, as a terminal sends it: the driver stops its
     workers, prints one line and exits 130; the workers (which ignore it) print nothing."""

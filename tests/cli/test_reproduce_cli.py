@@ -430,6 +430,7 @@ def test_bad_input_is_refused_in_one_line(
     assert not (tmp_path / "run" / "config.toml").exists()
 
 
+@pytest.mark.slow
 def test_a_refusal_from_the_console_script_has_no_traceback(cli_env: dict, tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("not a run")
     # The installed entry point ([project.scripts]), not ``python -m coadapt``.

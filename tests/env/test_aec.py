@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+import pytest
 from pettingzoo.test import api_test, seed_test
 
 from coadapt.env import wrappers
@@ -12,6 +13,7 @@ from coadapt.env import wrappers
 AGENTS = ["agent_0", "agent_1", "agent_2", "agent_3"]
 
 
+@pytest.mark.slow
 def test_api_test_passes() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # PettingZoo reports API slips as warnings

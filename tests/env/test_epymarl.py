@@ -33,6 +33,7 @@ def _fresh_python(code: str) -> subprocess.CompletedProcess[str]:
 # --- 1. the id ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_prefixed_id_works_in_a_fresh_process_as_gymma_makes_it() -> None:
     done = _fresh_python(
         """
@@ -82,6 +83,7 @@ def test_import_coadapt_registers_without_importing_gymnasium_or_jax() -> None:
     assert lines[3] == "False"  # registering imported no JAX
 
 
+@pytest.mark.slow
 def test_ids_registered_before_gymnasium_was_imported_also_work() -> None:
     done = _fresh_python(
         """

@@ -64,6 +64,7 @@ def test_python_recipes_run(index: int) -> None:
     _run_python(_blocks("python")[index])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("index", [0, 1], ids=["log-wrapper", "ct-rollout-manager"])
 def test_jaxmarl_recipes_run(index: int) -> None:
     pytest.importorskip("jaxmarl")

@@ -76,6 +76,7 @@ def _ended(run: dict[str, Any]) -> np.ndarray:
     return ended
 
 
+@pytest.mark.slow
 def test_stock_manager_zeroes_the_first_observation_of_an_auto_reset_episode(
     env: GridWorldJaxMARL, reset_obs: np.ndarray
 ) -> None:
@@ -94,6 +95,7 @@ def test_stock_manager_zeroes_the_first_observation_of_an_auto_reset_episode(
     np.testing.assert_array_equal(run["obs"]["__all__"][ended][:, :12], np.tile(reset_obs, (4, 1)))
 
 
+@pytest.mark.slow
 def test_grid_world_manager_keeps_the_reset_observation_and_gives_the_state_once(
     env: GridWorldJaxMARL, reset_obs: np.ndarray
 ) -> None:
@@ -128,6 +130,7 @@ def test_grid_world_manager_keeps_the_reset_observation_and_gives_the_state_once
     assert run["infos"]["returned_episode"][ended].all()
 
 
+@pytest.mark.slow
 def test_grid_world_manager_without_preprocessing_keeps_the_raw_observation(
     env: GridWorldJaxMARL, reset_obs: np.ndarray
 ) -> None:
@@ -141,6 +144,7 @@ def test_grid_world_manager_without_preprocessing_keeps_the_raw_observation(
         np.testing.assert_array_equal(obs[agent], [reset_obs])
 
 
+@pytest.mark.slow
 def test_other_envs_get_the_stock_manager() -> None:
     """An edited baseline script still runs JaxMARL's own envs as before."""
     spread = LogWrapper(make("MPE_simple_spread_v3"))
@@ -176,6 +180,7 @@ def test_the_baselines_extra_is_what_their_scripts_import_and_not_in_dev() -> No
     assert not any("jaxmarl-baselines" in r for r in extras["dev"])
 
 
+@pytest.mark.slow
 def test_a_baseline_with_the_recipe_runs_the_grid_world(reset_obs: np.ndarray) -> None:
     """The docs' two imports, added after a baseline script's own, and the script's calls:
     ``env_from_config`` (its LogWrapper branch) and ``make_train``'s managers and sampling."""

@@ -48,6 +48,7 @@ def test_reset_is_the_core_reset_per_agent() -> None:
     assert all(np.asarray(avail[a]).tolist() == [True] * 5 for a in AGENTS)
 
 
+@pytest.mark.slow
 def test_steps_follow_the_core() -> None:
     malfunctions = {"agent_3": "immobile", "agent_1": "one-way:left"}
     env = GridWorldJaxMARL("wide6", malfunctions=malfunctions)
@@ -133,6 +134,7 @@ def test_truncation_is_done_and_flagged() -> None:
     assert int(state.step) == 0
 
 
+@pytest.mark.slow
 def test_reset_state_replaces_the_automatic_reset() -> None:
     env = GridWorldJaxMARL("0*\n1*")
     _, state = env.reset(jax.random.key(0))
@@ -144,6 +146,7 @@ def test_reset_state_replaces_the_automatic_reset() -> None:
     np.testing.assert_array_equal(obs["agent_1"], env.world_state(chosen))
 
 
+@pytest.mark.slow
 def test_vmap_with_one_malfunction_per_env_never_recompiles() -> None:
     env = GridWorldJaxMARL()
     keys = jax.random.split(jax.random.key(0), 2)
@@ -261,6 +264,7 @@ print(float(rewards.sum()))
 """
 
 
+@pytest.mark.slow
 def test_works_without_jaxmarl_and_gives_the_same_rollout() -> None:
     def run(hide_jaxmarl: bool) -> list[str]:
         code = ("import sys; sys.modules['jaxmarl'] = None\n" if hide_jaxmarl else "") + ROLLOUT
@@ -297,6 +301,7 @@ def test_is_a_jaxmarl_multi_agent_env() -> None:
     assert isinstance(env.observation_space("agent_0"), spaces.Box)
 
 
+@pytest.mark.slow
 def test_log_wrapper_under_jit_and_vmap() -> None:
     pytest.importorskip("jaxmarl")
     from jaxmarl.wrappers.baselines import LogWrapper
@@ -339,6 +344,7 @@ def test_log_wrapper_under_jit_and_vmap() -> None:
     assert all(np.isfinite(float(v)) for v in means.values())
 
 
+@pytest.mark.slow
 def test_ct_rollout_manager_of_the_q_learning_baselines() -> None:
     pytest.importorskip("jaxmarl")
     from jaxmarl.wrappers.baselines import CTRolloutManager, LogWrapper

@@ -13,6 +13,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
@@ -165,6 +166,7 @@ def check_step(params: core.EnvParams, before: core.EnvState, out: Any) -> None:
     np.testing.assert_allclose(obs, expected, rtol=1e-6)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(scenarios())
 def test_every_step_obeys_the_rules(scenario: Scenario) -> None:
@@ -172,6 +174,7 @@ def test_every_step_obeys_the_rules(scenario: Scenario) -> None:
         check_step(scenario.params, before, out)
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None, derandomize=True, database=None)
 @given(scenarios())
 def test_batched_step_equals_unbatched(scenario: Scenario) -> None:

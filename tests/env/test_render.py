@@ -55,6 +55,7 @@ def test_text_at_reset_is_the_layout(name: str) -> None:
     )
 
 
+@pytest.mark.slow
 def test_text_after_consumption_marks_safe_spots() -> None:
     params = paper()
     states = render.rollout_states(params, CONSUME_TWO + [[1, 1, 4, 4]], KEY)
@@ -145,6 +146,7 @@ def test_rgb_rejects_tiny_cells() -> None:
 # --- GIF and rollouts -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_rollout_frames_follow_core_step_and_stop_at_the_end() -> None:
     params = core.make_params("paper", max_steps=3)
     actions = [[2, 3, 4, 4], [0, 0, 4, 4], [1, 1, 4, 4], [4, 4, 4, 4], [4, 4, 4, 4]]
@@ -166,6 +168,7 @@ def test_rollout_frames_follow_core_step_and_stop_at_the_end() -> None:
     ]
 
 
+@pytest.mark.slow
 def test_rollout_stops_at_termination() -> None:
     params = core.make_params("0*\n1*")
     states = render.rollout_states(params, [[3, 3], [4, 4], [4, 4]], KEY)

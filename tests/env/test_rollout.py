@@ -33,6 +33,7 @@ def _host_replay(key: jax.Array, params: core.EnvParams, actions: np.ndarray) ->
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("malfunction", [None, "erratic:0.6"])
 def test_the_trajectory_is_what_core_step_does(malfunction: str | None) -> None:
     params = core.make_params(
@@ -58,6 +59,7 @@ def test_the_trajectory_is_what_core_step_does(malfunction: str | None) -> None:
         assert (effective != actions[:taken, 0]).any()
 
 
+@pytest.mark.slow
 def test_a_plan_replay_ends_with_the_episode_and_idles_past_the_plan() -> None:
     params = core.make_params("paper", max_steps=5)
     traj = jax.jit(lambda k, p: rollout(k, p, plan_policy(jnp.asarray(CONSUME_TWO))))(
@@ -71,6 +73,7 @@ def test_a_plan_replay_ends_with_the_episode_and_idles_past_the_plan() -> None:
     assert np.asarray(traj.states.consumed)[2].sum() == 2
 
 
+@pytest.mark.slow
 def test_batched_trajectories_give_per_episode_returns() -> None:
     params = core.make_params("paper")
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
@@ -89,6 +92,7 @@ def _optimal_plan(params: core.EnvParams) -> jax.Array:
     return jnp.asarray(solver.solve(params).plan, jnp.int32)
 
 
+@pytest.mark.slow
 def test_rows_after_the_end_are_zero_and_the_states_stay_at_the_last() -> None:
     params = core.make_params("paper", max_steps=6)
     traj = jax.jit(lambda k, p, plan: rollout(k, p, plan_policy(plan)))(
@@ -105,6 +109,7 @@ def test_rows_after_the_end_are_zero_and_the_states_stay_at_the_last() -> None:
         np.testing.assert_array_equal(leaf[3:], np.broadcast_to(leaf[2], leaf[3:].shape))
 
 
+@pytest.mark.slow
 def test_a_batch_of_episodes_of_different_lengths_equals_each_run_alone() -> None:
     # Under vmap the loop runs until the batch's longest episode ends; the shorter one must
     # stay exactly as it ended, as when it runs alone.

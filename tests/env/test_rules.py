@@ -172,6 +172,7 @@ def _effective_over_keys(params: core.EnvParams, actions: list[int]) -> np.ndarr
     return np.asarray(out[5]["effective_actions"])
 
 
+@pytest.mark.slow
 def test_erratic_probability_one_replaces_by_uniform_random_actions() -> None:
     spec = {"agent_0": "erratic:1.0", "agent_1": "erratic:0.0", "agent_2": "erratic:0.5"}
     params = core.make_params("0...1\n.*.*.\n2...3", malfunctions=spec)
@@ -187,6 +188,7 @@ def test_erratic_probability_one_replaces_by_uniform_random_actions() -> None:
     assert abs(changed - 0.5 * 0.8) < 0.04
 
 
+@pytest.mark.slow
 def test_erratic_is_driven_by_the_key() -> None:
     params = core.make_params("0...1\n.*.*.\n2...3", malfunctions={"agent_0": "erratic:1.0"})
     a = _effective_over_keys(params, [IDLE, IDLE, IDLE, IDLE])
@@ -364,6 +366,7 @@ def test_vmap_over_states_equals_single_steps() -> None:
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y)[b])
 
 
+@pytest.mark.slow
 def test_changing_malfunctions_does_not_recompile() -> None:
     traces: list[int] = []
 
@@ -404,6 +407,7 @@ def test_core_step_checks_the_actions_shape_and_dtype_as_it_traces() -> None:
             STEP(jax.random.key(1), state, bad, params)
 
 
+@pytest.mark.slow
 def test_wide_integer_actions_out_of_range_act_as_idle_under_x64() -> None:
     """With 64-bit integers on, a value that would wrap into 0..4 at the int32 cast (2**32 + 3
     is 3, right) still acts as idle: the range is checked before the cast."""

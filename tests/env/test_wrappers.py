@@ -138,6 +138,7 @@ def test_wrapper_follows_the_core_step_by_step() -> None:
         assert terminations["agent_0"] == bool(terminated)
 
 
+@pytest.mark.slow
 def test_agents_are_removed_at_truncation_and_termination() -> None:
     env = wrappers.parallel_env(max_steps=2)
     env.reset(seed=0)
@@ -340,6 +341,7 @@ def test_register_envs_is_idempotent() -> None:
     assert {env_id: gymnasium.registry[env_id] for env_id in wrappers.GYM_IDS} == specs
 
 
+@pytest.mark.slow
 def test_gym_step_errors() -> None:
     env = wrappers.GridWorldGymEnv()
     env.reset(seed=0)

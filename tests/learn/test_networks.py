@@ -1,11 +1,13 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from coadapt.learn.mixers import Mixer
 from coadapt.learn.networks import AgentNetworks
 
 
+@pytest.mark.slow
 def test_separate_mlps_have_every_hidden_layer():
     nets = AgentNetworks(n_agents=4, obs_dim=12, n_actions=5, hidden=(128, 128), share=False)
     params = nets.init(jax.random.PRNGKey(0))["params"]
@@ -18,6 +20,7 @@ def test_separate_mlps_have_every_hidden_layer():
     assert not np.allclose(k[0], k[1])
 
 
+@pytest.mark.slow
 def test_three_hidden_layers_are_all_built():
     nets = AgentNetworks(4, 12, 5, hidden=(64, 32, 16), share=False)
     params = nets.init(jax.random.PRNGKey(0))["params"]
@@ -26,6 +29,7 @@ def test_three_hidden_layers_are_all_built():
     assert params["head"]["kernel"].shape[1:] == (16, 5)
 
 
+@pytest.mark.slow
 def test_forward_matches_a_hand_written_mlp():
     nets = AgentNetworks(3, 6, 5, hidden=(8, 8), share=False)
     params = nets.init(jax.random.PRNGKey(1))
@@ -40,6 +44,7 @@ def test_forward_matches_a_hand_written_mlp():
         np.testing.assert_allclose(q[:, i], out, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_shared_parameters_use_an_agent_one_hot():
     nets = AgentNetworks(4, 12, 5, hidden=(16,), share=True)
     params = nets.init(jax.random.PRNGKey(0))["params"]
@@ -50,6 +55,7 @@ def test_shared_parameters_use_an_agent_one_hot():
     assert not np.allclose(q[0, 0], q[0, 1])
 
 
+@pytest.mark.slow
 def test_qmix_is_monotonic_in_every_agent_value():
     mixer = Mixer("qmix", n_agents=4, state_dim=12)
     params = mixer.init(jax.random.PRNGKey(3))
@@ -67,6 +73,7 @@ def test_sum_and_none_mixers():
     np.testing.assert_array_equal(Mixer("none", 4, 12).apply({}, qs, jnp.zeros((1, 12))), qs)
 
 
+@pytest.mark.slow
 def test_dense_backward_equals_autodiff_of_the_plain_product():
     # The hand-laid-out backward (coadapt.learn.networks.dense): every cotangent, with extra
     # leading axes (episode batches) and under vmap (seeds, agents).

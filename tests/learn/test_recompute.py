@@ -11,6 +11,7 @@ what is checked.
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from coadapt.config.bridge import make_trainer
 from coadapt.env import core
@@ -39,6 +40,7 @@ def numpy_q(agent_params, obs):
     return np.stack(out)
 
 
+@pytest.mark.slow
 def test_agent_networks_are_the_mlps_the_config_names():
     tr = make_trainer(tiny_config("network.hidden=[32, 16, 8]"), "vdn")
     params = tr.init(3).params["agents"]
@@ -58,6 +60,7 @@ def test_agent_networks_are_the_mlps_the_config_names():
     assert not np.allclose(q[0], q[1])
 
 
+@pytest.mark.slow
 def test_greedy_test_equals_a_host_replay_of_the_greedy_policy(trainer, learn_run):
     tr = trainer("vdn")
     state, _ = learn_run("vdn", (0,), 45)  # some learning, so Q is not flat
@@ -76,6 +79,7 @@ def test_greedy_test_equals_a_host_replay_of_the_greedy_policy(trainer, learn_ru
     np.testing.assert_allclose(np.asarray(returns), total, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_rollout_records_what_the_environment_did_and_the_replay_keeps_it_in_order():
     tr = make_trainer(tiny_config("env.max_steps=25"), "vdn")
     params = tr.init(0).params
@@ -151,6 +155,7 @@ def numpy_vdn_loss_and_grads(agent_params, target_params, batch, weights, gamma)
     return loss, grads
 
 
+@pytest.mark.slow
 def test_one_training_episode_equals_a_float64_recomputation(trainer):
     """Algorithm 1, one episode: the rollout's valid steps appended to the ring replay, ``m``
     Adam steps on uniform draws of ``b`` transitions with the gradient of eq. 1, and the hard

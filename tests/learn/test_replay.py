@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from coadapt.learn.replay import replay_add, replay_init, replay_sample
 
@@ -17,6 +18,7 @@ def _batch(values, n_agents=2, obs_dim=3):
     }
 
 
+@pytest.mark.slow
 def test_only_valid_rows_are_written_in_order():
     r = replay_init(10, 3, 2)
     r = replay_add(r, _batch([1, 2, 3, 4]), jnp.array([True, True, False, False]))
@@ -32,6 +34,7 @@ def test_invalid_rows_leave_every_unwritten_slot_untouched():
         assert not np.asarray(getattr(r, field)[1:]).any(), field
 
 
+@pytest.mark.slow
 def test_wrap_around_overwrites_the_oldest():
     r = replay_init(5, 3, 2)
     r = replay_add(r, _batch([1, 2, 3, 4]), jnp.ones(4, bool))
@@ -41,6 +44,7 @@ def test_wrap_around_overwrites_the_oldest():
     np.testing.assert_array_equal(np.asarray(r.next_obs[:, 0]), [6.5, 7.5, 3.5, 4.5, 5.5])
 
 
+@pytest.mark.slow
 def test_sampling_draws_only_filled_rows_and_is_seeded():
     r = replay_init(100, 3, 2)
     r = replay_add(r, _batch([1, 2, 3]), jnp.ones(3, bool))

@@ -39,6 +39,7 @@ def _vdn_errors(tr, params, target, batch):
     return q_taken - (np.asarray(batch["rewards"]).sum(-1) + keep * q_next)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delta", [0.5, 3.0])
 def test_huber_loss_is_squared_inside_delta_and_linear_outside(delta):
     tr = make_trainer(tiny_config("learning.loss='huber'", f"learning.huber_delta={delta}"), "vdn")
@@ -52,6 +53,7 @@ def test_huber_loss_is_squared_inside_delta_and_linear_outside(delta):
     np.testing.assert_allclose(loss, expected.mean(), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_episode_batches_average_over_valid_steps_only():
     tr = make_trainer(tiny_config(), "vdn")
     params, target = tr.init(0).params, tr.init(1).params
@@ -62,6 +64,7 @@ def test_episode_batches_average_over_valid_steps_only():
     np.testing.assert_allclose(loss, (err[valid] ** 2).mean(), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_episode_replay_keeps_whole_episodes_and_wraps():
     r = episode_replay_init(2, 3, 1, 1)
     for value, length in ((1.0, 2), (2.0, 3), (3.0, 1)):
@@ -82,6 +85,7 @@ def test_episode_replay_keeps_whole_episodes_and_wraps():
     np.testing.assert_array_equal(np.where(lengths == 1, 3.0, 2.0), sample["obs"][:, 0, 0])
 
 
+@pytest.mark.slow
 def test_episode_sampling_unit_trains_on_padded_episodes():
     tr = make_trainer(tiny_config("learning.sample_unit='episode'"), "qmix")
     state, m = run_chunk(tr, tr.init_batch([0]), 0, 12)
@@ -92,6 +96,7 @@ def test_episode_sampling_unit_trains_on_padded_episodes():
     assert np.all(np.isfinite(np.asarray(m["loss"])))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("truncation", ["bootstrap", "terminal"])
 def test_truncation_stops_bootstrapping_only_when_asked(truncation):
     tr = make_trainer(tiny_config("env.max_steps=3", f"learning.truncation='{truncation}'"), "vdn")
@@ -102,6 +107,7 @@ def test_truncation_stops_bootstrapping_only_when_asked(truncation):
     )
 
 
+@pytest.mark.slow
 def test_polyak_target_moves_a_fraction_tau_after_every_episode():
     tr = make_trainer(tiny_config("learning.target_tau=0.25"), "vdn")
     before = tr.init_batch([0])
@@ -130,6 +136,7 @@ def _moved(*overrides):
     return max(float(np.abs(u).max()) for u in _leaves(updates))
 
 
+@pytest.mark.slow
 def test_adam_eps_and_gradient_clipping_reach_the_optimizer():
     adam = _moved("learning.adam_eps=1e-8")
     # Adam's first step is lr * sign(g) per weight; a huge eps turns it into lr * g / eps.
@@ -156,6 +163,7 @@ STEPS = (
 EPISODES = ("exploration.decay_episodes=20", "trigger.mode='detect'", "trigger.settle_episodes=7")
 
 
+@pytest.mark.slow
 def test_epsilon_can_count_environment_steps(learn_run):
     _, m = learn_run("vdn", (0,), 60, *STEPS)
     steps = np.concatenate([[0], np.cumsum(m["episode_length"][:, 0])[:-1]])
@@ -164,6 +172,7 @@ def test_epsilon_can_count_environment_steps(learn_run):
     assert steps[-1] > 200  # the floor is reached within the run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("unit", ["episodes", "steps"])
 def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit, learn_run):
     state, m = learn_run("vdn", (0,), 60, *(STEPS if unit == "steps" else EPISODES))
@@ -176,6 +185,7 @@ def test_trigger_arms_a_settle_period_after_epsilon_reaches_its_floor(unit, lear
     assert int(state.trigger.detections[0]) == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("base", ["iql", "vdn", "qmix"])
 def test_a_ca_variant_equals_its_base_until_the_first_firing(base, learn_run):
     """The before-phase figures of docs/stability.md hold for both members of a pair."""

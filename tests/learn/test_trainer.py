@@ -88,6 +88,7 @@ def _qmix_by_hand(params, qs, state):
     return (hidden * w2).sum(-1) + b2
 
 
+@pytest.mark.slow
 def test_qmix_loss_uses_the_target_mixer_on_next_states():
     tr = make_trainer(tiny_config(), "qmix")
     params, target = tr.init(0).params, tr.init(1).params
@@ -123,6 +124,7 @@ def test_epsilon_decays_linearly_and_resets_at_detection(learn_run):
     assert m["malfunctioning"][30, 0].tolist() == [False, False, False, True]
 
 
+@pytest.mark.slow
 def test_keep_total_weight_rescales_the_support_network_after_the_detection():
     cfg = tiny_config("relations.keep_total_weight=true")
     tr = make_trainer(cfg, "ca-vdn")
@@ -173,6 +175,7 @@ def _same(a, b, skip=("loss",)):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, learn_run, ca_vdn_45):
     tr = trainer("ca-vdn")
     whole = ca_vdn_45
@@ -190,6 +193,7 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
     assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
+@pytest.mark.slow
 def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_run, ca_vdn_45):
     """How a run's seeds are sharded (``--workers``) changes no bit of a seed's run, the TD
     loss and the final parameters and optimiser state included: the trainer's sums run in a
@@ -208,6 +212,7 @@ def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_r
         np.testing.assert_array_equal(a, of_eight[:2] if of_eight.ndim else of_eight)
 
 
+@pytest.mark.slow
 def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, trainer):
     """Seed by seed, each stopping at its own episode's end, and as one batch (vmap, until
     every episode has ended), acting gives the same rows, including where the seeds' episodes
@@ -244,6 +249,7 @@ def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, tra
         act_batch(tr, state, jnp.int32(0), "sideways")
 
 
+@pytest.mark.slow
 def test_an_episode_that_acts_itself_equals_the_chunks(learn_run, trainer):
     """``Trainer.episode(state, e)`` acts itself; the chunk passes in its acting (seed by seed
     on a CPU). Both vmapped over the same seeds (an unbatched episode's dots round in another
@@ -261,6 +267,7 @@ def test_an_episode_that_acts_itself_equals_the_chunks(learn_run, trainer):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_vdn_learns_the_paper_world_to_near_the_optimum():
     """No malfunction: greedy team return climbs from the untrained level (about -100 per
     agent) to within 4 of the exact optimum (+24 for the team)."""
@@ -346,6 +353,7 @@ SMALL_TRIGGER = [
 ]
 
 
+@pytest.mark.slow
 def test_a_firing_on_supporters_only_changes_neither_exploration_nor_the_weights():
     """per-agent: red, a supporter of green, drops; the trigger fires, names it, and acts on
     nobody (a false alarm under this rule): epsilon and the network stay as they were."""
@@ -365,6 +373,7 @@ def test_a_firing_on_supporters_only_changes_neither_exploration_nor_the_weights
     assert bool(np.asarray(after.supported)[1])
 
 
+@pytest.mark.slow
 def test_a_confirmed_later_malfunction_is_supported_and_resets_exploration():
     """converged: red's drop fired 1,000 episodes ago (pending) and persists: the trigger
     acts on red. The network supports red and green, and epsilon restarts."""
