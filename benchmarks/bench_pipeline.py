@@ -1,4 +1,4 @@
-"""The whole pipeline's marginal episodes against the learning-compute floor (issue 11).
+"""The whole pipeline's marginal episodes against the learning-compute floor.
 
 The paper's shape scaled down: VDN and CA-VDN, 10 seeds, 2 worker processes, agent_3
 immobile from one fifth of the run, the oracle trigger (so that the shared prefix forks at
@@ -29,7 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
-SINGLE = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
+SINGLE = SINGLE_THREAD_XLA
 
 
 def _floor_worker(seeds: int, episodes: int, network: str) -> None:
@@ -39,7 +41,8 @@ def _floor_worker(seeds: int, episodes: int, network: str) -> None:
     import flax.linen as nn
 
     from bench_trainer import time_floor
-    from coadapt.experiment.config import load_config, make_trainer
+    from coadapt.config.bridge import make_trainer
+    from coadapt.config.load import load_config
     from coadapt.learn import networks
 
     if network == "flax":
@@ -58,8 +61,8 @@ def floor(seeds: int, episodes: int, processes: int, network: str) -> float:
 def pipeline(episodes: int, workers: int, folder: Path) -> float:
     """Wall seconds of ``coadapt.train`` on the scaled paper shape (checkpoints on, so that the
     shared prefix forks)."""
-    from coadapt.experiment.config import load_config
-    from coadapt.experiment.shards import train
+    from coadapt.config.load import load_config
+    from coadapt.experiment.run import train
 
     config = load_config(
         preset="paper",

@@ -16,27 +16,26 @@ import argparse
 import os
 import time
 
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-)
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
+os.environ.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from coadapt.experiment.config import (
-    load_config,  # noqa: E402
-    make_trainer,
-)
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.config.load import load_config  # noqa: E402
+from coadapt.learn.chunk import run_chunk  # noqa: E402
 from coadapt.learn.trainer import Trainer  # noqa: E402
 
 
 def time_trainer(trainer: Trainer, seeds: int, episodes: int) -> float:
     state = trainer.init_batch(list(range(seeds)))
-    state, m = trainer.run_chunk(state, 0, episodes)  # compile + warm-up
+    state, m = run_chunk(trainer, state, 0, episodes)  # compile + warm-up
     jax.block_until_ready(m)
     start = time.perf_counter()
-    state, m = trainer.run_chunk(state, episodes, episodes)
+    state, m = run_chunk(trainer, state, episodes, episodes)
     jax.block_until_ready(m)
     return time.perf_counter() - start
 
@@ -50,18 +49,20 @@ def time_floor(trainer: Trainer, seeds: int, episodes: int) -> float:
             params, opt_state = carry
             k1, k2, k3, k4 = jax.random.split(k, 4)
             batch = {
-                "obs": jax.random.uniform(k1, (s.batch_size, s.obs_dim)),
-                "next_obs": jax.random.uniform(k2, (s.batch_size, s.obs_dim)),
-                "actions": jax.random.randint(k3, (s.batch_size, s.n_agents), 0, 5),
-                "rewards": jax.random.normal(k4, (s.batch_size, s.n_agents)),
-                "terminated": jnp.zeros((s.batch_size,), bool),
+                "obs": jax.random.uniform(k1, (s.learning.batch_size, s.obs_dim)),
+                "next_obs": jax.random.uniform(k2, (s.learning.batch_size, s.obs_dim)),
+                "actions": jax.random.randint(k3, (s.learning.batch_size, s.n_agents), 0, 5),
+                "rewards": jax.random.normal(k4, (s.learning.batch_size, s.n_agents)),
+                "terminated": jnp.zeros((s.learning.batch_size,), bool),
             }
             grads = jax.grad(trainer.td_loss)(params, params, batch, trainer.base_weights)
             upd, opt_state = trainer.optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, upd), opt_state), None
 
         (params, opt_state), _ = jax.lax.scan(
-            one, (params, opt_state), jax.random.split(key, episodes * s.updates)
+            one,
+            (params, opt_state),
+            jax.random.split(key, episodes * s.learning.updates_per_episode),
         )
         return params, opt_state
 

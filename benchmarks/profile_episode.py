@@ -1,4 +1,4 @@
-"""Where one episode of the trainer spends its time (issue 11): each part timed alone.
+"""Where one episode of the trainer spends its time: each part timed alone.
 
 At the paper's shape (10 seeds x 4 agents, 2x128 MLPs, batch 32, m = 10 updates per episode),
 single-threaded XLA, each part jitted as a ``vmap`` over seeds of a ``lax.scan`` over distinct
@@ -35,19 +35,20 @@ import os
 import time
 from pathlib import Path
 
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-)
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
+os.environ.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from coadapt.experiment.checkpoints import read_meta, restore_state  # noqa: E402
-from coadapt.experiment.config import load_config, make_trainer  # noqa: E402
-from coadapt.experiment.provenance import read_run_config  # noqa: E402
-from coadapt.learn.chunk import act_batch  # noqa: E402
+from coadapt.config.bridge import make_trainer  # noqa: E402
+from coadapt.config.load import load_config  # noqa: E402
+from coadapt.learn.chunk import act_batch, run_chunk  # noqa: E402
 from coadapt.learn.replay import replay_sample  # noqa: E402
+from coadapt.store.checkpoints import read_meta, restore_state  # noqa: E402
+from coadapt.store.provenance import read_run_config  # noqa: E402
 
 
 def _timed(fn, *args) -> float:
@@ -83,7 +84,7 @@ def profile(
     s = trainer.spec
     key = jax.random.PRNGKey(0)
     k1, k2, k3, k4 = jax.random.split(key, 4)
-    shape = (seeds, reps, s.batch_size)
+    shape = (seeds, reps, s.learning.batch_size)
     batches = {
         "obs": jax.random.uniform(k1, (*shape, s.obs_dim)),
         "next_obs": jax.random.uniform(k2, (*shape, s.obs_dim)),
@@ -117,7 +118,7 @@ def profile(
 
     def per_update(name, step, carry):
         t = _timed(scan_seed(step), carry, batches)
-        out[name] = t / reps * s.updates
+        out[name] = t / reps * s.learning.updates_per_episode
 
     per_update(
         "online forward",
@@ -155,13 +156,13 @@ def profile(
 
     def sample_scan(replay, keys):
         def one(acc, k):
-            b = replay_sample(replay, k, s.batch_size)
+            b = replay_sample(replay, k, s.learning.batch_size)
             return acc + b["obs"].sum() + b["rewards"].sum(), None
 
         return jax.lax.scan(one, 0.0, keys)[0]
 
     t = _timed(jax.jit(jax.vmap(sample_scan)), replay, keys)
-    out["replay sample"] = t / reps * s.updates
+    out["replay sample"] = t / reps * s.learning.updates_per_episode
 
     def act_scan(batch_state, order):
         def one(acc, e):
@@ -180,10 +181,10 @@ def profile(
         f"the {seeds} seeds' {float(lengths.max(axis=-1).mean()):.1f} (of {s.max_steps})"
     )
 
-    state, m = trainer.run_chunk(state, first, reps)
+    state, m = run_chunk(trainer, state, first, reps)
     jax.block_until_ready(m)
     start = time.perf_counter()
-    state, m = trainer.run_chunk(state, first + reps, reps)
+    state, m = run_chunk(trainer, state, first + reps, reps)
     jax.block_until_ready(m)
     out["episode (trainer)"] = (time.perf_counter() - start) / reps
     return out

@@ -25,9 +25,9 @@ import json
 import os
 from pathlib import Path
 
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-)
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA
+
+os.environ.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -36,8 +36,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from stability import before_phase_config  # noqa: E402  (this folder's, as a script)
 
+from coadapt.config.bridge import make_trainer  # noqa: E402
 from coadapt.env import core  # noqa: E402
-from coadapt.experiment.config import make_trainer  # noqa: E402
+from coadapt.learn.chunk import run_chunk  # noqa: E402
 from coadapt.learn.trainer import Trainer  # noqa: E402
 
 OPTIMAL_START = -16.0 + 0.99 * 40.0  # two steps: every agent pays 4, then all four consume
@@ -55,7 +56,7 @@ def greedy_value(tr: Trainer, params, state: core.EnvState, horizon: int):
         obs = core.observe(st, p)
         a = jnp.argmax(tr.networks.apply(params["agents"], obs), -1).astype(jnp.int32)
         _, st2, r, term, _, _ = core.step(jax.random.PRNGKey(0), st, a, p)
-        ret = ret + jnp.where(done, 0.0, (tr.spec.gamma**t) * r.sum())
+        ret = ret + jnp.where(done, 0.0, (tr.spec.learning.gamma**t) * r.sum())
         st2 = jax.tree_util.tree_map(lambda x, y: jnp.where(done, x, y), st, st2)
         return (st2, done | term, ret), None
 
@@ -92,7 +93,7 @@ def adam_scale(tr: Trainer, opt_state) -> tuple[float, float]:
     mu = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(adam.mu)])
     nu = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(adam.nu)])
     mu_hat, nu_hat = mu / (1 - b1**count), nu / (1 - b2**count)
-    step = tr.spec.lr * mu_hat / (np.sqrt(nu_hat) + tr.spec.adam_eps)
+    step = tr.spec.learning.lr * mu_hat / (np.sqrt(nu_hat) + tr.spec.learning.adam_eps)
     return float(np.median(np.sqrt(nu_hat))), float(np.sqrt(np.mean(step**2)))
 
 
@@ -141,7 +142,7 @@ def run_variant(name: str, overrides: list[str], args) -> dict:
     snaps, tests = [], []
     key = jax.random.PRNGKey(12345)
     for start in range(0, args.episodes, args.every):
-        state, m = tr.run_chunk(state, start, args.every)
+        state, m = run_chunk(tr, state, start, args.every)
         t = np.asarray(m["test_reward"])
         tests.append(t[~np.isnan(t[:, 0, 0])].sum(-1))
         snaps.append(

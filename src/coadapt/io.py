@@ -19,6 +19,8 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
+from coadapt.errors import UserError
+
 if TYPE_CHECKING:
     import pandas as pd
 
@@ -33,7 +35,7 @@ _UMASK = _current_umask()
 
 #: :func:`atomic_write`'s temp files: ``.<target's name>.<mkstemp's 8 characters>.tmp``.
 TEMP_FILE = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]{8}\.tmp$")
-#: The lock file of a run or sweep folder (``experiment.manifest.RunLock`` holds it).
+#: The lock file of a run or sweep folder (``store.manifest.RunLock`` holds it).
 LOCK_FILE = ".coadapt.lock"
 
 
@@ -152,14 +154,12 @@ def write_parquet(path: str | os.PathLike[str], frame: pd.DataFrame) -> Path:
 
 def write_gif(frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: int = 3) -> Path:
     """``frames`` (RGB uint8 arrays) as a looping animated GIF at ``path``, atomically."""
-    from PIL import Image
-
-    from coadapt.errors import CoadaptError
+    from PIL import Image  # here: a worker writes no GIF, so it never loads Pillow
 
     if len(frames) == 0:
-        raise CoadaptError("write_gif needs at least one frame; render some states first")
+        raise UserError("write_gif needs at least one frame; render some states first")
     if fps <= 0:
-        raise CoadaptError(f"fps must be a positive number of frames per second, got {fps}")
+        raise UserError(f"fps must be a positive number of frames per second, got {fps}")
     images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
     return atomic_write(
         path,

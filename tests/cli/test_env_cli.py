@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from coadapt import cli
-from coadapt.env import core, solver_instance
+from coadapt.env import core
 from coadapt.relations import parse_relations
+from coadapt.solver import instance as solver_instance
 from tests.helpers import assert_refused
 
 TINY = "0.*/*.1"  # a 2x3 grid, rows separated by '/'
@@ -54,6 +55,7 @@ def test_solve_json_schema_on_the_paper_layout(
     assert all(len(joint) == 4 and all(0 <= a <= 4 for a in joint) for joint in data["plan"])
 
 
+@pytest.mark.slow
 def test_solve_json_plan_replays_to_its_returns(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -95,6 +97,7 @@ def test_solve_weights_change_the_objective(
     assert objective(supported) > objective(plain)
 
 
+@pytest.mark.slow
 def test_solve_prints_frames_and_returns(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -122,11 +125,12 @@ def big_layout(size: int = 50) -> str:
     return "/".join("".join(row) for row in rows)
 
 
+@pytest.mark.slow
 def test_solve_refuses_within_its_time_budget(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The issue's case, shortened: a 50x50 grid with four agents and a 3 s budget."""
-    from tests.env.test_solver import TIME_SLACK, warm_up
+    from tests.solver.test_solver import TIME_SLACK, warm_up
 
     layout = big_layout()
     warm_up(core.make_params(layout.replace("/", "\n")))  # building and compiling, not timed
@@ -172,6 +176,7 @@ def test_show_prints_the_layout(
     assert out.startswith("*..*\n.01.\n.23.\n*..*\nstep 0/25")
 
 
+@pytest.mark.slow
 def test_demo_runs_on_a_small_layout(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -218,6 +223,7 @@ def test_bad_input_is_one_line_and_status_2(
     assert message in lines[0]
 
 
+@pytest.mark.slow
 def test_bad_input_through_the_real_entry_point() -> None:
     result = subprocess.run(
         [sys.executable, "-m", "coadapt", "env", "solve", "-m", "agent_3:erratic:0.5"],

@@ -1,4 +1,4 @@
-"""Hostile input and faults thrown at the CLI (issue 9): one line and exit 2 for every bad
+"""Hostile input and faults thrown at the CLI: one line and exit 2 for every bad
 input, nothing written by a refused run, nothing of the user's deleted, no hang.
 
 The refusals run in-process through the CLI's own ``main()``; one test runs a few of them as
@@ -34,12 +34,22 @@ import pytest
 
 import coadapt
 from coadapt.cli import main
-from coadapt.errors import CoadaptError, ConfigError, NonFiniteError, SolverBudgetError
-from coadapt.experiment import manifest, optimum
-from coadapt.experiment.checkpoints import load_checkpoint
-from coadapt.experiment.config import load_config, preset_text
-from coadapt.experiment.shards import check_finite
+from coadapt.config.load import load_config, preset_text
+from coadapt.errors import (
+    CoadaptError,
+    ConfigError,
+    NonFiniteError,
+    RunError,
+    RunFolderError,
+    ShardFailed,
+    SolverBudgetError,
+    UserError,
+)
+from coadapt.evaluation import optimum
 from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
+from coadapt.runtime.worker import check_finite
+from coadapt.store import manifest
+from coadapt.store.checkpoints import load_checkpoint
 from tests.helpers import assert_optimum_unknown, assert_refused, ended_within, run_main
 
 #: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10 (one compile).
@@ -123,6 +133,16 @@ def test_python_api_raises_coadapt_errors() -> None:
     assert issubclass(ConfigError, CoadaptError)
 
 
+def test_the_error_types_say_who_is_at_fault() -> None:
+    """The user's errors (exit 2) and the run's (exit 1) are two branches of CoadaptError."""
+    for user in (ConfigError, RunFolderError, SolverBudgetError):
+        assert issubclass(user, UserError) and not issubclass(user, RunError), user
+    for run in (ShardFailed, NonFiniteError):
+        assert issubclass(run, RunError) and not issubclass(run, UserError), run
+    assert issubclass(UserError, CoadaptError) and issubclass(RunError, CoadaptError)
+    assert not issubclass(RunError, ValueError)  # a failed run is not a bad value
+
+
 # ----- files: every OSError and UnicodeError is one line -------------------------------------
 def test_file_system_errors_are_one_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
@@ -162,6 +182,7 @@ def test_file_system_errors_are_one_line(
     ]
 
 
+@pytest.mark.slow
 def test_refusals_through_the_real_entry_point(cli_env: dict, tmp_path: Path) -> None:
     """``python -m coadapt`` itself: exit status 2, one line, no traceback, nothing written,
     for one case of each class (the processes run side by side)."""
@@ -285,6 +306,7 @@ def test_the_numerical_guard_names_algorithm_seed_and_episode() -> None:
 HUGE_LR = ["learning.lr=1e30", "learning.updates_per_episode=1", "run.chunk_episodes=1"]
 
 
+@pytest.mark.slow
 def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpoint(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -293,7 +315,7 @@ def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpo
     code, _, err = run_main(
         monkeypatch, capsys, "train", *SMALL_ARGS, *extra, "--out", out, "--workers", "1"
     )
-    assert code == 2 and "Traceback" not in err, err
+    assert code == 1 and "Traceback" not in err, err  # the run's error, not the user's
     last = err.strip().splitlines()[-1]
     assert re.fullmatch(
         r"coadapt: error: vdn seed [01]: the TD loss became non-finite \(NaN or inf\) at episode "
@@ -306,8 +328,10 @@ def test_a_non_finite_loss_stops_training_in_one_line_and_keeps_the_last_checkpo
     assert not (out / "table.csv").exists() and not (out / "report.html").exists()
 
 
+@pytest.mark.slow
 def test_the_solver_budget_marks_the_optimum_unknown(monkeypatch: pytest.MonkeyPatch) -> None:
-    from coadapt.env import core, solver
+    from coadapt import solver
+    from coadapt.env import core
 
     params = core.make_params("paper", 25, None, 10.0, 1.0)
     with pytest.raises(SolverBudgetError, match="max_states=10"):
@@ -453,7 +477,7 @@ def test_every_worker_killed_is_retried_then_a_killed_worker_fails_in_one_line(
     fault_run: FaultRun,
 ) -> None:
     err = fault_run.stderr
-    assert fault_run.returncode == 2, err[-3000:]
+    assert fault_run.returncode == 1, err[-3000:]  # the run's error, not the user's
     assert "was killed (SIGKILL" in err and "retrying the unfinished shards (1 of 1)" in err
     last = err.strip().splitlines()[-1]
     assert last.startswith("coadapt: error: shard vdn/seeds-") and "--resume" in last

@@ -25,10 +25,10 @@ import pytest
 import scipy.stats
 from PIL import Image, ImageSequence
 
-from coadapt.experiment import checkpoints
-from coadapt.experiment.config import load_config
-from coadapt.experiment.metrics import COLUMNS
+from coadapt.config.load import load_config
 from coadapt.report.tables import TABLE_COLUMNS
+from coadapt.store import checkpoints
+from coadapt.store.metrics import COLUMNS
 from tests.helpers import assert_refused, coadapt, run_main
 
 LABELS = ["blue", "red", "orange", "green"]
@@ -430,6 +430,7 @@ def test_bad_input_is_refused_in_one_line(
     assert not (tmp_path / "run" / "config.toml").exists()
 
 
+@pytest.mark.slow
 def test_a_refusal_from_the_console_script_has_no_traceback(cli_env: dict, tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("not a run")
     # The installed entry point ([project.scripts]), not ``python -m coadapt``.

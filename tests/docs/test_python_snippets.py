@@ -51,3 +51,12 @@ def test_every_python_snippet_parses_and_trains_only_under_a_main_guard() -> Non
     assert ("README.md", 0) in blocks  # the README's API example is found
     for where, code in blocks.items():
         assert unguarded_training_calls(code) == [], where
+
+
+def test_the_readmes_quick_start_runs() -> None:
+    """Its env lines run as written (its guarded training is `coadapt.train`, tested elsewhere)."""
+    namespace: dict = {"__name__": "readme"}  # not "__main__": the guard skips the training
+    exec(compile(python_blocks(ROOT / "README.md")[0], "README.md", "exec"), namespace)
+    assert namespace["rewards"].shape == (4,)
+    assert not bool(namespace["terminated"]) and not bool(namespace["truncated"])
+    assert callable(namespace["coadapt"].load_config) and callable(namespace["coadapt"].train)

@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from coadapt.experiment.manifest import clear_run, foreign_file, read_manifest
-from coadapt.experiment.tracking import ShardTracker, chunk_points
+from coadapt.runtime.tracking import ShardTracker, chunk_points
+from coadapt.store.manifest import clear_run, foreign_file, read_manifest
 from tests.helpers import assert_refused, coadapt, run_main
 
 
@@ -219,8 +219,8 @@ def test_tensorboard_reads_the_points_while_the_run_is_in_progress(tmp_path: Pat
 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from coadapt.experiment.config import load_config
-    from coadapt.experiment.shards import run_shard
+    from coadapt.config.load import load_config
+    from coadapt.runtime.worker import run_shard
 
     config = load_config(preset="tiny", overrides=["run.loggers=['tensorboard']"])
     checkpoint = tmp_path / "run" / "checkpoints" / "vdn" / "seeds-0-1.npz"

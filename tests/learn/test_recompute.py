@@ -11,9 +11,11 @@ what is checked.
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
+from coadapt.config.bridge import make_trainer
 from coadapt.env import core
-from coadapt.experiment.config import make_trainer
+from coadapt.learn.chunk import run_chunk
 from coadapt.learn.replay import replay_add
 
 from .configs import tiny_config
@@ -38,6 +40,7 @@ def numpy_q(agent_params, obs):
     return np.stack(out)
 
 
+@pytest.mark.slow
 def test_agent_networks_are_the_mlps_the_config_names():
     tr = make_trainer(tiny_config("network.hidden=[32, 16, 8]"), "vdn")
     params = tr.init(3).params["agents"]
@@ -57,6 +60,7 @@ def test_agent_networks_are_the_mlps_the_config_names():
     assert not np.allclose(q[0], q[1])
 
 
+@pytest.mark.slow
 def test_greedy_test_equals_a_host_replay_of_the_greedy_policy(trainer, learn_run):
     tr = trainer("vdn")
     state, _ = learn_run("vdn", (0,), 45)  # some learning, so Q is not flat
@@ -75,6 +79,7 @@ def test_greedy_test_equals_a_host_replay_of_the_greedy_policy(trainer, learn_ru
     np.testing.assert_allclose(np.asarray(returns), total, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_rollout_records_what_the_environment_did_and_the_replay_keeps_it_in_order():
     tr = make_trainer(tiny_config("env.max_steps=25"), "vdn")
     params = tr.init(0).params
@@ -150,6 +155,7 @@ def numpy_vdn_loss_and_grads(agent_params, target_params, batch, weights, gamma)
     return loss, grads
 
 
+@pytest.mark.slow
 def test_one_training_episode_equals_a_float64_recomputation(trainer):
     """Algorithm 1, one episode: the rollout's valid steps appended to the ring replay, ``m``
     Adam steps on uniform draws of ``b`` transitions with the gradient of eq. 1, and the hard
@@ -157,12 +163,12 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
     tr = trainer("vdn")
     s = tr.spec
     episode = 24  # before tiny_config's malfunction; (24 + 1) % k == 0: a target copy follows
-    batch_state, _ = tr.run_chunk(tr.init_batch([0]), 0, episode)
+    batch_state, _ = run_chunk(tr, tr.init_batch([0]), 0, episode)
     # A copy first: the chunk program takes over (donates) the state it is given.
     before = jax.tree_util.tree_map(lambda x: jnp.array(x[0]), batch_state)
-    after_batch, metrics = tr.run_chunk(batch_state, episode, 1)
+    after_batch, metrics = run_chunk(tr, batch_state, episode, 1)
     after = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), after_batch)
-    assert (episode + 1) % s.target_every == 0
+    assert (episode + 1) % s.learning.target_update_every == 0
 
     k_roll, k_update, _ = jax.random.split(jax.random.fold_in(before.key, episode), 3)
     eps = float(np.asarray(metrics["epsilon"])[0, 0])
@@ -173,13 +179,13 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
         f: np.array(getattr(before.replay, f))
         for f in ("obs", "actions", "rewards", "next_obs", "terminated")
     }
-    slots = (int(before.replay.ptr) + np.arange(int(valid.sum()))) % s.buffer_size
+    slots = (int(before.replay.ptr) + np.arange(int(valid.sum()))) % s.learning.buffer_size
     for f in replay:
         replay[f][slots] = np.asarray(trans[f])[valid]
         np.testing.assert_array_equal(getattr(after.replay, f), replay[f])
-    assert int(after.replay.ptr) == (int(before.replay.ptr) + valid.sum()) % s.buffer_size
+    assert int(after.replay.ptr) == (int(before.replay.ptr) + valid.sum()) % s.learning.buffer_size
     filled = int(after.replay.size)
-    assert filled == s.buffer_size  # the ring has wrapped: every slot can be drawn
+    assert filled == s.learning.buffer_size  # the ring has wrapped: every slot can be drawn
 
     params = {
         k: {p: np.asarray(v, np.float64) for p, v in d.items()}
@@ -190,10 +196,12 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
     nu = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), adam.nu["agents"]["params"])
     count, losses = int(adam.count), []
     target = before.target_params["agents"]
-    for key in jax.random.split(k_update, s.updates):
-        index = np.asarray(jax.random.randint(key, (s.batch_size,), 0, filled))
+    for key in jax.random.split(k_update, s.learning.updates_per_episode):
+        index = np.asarray(jax.random.randint(key, (s.learning.batch_size,), 0, filled))
         batch = {f: v[index] for f, v in replay.items()}
-        loss, grads = numpy_vdn_loss_and_grads(params, target, batch, before.weights, s.gamma)
+        loss, grads = numpy_vdn_loss_and_grads(
+            params, target, batch, before.weights, s.learning.gamma
+        )
         losses.append(loss)
         count += 1
         for name in params:
@@ -202,9 +210,9 @@ def test_one_training_episode_equals_a_float64_recomputation(trainer):
                 mu[name][p] = 0.9 * mu[name][p] + 0.1 * g
                 nu[name][p] = 0.999 * nu[name][p] + 0.001 * g**2
                 step = (mu[name][p] / (1 - 0.9**count)) / (
-                    np.sqrt(nu[name][p] / (1 - 0.999**count)) + s.adam_eps
+                    np.sqrt(nu[name][p] / (1 - 0.999**count)) + s.learning.adam_eps
                 )
-                params[name][p] = params[name][p] - s.lr * step
+                params[name][p] = params[name][p] - s.learning.lr * step
     np.testing.assert_allclose(float(np.asarray(metrics["loss"])[0, 0]), np.mean(losses), rtol=1e-4)
     trained = after.params["agents"]["params"]
     moved = 0.0

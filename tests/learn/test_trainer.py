@@ -5,7 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coadapt.experiment.config import load_config, make_trainer
+from coadapt.config.bridge import make_trainer
+from coadapt.config.load import load_config
+from coadapt.learn.chunk import run_chunk
 from coadapt.relations import RelationalNetwork
 
 from .configs import tiny_config
@@ -86,6 +88,7 @@ def _qmix_by_hand(params, qs, state):
     return (hidden * w2).sum(-1) + b2
 
 
+@pytest.mark.slow
 def test_qmix_loss_uses_the_target_mixer_on_next_states():
     tr = make_trainer(tiny_config(), "qmix")
     params, target = tr.init(0).params, tr.init(1).params
@@ -121,10 +124,11 @@ def test_epsilon_decays_linearly_and_resets_at_detection(learn_run):
     assert m["malfunctioning"][30, 0].tolist() == [False, False, False, True]
 
 
+@pytest.mark.slow
 def test_keep_total_weight_rescales_the_support_network_after_the_detection():
     cfg = tiny_config("relations.keep_total_weight=true")
     tr = make_trainer(cfg, "ca-vdn")
-    _, m = tr.run_chunk(tr.init_batch([0]), 0, 35)
+    _, m = run_chunk(tr, tr.init_batch([0]), 0, 35)
     w = np.asarray(m["relation_weights"])[:, 0]
     np.testing.assert_array_equal(w[30], np.eye(4))  # untouched before the detection
     fig_1c = np.asarray(RelationalNetwork.support(4, ["agent_3"]).weights)
@@ -148,12 +152,12 @@ def test_target_network_syncs_every_k_episodes(trainer):
     start = leaf(tr.init_batch([0]).target_params)
     state = tr.init_batch([0])
     for episode in range(4):  # chunks of one episode: one compile
-        state, _ = tr.run_chunk(state, episode, 1)
+        state, _ = run_chunk(tr, state, episode, 1)
     np.testing.assert_array_equal(leaf(state.target_params), start)  # not yet
     assert not np.array_equal(leaf(state.params), start)  # but learning happened
-    state, _ = tr.run_chunk(state, 4, 1)  # episode 4 ends: (4 + 1) % 5 == 0
+    state, _ = run_chunk(tr, state, 4, 1)  # episode 4 ends: (4 + 1) % 5 == 0
     np.testing.assert_array_equal(leaf(state.target_params), leaf(state.params))
-    state, _ = tr.run_chunk(state, 5, 1)
+    state, _ = run_chunk(tr, state, 5, 1)
     assert not np.array_equal(leaf(state.target_params), leaf(state.params))
 
 
@@ -171,12 +175,13 @@ def _same(a, b, skip=("loss",)):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, learn_run, ca_vdn_45):
     tr = trainer("ca-vdn")
     whole = ca_vdn_45
     state, parts = tr.init_batch([0, 1]), []
     for start in (0, 15, 30):  # three chunks of one length: one compile
-        state, part = tr.run_chunk(state, start, 15)
+        state, part = run_chunk(tr, state, start, 15)
         parts.append(part)
     chunked = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in whole}
     _same(whole, chunked, skip=())
@@ -188,6 +193,7 @@ def test_same_seed_is_identical_with_or_without_chunking_or_batching(trainer, le
     assert not np.array_equal(whole["train_reward"][:, 0], whole["train_reward"][:, 1])
 
 
+@pytest.mark.slow
 def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_run, ca_vdn_45):
     """How a run's seeds are sharded (``--workers``) changes no bit of a seed's run, the TD
     loss and the final parameters and optimiser state included: the trainer's sums run in a
@@ -206,6 +212,7 @@ def test_a_seed_trains_to_the_same_bits_in_a_batch_of_two_or_eight_seeds(learn_r
         np.testing.assert_array_equal(a, of_eight[:2] if of_eight.ndim else of_eight)
 
 
+@pytest.mark.slow
 def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, trainer):
     """Seed by seed, each stopping at its own episode's end, and as one batch (vmap, until
     every episode has ended), acting gives the same rows, including where the seeds' episodes
@@ -242,6 +249,7 @@ def test_seeds_acting_one_after_another_equal_acting_as_one_batch(learn_run, tra
         act_batch(tr, state, jnp.int32(0), "sideways")
 
 
+@pytest.mark.slow
 def test_an_episode_that_acts_itself_equals_the_chunks(learn_run, trainer):
     """``Trainer.episode(state, e)`` acts itself; the chunk passes in its acting (seed by seed
     on a CPU). Both vmapped over the same seeds (an unbatched episode's dots round in another
@@ -249,7 +257,7 @@ def test_an_episode_that_acts_itself_equals_the_chunks(learn_run, trainer):
     tr = trainer("ca-vdn")
     state, _ = learn_run("ca-vdn", (0, 1), 45)
     alone_state, alone = jax.jit(jax.vmap(tr.episode, in_axes=(0, None)))(state, jnp.int32(45))
-    chunk_state, chunk = tr.run_chunk(jax.tree_util.tree_map(jnp.copy, state), 45, 1)
+    chunk_state, chunk = run_chunk(tr, jax.tree_util.tree_map(jnp.copy, state), 45, 1)
     for key, value in alone.items():
         np.testing.assert_array_equal(np.asarray(value), np.asarray(chunk[key])[0], key)
     leaves = zip(
@@ -259,6 +267,7 @@ def test_an_episode_that_acts_itself_equals_the_chunks(learn_run, trainer):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_vdn_learns_the_paper_world_to_near_the_optimum():
     """No malfunction: greedy team return climbs from the untrained level (about -100 per
     agent) to within 4 of the exact optimum (+24 for the team)."""
@@ -277,7 +286,7 @@ def test_vdn_learns_the_paper_world_to_near_the_optimum():
         ],
     )
     tr = make_trainer(cfg, "vdn")
-    _, m = tr.run_chunk(tr.init_batch([0, 1]), 0, 250)
+    _, m = run_chunk(tr, tr.init_batch([0, 1]), 0, 250)
     team = np.asarray(m["test_reward"]).sum(-1)[::10]  # (tests, seeds)
     assert np.all(team[0] < -100)
     assert np.all(team[10:].max(axis=0) >= 24 - 4)
@@ -291,13 +300,13 @@ def test_one_compiled_program_serves_every_chunk_length_schedule_and_both_algori
     others = [make_trainer(tiny_config(), "ca-vdn"), make_trainer(tiny_config(moved), "vdn")]
     program = chunk_program(vdn.spec, vdn.chunk_length)
     assert all(chunk_program(t.spec, t.chunk_length) is program for t in others)
-    state, a = vdn.run_chunk(vdn.init_batch([0, 1]), 0, 7)
+    state, a = run_chunk(vdn, vdn.init_batch([0, 1]), 0, 7)
     # The program is shared by the whole session; count only what this test adds to it.
     compiled = program._cache_size()
-    state, b = vdn.run_chunk(state, 7, 30)  # longer than the compiled 25 episodes: two calls
+    state, b = run_chunk(vdn, state, 7, 30)  # longer than the compiled 25 episodes: two calls
     assert a["train_reward"].shape[:2] == (7, 2) and b["train_reward"].shape[:2] == (30, 2)
     for other in others:
-        other.run_chunk(other.init_batch([0, 1]), 0, 3)
+        run_chunk(other, other.init_batch([0, 1]), 0, 3)
     assert program._cache_size() == compiled
 
 
@@ -344,6 +353,7 @@ SMALL_TRIGGER = [
 ]
 
 
+@pytest.mark.slow
 def test_a_firing_on_supporters_only_changes_neither_exploration_nor_the_weights():
     """per-agent: red, a supporter of green, drops; the trigger fires, names it, and acts on
     nobody (a false alarm under this rule): epsilon and the network stay as they were."""
@@ -363,6 +373,7 @@ def test_a_firing_on_supporters_only_changes_neither_exploration_nor_the_weights
     assert bool(np.asarray(after.supported)[1])
 
 
+@pytest.mark.slow
 def test_a_confirmed_later_malfunction_is_supported_and_resets_exploration():
     """converged: red's drop fired 1,000 episodes ago (pending) and persists: the trigger
     acts on red. The network supports red and green, and epsilon restarts."""

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from coadapt.experiment import analysis
-from coadapt.experiment.config import load_config
-from coadapt.experiment.metrics import algorithm_frame
+from coadapt.config.load import load_config
+from coadapt.evaluation import run_analysis as analysis
 from coadapt.report import claims, tables
+from coadapt.store.metrics import algorithm_frame
 
 EPISODES, SPLIT = 400, 200
 OPTIMUM = {"before": dict.fromkeys(("blue", "red", "orange", "green"), 6.0),

@@ -1,10 +1,13 @@
-"""``coadapt cache info|clear``: JAX's persistent compilation cache (see ``experiment.jax_cache``)."""
+"""``coadapt cache info|clear``: JAX's persistent compilation cache (see ``experiment.jax_cache``).
+
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
+"""
 
 from __future__ import annotations
 
 import typer
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 cache_app = typer.Typer(
     help="The compiled-program cache that lets a repeated run skip its compiles.",
@@ -15,7 +18,7 @@ cache_app = typer.Typer(
 @cache_app.command("info")
 def info() -> None:
     """Where the cache is, and how many compiled programs it holds."""
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     folder = jax_cache.cache_dir()
     if folder is None:
@@ -37,7 +40,7 @@ def info() -> None:
 @cache_app.command("clear")
 def clear() -> None:
     """Remove every compiled program from the cache (the next run compiles again)."""
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     folder = jax_cache.cache_dir()
     if folder is None:
@@ -47,14 +50,14 @@ def clear() -> None:
         typer.echo(f"compile cache: {folder} does not exist yet; nothing to clear")
         return
     if not folder.is_dir():
-        raise CoadaptError(f"nothing to clear: {_unusable(folder)}")
+        raise UserError(f"nothing to clear: {_unusable(folder)}")
     removed = jax_cache.clear(folder)
     typer.echo(f"compile cache: removed {removed} compiled programs from {folder}")
 
 
 def _unusable(folder: object) -> str:
     # JAX could not make it (a path below a file, no permission): runs go without.
-    from coadapt.experiment import jax_cache
+    from coadapt.runtime import jax_cache
 
     return (
         f"{folder} is not a folder this process can use, so runs compile every time; set "

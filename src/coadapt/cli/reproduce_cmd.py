@@ -3,6 +3,7 @@
 ``reproduce`` runs VDN and CA-VDN under the paper's protocol (a shipped preset) into a run
 folder (see :mod:`coadapt.experiment.run`); ``evaluate`` and ``render`` replay the greedy
 policies of a run folder's checkpoints.
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
 """
 
 from __future__ import annotations
@@ -23,22 +24,23 @@ from coadapt.cli.engine_options import (
     Loggers,
     MaxRetries,
     Retries,
+    RunOptions,
     with_loggers,
 )
 from coadapt.cli.paths import checked_path
-from coadapt.errors import CoadaptError
-from coadapt.experiment.defaults import EVALUATION_EPISODES, GIF_FPS
+from coadapt.defaults import EVALUATION_EPISODES, GIF_FPS
+from coadapt.errors import CoadaptError, UserError
 
 if TYPE_CHECKING:
     import pandas as pd
     from rich.console import Console
 
-    from coadapt.experiment.config import ExperimentConfig
+    from coadapt.config.model import ExperimentConfig
 
 
 def _positive(value: int | None, option: str, least: int = 1) -> None:
     if value is not None and value < least:
-        raise CoadaptError(f"{option} must be at least {least}, got {value}")
+        raise UserError(f"{option} must be at least {least}, got {value}")
 
 
 def preset_config(
@@ -49,7 +51,8 @@ def preset_config(
     malfunction_at: int | None = None,
 ) -> ExperimentConfig:
     """A shipped preset with reproduce's overrides; the malfunction must fall inside training."""
-    from coadapt.experiment.config import preset_text, validate
+    from coadapt.config.load import preset_text
+    from coadapt.config.model import validate
 
     _positive(seeds, "--seeds")
     _positive(episodes, "--episodes")
@@ -61,7 +64,7 @@ def preset_config(
         data["episodes"] = episodes
     if malfunction_at is not None:
         if not data.get("malfunctions"):
-            raise CoadaptError(
+            raise UserError(
                 f"preset {preset!r} schedules no malfunction to move; drop --malfunction-at"
             )
         for spec in data["malfunctions"]:
@@ -71,7 +74,7 @@ def preset_config(
         return validate(data)
     except CoadaptError as exc:
         if malfunction_at is not None and ".episode:" in str(exc):
-            raise CoadaptError(f"--malfunction-at {malfunction_at}: {exc}") from None
+            raise UserError(f"--malfunction-at {malfunction_at}: {exc}") from None
         raise
 
 
@@ -119,42 +122,25 @@ def print_summary(out: Path, console: Console | None = None) -> None:
     )
 
 
-def run_and_report(
-    config: ExperimentConfig,
-    out: Path,
-    *,
-    resume: bool,
-    force: bool,
-    workers: int | None,
-    engine: str = "local",
-    address: str | None = None,
-    gpus_per_shard: float = 0.0,
-    max_retries: int = MAX_RETRIES,
-    connect_timeout: float = CONNECT_TIMEOUT,
-    retries: int = 0,
-) -> None:
-    """Run ``config`` into ``out`` on the engine named (default: local processes), then print
-    the summary."""
-    from coadapt.experiment.engines import check_engine_options, make_engine
+def run_and_report(config: ExperimentConfig, out: Path, options: RunOptions) -> None:
+    """Run ``config`` into ``out`` as ``options`` say (default engine: local processes), then
+    print the summary."""
     from coadapt.experiment.run import run_experiment
+    from coadapt.runtime.engines import check_engine_options
 
-    _positive(workers, "--workers")
-    _positive(retries, "--retries", 0)
     runner = None
-    if engine == "local" and address is None:
-        # run_experiment builds this engine itself (in the driver's process for one shard).
-        check_engine_options(gpus_per_shard, max_retries, connect_timeout)
-    if engine != "local" or address is not None or gpus_per_shard != 0:
-        runner = make_engine(
-            engine,
-            workers=workers,
-            address=address,
-            num_gpus=gpus_per_shard,
-            max_retries=max_retries,
-            connect_timeout=connect_timeout,
-        )
+    if options.named_engine:
+        runner = options.make_engine()
+    else:  # run_experiment builds the local engine itself; its options are checked here
+        check_engine_options(options.gpus_per_shard, options.max_retries, options.connect_timeout)
     run_experiment(
-        config, out, resume=resume, force=force, workers=workers, engine=runner, retries=retries
+        config,
+        out,
+        resume=options.resume,
+        force=options.force,
+        workers=options.workers,
+        engine=runner,
+        retries=options.retries,
     )
     print_summary(out)
 
@@ -195,11 +181,12 @@ def reproduce(
     config = preset_config(preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at)
     config = with_loggers(config, logger)
     target = out if out is not None else Path("runs") / preset
-    run_and_report(
-        config, target, resume=resume, force=force, workers=workers, engine=engine,
-        address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
+    options = RunOptions(
+        resume=resume, force=force, workers=workers, engine=engine, address=address,
+        gpus_per_shard=gpus_per_shard, max_retries=max_retries,
         connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
+    run_and_report(config, target, options)
 
 
 def evaluate(
@@ -225,7 +212,7 @@ def evaluate(
     """
     import pandas as pd
 
-    from coadapt.experiment.evaluate import evaluate_run
+    from coadapt.evaluation.evaluate import evaluate_run
     from coadapt.report.format import format_interval
     from coadapt.report.names import agent_name, algorithm_name
 
@@ -287,8 +274,8 @@ def render(
     fps: Annotated[int, typer.Option(help="Frames per second.")] = GIF_FPS,
 ) -> None:
     """Write an animated GIF of one greedy episode of a trained policy."""
-    from coadapt.experiment.evaluate import render_episode
-    from coadapt.experiment.provenance import read_run_config
+    from coadapt.evaluation.evaluate import render_episode
+    from coadapt.store.provenance import read_run_config
 
     config = read_run_config(run_dir)
     chosen = seed if seed is not None else config.seed_list[0]

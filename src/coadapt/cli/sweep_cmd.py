@@ -1,4 +1,7 @@
-"""``coadapt sweep FILE`` (a grid of experiments, local or on Ray) and ``coadapt report DIR``."""
+"""``coadapt sweep FILE`` (a grid of experiments, local or on Ray) and ``coadapt report DIR``.
+
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
+"""
 
 from __future__ import annotations
 
@@ -18,10 +21,11 @@ from coadapt.cli.engine_options import (
     GpusPerShard,
     Loggers,
     MaxRetries,
+    make_engine,
     with_loggers,
 )
 from coadapt.cli.paths import checked_path
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 
 def _echo(message: str) -> None:
@@ -58,11 +62,11 @@ def sweep_command(
     resume: bool = typer.Option(
         False, "--resume", help="Continue a sweep in --out: skip landed shards, rerun the rest."
     ),
-    workers: int = typer.Option(
-        0,
+    workers: int | None = typer.Option(
+        None,
         "--workers",
         "-w",
-        help="Processes (local) or CPUs of the local Ray instance; 0: one per core.",
+        help="Processes (local) or CPUs of the local Ray instance (default: one per core).",
     ),
     gpus_per_shard: GpusPerShard = 0.0,
     max_retries: MaxRetries = MAX_RETRIES,
@@ -87,7 +91,6 @@ def sweep_command(
     logger: Loggers = None,
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
-    from coadapt.experiment.engines import make_engine
     from coadapt.experiment.sweep import (
         check_keep_checkpoints,
         check_out,
@@ -95,8 +98,8 @@ def sweep_command(
         load_sweep,
         run_sweep,
     )
+    from coadapt.pages.html import check_report_file
     from coadapt.report.format import format_duration
-    from coadapt.report.html import check_report_file
 
     sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
     if logger:  # [run] keys: the sweep's fingerprint, and so --resume, ignore them
@@ -114,7 +117,7 @@ def sweep_command(
     # nothing (that is engine.start(), in run_sweep).
     runner = make_engine(
         engine,
-        workers=workers or None,
+        workers=workers,
         address=address,
         num_gpus=gpus_per_shard,
         max_retries=max_retries,
@@ -182,18 +185,18 @@ def report_command(
 ) -> None:
     """Build report.html for a sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum."""
     from coadapt.experiment.sweep import sweep_report
-    from coadapt.report.html import check_report_file
+    from coadapt.pages.html import check_report_file
 
     if not directory.is_dir():
-        raise CoadaptError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
+        raise UserError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
     if out is not None and out.is_dir():
-        raise CoadaptError(f"--out {str(out)!r} is a folder; give the report's file name")
+        raise UserError(f"--out {str(out)!r} is a folder; give the report's file name")
     own = directory / "report.html"
     if out is None:
         check_report_file(own, "remove or rename it, or give --out FILE")
     # lexists: a dangling link is the user's too.
     if out is not None and os.path.lexists(out) and not force and out.resolve() != own.resolve():
-        raise CoadaptError(
+        raise UserError(
             f"--out {str(out)!r} exists; add --force to overwrite it, or choose another --out"
         )
     typer.echo(str(sweep_report(directory, out)))

@@ -1,4 +1,7 @@
-"""``coadapt train`` (any experiment config, same outputs as reproduce) and ``coadapt config``."""
+"""``coadapt train`` (any experiment config, same outputs as reproduce) and ``coadapt config``.
+
+Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
+"""
 
 from __future__ import annotations
 
@@ -17,10 +20,11 @@ from coadapt.cli.engine_options import (
     Loggers,
     MaxRetries,
     Retries,
+    RunOptions,
     with_loggers,
 )
 from coadapt.cli.paths import checked_path
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 
 config_app = typer.Typer(
     help="Show, list and validate experiment configs.",
@@ -65,23 +69,24 @@ def train(
 ) -> None:
     """Train any experiment config and write the same outputs as `coadapt reproduce`."""
     from coadapt.cli.reproduce_cmd import run_and_report
-    from coadapt.experiment.config import load_config
+    from coadapt.config.load import load_config
 
     if (config is None) == (preset is None):
-        raise CoadaptError("give exactly one of --config FILE or --preset NAME")
+        raise UserError("give exactly one of --config FILE or --preset NAME")
     experiment = with_loggers(load_config(config, set_, preset=preset), logger)
     target = out if out is not None else Path("runs") / experiment.name
-    run_and_report(
-        experiment, target, resume=resume, force=force, workers=workers, engine=engine,
-        address=address, gpus_per_shard=gpus_per_shard, max_retries=max_retries,
+    options = RunOptions(
+        resume=resume, force=force, workers=workers, engine=engine, address=address,
+        gpus_per_shard=gpus_per_shard, max_retries=max_retries,
         connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
+    run_and_report(experiment, target, options)
 
 
 @config_app.command("show")
 def show(name: Annotated[str, typer.Argument(help="A shipped preset, e.g. paper.")]) -> None:
     """Print a shipped preset (TOML)."""
-    from coadapt.experiment.config import preset_text
+    from coadapt.config.load import preset_text
 
     typer.echo(preset_text(name), nl=False)
 
@@ -89,7 +94,7 @@ def show(name: Annotated[str, typer.Argument(help="A shipped preset, e.g. paper.
 @config_app.command("list")
 def list_presets() -> None:
     """List the shipped presets with their first comment line."""
-    from coadapt.experiment.config import preset_names, preset_text
+    from coadapt.config.load import preset_names, preset_text
 
     for name in preset_names():
         first = next(
@@ -107,7 +112,7 @@ def validate_file(
     ] = None,
 ) -> None:
     """Validate an experiment config; prints a one-line summary, or the first problem."""
-    from coadapt.experiment.config import load_config
+    from coadapt.config.load import load_config
 
     config = load_config(file, set_)
     malfunctions = ", ".join(f"{m.agent} {m.type} from {m.episode}" for m in config.malfunctions)

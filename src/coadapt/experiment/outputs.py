@@ -22,19 +22,28 @@ from typing import Any
 
 import numpy as np
 
-from coadapt.errors import CoadaptError
-from coadapt.experiment.analysis import analyse
-from coadapt.experiment.checkpoints import existing_shards, load_checkpoint, read_meta
-from coadapt.experiment.config import ExperimentConfig, paper_departures
-from coadapt.experiment.provenance import (
+from coadapt.config.bridge import host_schedule
+from coadapt.config.model import ExperimentConfig
+from coadapt.config.paper import paper_departures
+from coadapt.env.malfunctions import describe
+from coadapt.errors import UserError
+from coadapt.evaluation.run_analysis import analyse
+from coadapt.io import atomic_write_text, write_parquet
+from coadapt.pages.run_report import write_run_report
+from coadapt.relations import RelationalNetwork
+from coadapt.report.analysis import write_analysis
+from coadapt.report.figures import detection_figure, learning_curves, save_figure, table_bar_chart
+from coadapt.report.names import algorithm_name, algorithm_pairs
+from coadapt.report.tables import paper_table_one, write_table
+from coadapt.runtime.jobs import SINGLE_THREAD_XLA, shard_name
+from coadapt.store.checkpoints import existing_shards, load_checkpoint, read_meta, snapshot_path
+from coadapt.store.metrics import AlgorithmResult, Results
+from coadapt.store.provenance import (
     config_text,
     git_revision,
     machine_provenance,
     package_version,
 )
-from coadapt.experiment.schedule import host_schedule
-from coadapt.experiment.shards import AlgorithmResult, Results, shard_name
-from coadapt.io import atomic_write_text, write_parquet
 
 #: Files and folders of a run folder that a run writes (and --force replaces).
 OUTPUT_FILES = (
@@ -54,9 +63,6 @@ FIGURE_FORMATS = ("png", "svg")
 def run_files(out: Path, config: ExperimentConfig, jobs: Sequence[Any]) -> list[Path]:
     """Every file a run of ``config`` writes into ``out`` (its manifest, for ``--force``):
     the outputs, the figures, and each job's checkpoint with its malfunction snapshots."""
-    from coadapt.experiment.checkpoints import snapshot_path
-    from coadapt.report.names import algorithm_pairs
-
     files = [out / name for name in OUTPUT_FILES]
     stems = ["curves-" + "-".join(pair) for pair in algorithm_pairs(config.algorithms)]
     for stem in [*stems, "detections", "table"]:
@@ -73,8 +79,6 @@ def run_files(out: Path, config: ExperimentConfig, jobs: Sequence[Any]) -> list[
 
 def final_network(results: Results, algorithm: str) -> tuple[Any, int, int]:
     """The relational network in force at the last episode in most seeds: (net, seeds, of)."""
-    from coadapt.relations import RelationalNetwork
-
     weights = np.asarray(results.algorithms[algorithm].metrics["relation_weights"][-1])
     flat = weights.reshape(weights.shape[0], -1)
     unique, counts = np.unique(flat, axis=0, return_counts=True)
@@ -94,18 +98,6 @@ def write_outputs(
 
     ``run_info`` adds facts to the report's "Run" section (workers, resumed shards, ...).
     """
-    from coadapt.env.malfunctions import describe
-    from coadapt.report.analysis import write_analysis
-    from coadapt.report.figures import (
-        detection_figure,
-        learning_curves,
-        save_figure,
-        table_bar_chart,
-    )
-    from coadapt.report.names import algorithm_name, algorithm_pairs
-    from coadapt.report.run_report import write_run_report
-    from coadapt.report.tables import paper_table_one, write_table
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config = results.config
@@ -154,6 +146,7 @@ def write_outputs(
     if revision:
         facts["git revision"] = revision
     facts.update(machine_provenance())
+    facts["workers' XLA_FLAGS"] = SINGLE_THREAD_XLA
     facts.update(run_info or {})
     write_run_report(
         out / "report.html",
@@ -178,10 +171,10 @@ def results_from_checkpoints(out_dir: str | os.PathLike[str], config: Experiment
     for algorithm in config.algorithms:
         paths = list(existing_shards(Path(out_dir) / "checkpoints", algorithm).values())
         if not paths:
-            raise CoadaptError(f"{str(out_dir)!r} has no checkpoints of {algorithm}")
+            raise UserError(f"{str(out_dir)!r} has no checkpoints of {algorithm}")
         for meta in map(read_meta, paths):
             if int(meta["episodes_done"]) < config.episodes:
-                raise CoadaptError(
+                raise UserError(
                     f"{algorithm} seeds {shard_name(meta['seeds'])} trained only "
                     f"{meta['episodes_done']} of {config.episodes} episodes; resume the run"
                 )

@@ -7,8 +7,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from coadapt.errors import CoadaptError, RunFolderError, os_error_message
-from coadapt.experiment.checkpoints import (
+from coadapt.config.bridge import state_template
+from coadapt.config.model import ExperimentConfig
+from coadapt.errors import RunFolderError, UserError, os_error_message
+from coadapt.pages.html import check_report_file
+from coadapt.runtime.jobs import shard_name, shard_seeds, worker_count
+from coadapt.store.checkpoints import (
     START_OVER,
     check_algorithm,
     check_fingerprint,
@@ -18,10 +22,8 @@ from coadapt.experiment.checkpoints import (
     load_checkpoint,
     read_meta,
 )
-from coadapt.experiment.config import ExperimentConfig
-from coadapt.experiment.manifest import LOCK, MANIFEST, clear_run, read_manifest
-from coadapt.experiment.provenance import config_differences, read_run_config
-from coadapt.experiment.shards import shard_name, shard_seeds, worker_count
+from coadapt.store.manifest import LOCK, MANIFEST, clear_run, read_manifest
+from coadapt.store.provenance import config_differences, read_run_config
 
 
 def _is_nonempty_dir(path: Path) -> bool:
@@ -95,7 +97,6 @@ def check_out_dir(
     ``dry``: check only (before the folder is locked), never delete."""
     if not guard_out_dir(out, RUN_FOLDER, resume=resume, force=force, dry=dry):
         return
-    from coadapt.report.html import check_report_file
 
     # Found before training, not when the outputs are written at its end.
     check_report_file(out / "report.html", "remove or rename it, then rerun with --resume")
@@ -128,11 +129,10 @@ def resume_point(
                 workers = k
                 break
         else:
-            raise CoadaptError(
+            raise UserError(
                 f"the checkpoints in {str(root)!r} do not split the seeds {seeds[0]}..{seeds[-1]} "
                 "into shards of one run; use --force to start over"
             )
-    from coadapt.experiment.config import state_template
 
     fingerprint = config_fingerprint(config)
     done: dict[tuple[str, tuple[int, ...]], int] = {}
@@ -143,7 +143,7 @@ def resume_point(
             seeds = list(range(first, last + 1))
             restore = "restore it, or use --force to start over"
             if [int(s) for s in meta["seeds"]] != seeds:
-                raise CoadaptError(
+                raise UserError(
                     f"checkpoint {str(path)!r} holds seeds {shard_name(meta['seeds'])}, not the "
                     f"seeds its name says: it was copied or renamed; {restore}"
                 )
@@ -158,9 +158,8 @@ def resume_point(
 
 
 def effective_workers(config: ExperimentConfig, workers: int | None) -> int:
-    """What :func:`coadapt.experiment.shards.train` would use for ``workers``."""
-    if workers is not None and workers < 1:
-        raise CoadaptError(f"--workers must be at least 1, got {workers}")
+    """The worker processes of a run of ``config`` (``train``'s and ``run_experiment``'s):
+    ``workers`` (at least 1), else the config's ``run.workers`` (0: one per core)."""
     return worker_count(
-        workers if workers is not None else config.run.workers, len(config.seed_list)
+        workers if workers is not None else (config.run.workers or None), len(config.seed_list)
     )

@@ -1,6 +1,6 @@
 """A run's analysis as plain frames, saved once beside ``table.csv`` as ``analysis.json``.
 
-:mod:`coadapt.experiment.analysis` computes it when a run's outputs are written (Table I, the
+:mod:`coadapt.evaluation.run_analysis` computes it when a run's outputs are written (Table I, the
 per-run scores, the schedule-aware detections, recovery, the robust statistics, the exact
 optimum and the verdicts); the run report, the sweep report and the CLI summary only read it,
 so their numbers agree.
@@ -19,9 +19,30 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.io import atomic_write_text
-from coadapt.report.html import Verdict
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """One claim of the paper, checked: ``holds`` is True/False, or None if it cannot be told."""
+
+    claim: str
+    holds: bool | None
+    evidence: str
+    numbers: Mapping[str, float] = field(default_factory=dict)
+    #: False: the run cannot test the claim (too short an after phase); ``evidence`` says why.
+    judged: bool = True
+    #: True for a claim about the learned strategy at the end of training, which a run judges
+    #: only when its after phase is long enough (``evaluation.min_after_episodes``).
+    at_end: bool = False
+
+    @property
+    def verdict(self) -> str:
+        if not self.judged:
+            return "not judged"
+        return {True: "yes", False: "no", None: "cannot tell"}[self.holds]
+
 
 ANALYSIS_FILE = "analysis.json"
 ANALYSIS_VERSION = 2
@@ -143,7 +164,7 @@ def read_analysis(folder: str | os.PathLike[str], *, fix: str | None = None) -> 
     --resume``)."""
     path = Path(folder) / ANALYSIS_FILE
     if not path.is_file():
-        raise CoadaptError(
+        raise UserError(
             f"{str(folder)!r} has no {ANALYSIS_FILE}; "
             + (
                 fix
@@ -159,7 +180,7 @@ def read_analysis(folder: str | os.PathLike[str], *, fix: str | None = None) -> 
             raise ValueError(f"version {data.get('version')!r}")
         return Analysis.from_json(data)
     except (ValueError, KeyError, TypeError) as exc:
-        raise CoadaptError(
+        raise UserError(
             f"{str(path)!r} is not a coadapt analysis ({exc}); "
             + (fix or "rewrite the run's outputs with --resume")
         ) from None

@@ -2,7 +2,7 @@
 
 A detections frame has the columns :data:`DETECTION_COLUMNS`, one row per firing. It is built
 (schedule-aware, by ``coadapt.adapt.events.detection_events``) in
-:mod:`coadapt.experiment.analysis`; ``delay`` counts the episodes from the scheduled
+:mod:`coadapt.evaluation.run_analysis`; ``delay`` counts the episodes from the scheduled
 malfunction that a detection is attributed to, not from the run's first malfunction.
 """
 
@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from coadapt.errors import CoadaptError
+from coadapt.errors import UserError
 from coadapt.report.names import algorithm_sort_key
 from coadapt.report.stats import mean_ci
 
@@ -52,13 +52,13 @@ def check_detections(detections: pd.DataFrame) -> None:
     if not isinstance(detections, pd.DataFrame) or any(
         c not in detections.columns for c in required
     ):
-        raise CoadaptError(
+        raise UserError(
             f"detections must be a DataFrame with the columns {', '.join(required)} (and "
             "delay); take it from the trainer's trigger log"
         )
     kinds = set(detections["kind"].unique()) - {"detection", "false_alarm"}
     if kinds:
-        raise CoadaptError(
+        raise UserError(
             f"detections has unknown kind(s) {sorted(map(str, kinds))}; use 'detection' or "
             "'false_alarm'"
         )
