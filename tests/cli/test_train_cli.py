@@ -147,3 +147,15 @@ def test_version_prints_the_installed_version(
     assert (
         out.strip() == f"coadapt {metadata.version('coadapt')}" == f"coadapt {coadapt.__version__}"
     )
+
+
+def test_config_validate_takes_a_preset_name_as_train_does(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = run_main(monkeypatch, capsys, "config", "validate", "quick")
+    assert code == 0, err
+    assert out.startswith("quick: valid (quick: vdn, ca-vdn; 4 seeds x 8000 episodes")
+    code, _, err = run_main(
+        monkeypatch, capsys, "config", "validate", "quick", "--set", "seeds=true"
+    )
+    assert_refused(code, err, "seeds")

@@ -106,15 +106,25 @@ def list_presets() -> None:
 
 @config_app.command("validate")
 def validate_file(
-    file: Annotated[Path, typer.Argument(help="Experiment TOML to check.", parser=checked_path)],
+    file: Annotated[
+        Path,
+        typer.Argument(
+            help="Experiment TOML to check, or a shipped preset (paper, quick, tiny, ...).",
+            parser=checked_path,
+        ),
+    ],
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Overrides to check with it (repeatable).")
     ] = None,
 ) -> None:
     """Validate an experiment config; prints a one-line summary, or the first problem."""
-    from coadapt.config.load import load_config
+    from coadapt.config.load import load_config, preset_names
 
-    config = load_config(file, set_)
+    # A preset's name where no such file exists, as `train --preset` takes it.
+    if not file.exists() and str(file) in preset_names():
+        config = load_config(None, set_, preset=str(file))
+    else:
+        config = load_config(file, set_)
     malfunctions = ", ".join(f"{m.agent} {m.type} from {m.episode}" for m in config.malfunctions)
     typer.echo(
         f"{file}: valid ({config.name}: {', '.join(config.algorithms)}; {config.seeds} seeds x "
