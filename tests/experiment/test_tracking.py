@@ -80,7 +80,7 @@ def test_tensorboard_reads_the_same_points(tracked_run: Path) -> None:
     np.testing.assert_allclose(
         [s.value for s in scalars], [float(r["test/team"]) for r in rows], rtol=1e-6
     )
-    assert {"train/loss", "train/epsilon", "trigger/firings", "test/green"} <= set(
+    assert {"train/loss", "train/epsilon", "train/green", "trigger/firings", "test/green"} <= set(
         events.Tags()["scalars"]
     )
 

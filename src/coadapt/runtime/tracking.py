@@ -5,8 +5,9 @@ backends. The worker that trains a shard logs, after every chunk, one point per 
 (every ``evaluation.test_every`` episodes), per seed, with the episode as the step:
 
 * ``test/team`` and ``test/<agent>``: the greedy test's returns (what Table I averages);
-* ``train/team``, ``train/relational_team`` (eq. 2's reward, what the learner maximises),
-  ``train/loss``, ``train/episode_length``: means over the episodes since the last point;
+* ``train/team``, ``train/<agent>``, ``train/relational_team`` (eq. 2's reward, what the
+  learner maximises), ``train/loss``, ``train/episode_length``: means over the episodes
+  since the last point;
   ``train/epsilon`` at the point;
 * ``trigger/firings``: the trigger's firings since the last point; ``trigger/drop/<agent>``:
   its windowed drop (docs/adaptation.md) at the point, where the ring is full;
@@ -119,6 +120,8 @@ def chunk_points(
                 "train/epsilon": float(host["epsilon"][t, s]),
                 "trigger/firings": float(host["trigger_fired"][block, s].sum()),
             }
+            for k in range(n_agents):
+                values[f"train/{agent_label(k)}"] = _mean(host["train_reward"][block, s, k])
             if not np.isnan(tests[t, s, 0]):
                 values["test/team"] = float(tests[t, s].sum())
                 for k in range(n_agents):
@@ -146,6 +149,7 @@ def point_keys(n_agents: int) -> list[str]:
         "test/team",
         *(f"test/{a}" for a in labels),
         "train/team",
+        *(f"train/{a}" for a in labels),
         "train/relational_team",
         "train/loss",
         "train/episode_length",
