@@ -442,3 +442,20 @@ def test_a_refusal_from_the_console_script_has_no_traceback(cli_env: dict, tmp_p
     assert_refused(result.returncode, result.stderr, "not empty")
     assert (tmp_path / "notes.txt").read_text() == "not a run"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_reproduce_takes_set_after_its_own_options(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from coadapt.cli.reproduce_cmd import preset_config
+
+    config = preset_config("tiny", seeds=3, overrides=["seeds=4", "learning.lr=0.002"])
+    assert (config.seeds, config.learning.lr) == (4, 0.002)
+    assert config.episodes == load_config(preset="tiny").episodes  # the rest is the preset's
+    out = tmp_path / "run"
+    code, _, err = run_main(
+        monkeypatch, capsys, "reproduce", "--preset", "tiny", "--out", out,
+        "--set", "learning.lrr=0.1",
+    )  # fmt: skip
+    assert_refused(code, err, "learning.lrr")
+    assert not out.exists()  # a refused run writes nothing

@@ -49,9 +49,11 @@ def preset_config(
     seeds: int | None = None,
     episodes: int | None = None,
     malfunction_at: int | None = None,
+    overrides: list[str] | None = None,
 ) -> ExperimentConfig:
-    """A shipped preset with reproduce's overrides; the malfunction must fall inside training."""
-    from coadapt.config.load import preset_text
+    """A shipped preset with reproduce's overrides (``overrides``: ``--set key=value``, applied
+    last); the malfunction must fall inside training."""
+    from coadapt.config.load import apply_overrides, preset_text
     from coadapt.config.model import validate
 
     _positive(seeds, "--seeds")
@@ -69,6 +71,7 @@ def preset_config(
             )
         for spec in data["malfunctions"]:
             spec["episode"] = malfunction_at
+    data = apply_overrides(data, overrides)
     # The config's own validation refuses a malfunction past the end of training.
     try:
         return validate(data)
@@ -152,6 +155,10 @@ def reproduce(
     out: Annotated[
         Path | None, typer.Option(help="Run folder (default: runs/<preset>).", parser=checked_path)
     ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a key, e.g. --set learning.lr=3e-4 (repeatable)."),
+    ] = None,
     seeds: Annotated[int | None, typer.Option(help="Number of seeds (runs).")] = None,
     episodes: Annotated[int | None, typer.Option(help="Training episodes per run.")] = None,
     malfunction_at: Annotated[
@@ -178,7 +185,9 @@ def reproduce(
 
     Writes config.toml, metrics.parquet, Table I, figures, report.html and checkpoints to --out.
     """
-    config = preset_config(preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at)
+    config = preset_config(
+        preset, seeds=seeds, episodes=episodes, malfunction_at=malfunction_at, overrides=set_
+    )
     config = with_loggers(config, logger)
     target = out if out is not None else Path("runs") / preset
     options = RunOptions(
