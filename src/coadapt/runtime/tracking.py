@@ -44,6 +44,7 @@ from filelock import FileLock
 from coadapt.agents import agent_label
 from coadapt.errors import UserError
 from coadapt.io import atomic_write_text
+from coadapt.runtime.jobs import shard_name
 
 __all__ = [
     "LOGGERS",
@@ -109,6 +110,7 @@ def chunk_points(
         tested = np.nonzero(~np.isnan(tests[:, s, 0]))[0]
         ends = [int(t) for t in tested] if tested.size else [length - 1]
         previous = -1
+        weights_before = None  # a chunk's first point logs the weights, later ones on change
         for t in ends:
             block = slice(previous + 1, t + 1)
             previous = t
@@ -127,13 +129,13 @@ def chunk_points(
                 for k in range(n_agents):
                     values[f"test/{agent_label(k)}"] = float(tests[t, s, k])
             weights = host["relation_weights"][t, s]  # (n, n): row i weighs agent j's reward
-            before = host["relation_weights"][ends[ends.index(t) - 1], s] if t != ends[0] else None
-            if before is None or not np.array_equal(weights, before):
+            if weights_before is None or not np.array_equal(weights, weights_before):
                 for i in range(n_agents):
                     for j in range(n_agents):
                         values[f"relations/{agent_label(i)}/{agent_label(j)}"] = float(
                             weights[i, j]
                         )
+            weights_before = weights
             drop = host["trigger_drop"][t, s]
             if np.isfinite(drop).all():
                 for k in range(n_agents):
@@ -160,13 +162,25 @@ def point_keys(n_agents: int) -> list[str]:
     ]
 
 
-class _Csv:
+class _Backend:
+    """What :class:`ShardTracker` calls: ``log`` each point, ``flush`` after a chunk."""
+
+    def log(self, seed: int, episode: int, values: dict[str, float]) -> None:
+        raise NotImplementedError
+
+    def flush(self) -> None:
+        """Make the chunk's points readable (the default: the backend sends as it logs)."""
+
+    def close(self) -> None:
+        pass
+
+
+class _Csv(_Backend):
     """One CSV per shard (empty cells where a point has no value); a resumed shard keeps the
     rows up to its checkpoint."""
 
     def __init__(self, root: Path, algorithm: str, seeds: list[int], done: int, n: int) -> None:
-        name = f"seeds-{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else f"seeds-{seeds[0]}"
-        self.path = root / algorithm / f"{name}.csv"
+        self.path = root / algorithm / f"seeds-{shard_name(seeds)}.csv"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.columns = ["seed", "episode", *point_keys(n)]
         kept = []
@@ -176,20 +190,21 @@ class _Csv:
         lines = [",".join(self.columns)] + [",".join(r[c] for c in self.columns) for r in kept]
         atomic_write_text(self.path, "\n".join(lines) + "\n")
 
+        self.pending: list[str] = []
+
     def log(self, seed: int, episode: int, values: dict[str, float]) -> None:
-        row = {
-            "seed": str(seed),
-            "episode": str(episode),
-            **{k: repr(v) for k, v in values.items()},
-        }
+        row = {"seed": str(seed), "episode": str(episode)}
+        row.update((k, repr(v)) for k, v in values.items())
+        self.pending.append(",".join(row.get(c, "") for c in self.columns) + "\n")
+
+    def flush(self) -> None:
+        """Append the chunk's rows in one write."""
         with self.path.open("a", newline="") as f:
-            f.write(",".join(row.get(c, "") for c in self.columns) + "\n")
-
-    def close(self) -> None:
-        pass
+            f.write("".join(self.pending))
+        self.pending.clear()
 
 
-class _TensorBoard:
+class _TensorBoard(_Backend):
     """TensorBoard's own event writer, one log folder per seed."""
 
     def __init__(self, root: Path, algorithm: str, seeds: list[int], done: int) -> None:
@@ -228,7 +243,7 @@ def _run_id(root: Path, algorithm: str, seed: int) -> str:
     return hashlib.sha256(f"{root}|{algorithm}|{seed}".encode()).hexdigest()[:16]
 
 
-class _Wandb:
+class _Wandb(_Backend):
     def __init__(
         self, root: Path, algorithm: str, seeds: list[int], config: dict[str, Any]
     ) -> None:
@@ -257,7 +272,7 @@ class _Wandb:
             run.finish()
 
 
-class _Mlflow:
+class _Mlflow(_Backend):
     def __init__(
         self, root: Path, algorithm: str, seeds: list[int], config: dict[str, Any]
     ) -> None:
@@ -334,7 +349,7 @@ class ShardTracker:
             "wandb": lambda: _Wandb(root, algorithm, seeds, config),
             "mlflow": lambda: _Mlflow(root, algorithm, seeds, config),
         }
-        self.backends: dict[str, Any] = {}
+        self.backends: dict[str, _Backend] = {}
         for name in dict.fromkeys(loggers):
             try:
                 self.backends[name] = makers[name]()
