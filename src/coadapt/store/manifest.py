@@ -5,10 +5,10 @@
 temp files of their atomic writes), and refuses a folder holding anything else: a folder that
 merely looks like a run (a ``config.toml``, a ``figures/``) keeps the user's files.
 
-``.coadapt.lock`` carries an advisory ``flock`` held by the process that trains into the folder
-for the whole run; a second writer is refused with the holder's PID. The kernel drops the lock
-when the holder exits, however it exits (``kill -9`` included), so a stale lock never blocks a
-``--resume``.
+``.coadapt.lock`` carries a ``filelock.FileLock`` (an advisory ``flock``) held by the process that
+trains into the folder for the whole run, and holds that process's PID; a second writer is
+refused with it. The kernel drops the lock when the holder exits, however it exits (``kill -9``
+included), so a stale lock never blocks a ``--resume``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import errno
-import fcntl
 import json
 import os
 import re
@@ -26,7 +25,8 @@ import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+
+import filelock
 
 from coadapt.errors import RunFolderError, os_error_message
 from coadapt.io import LOCK_FILE, TEMP_FILE, atomic_write_text
@@ -365,101 +365,128 @@ def undo_created(out: Path, created: CreatedPaths, lock: RunLock | None = None) 
 
 
 class RunLock:
-    """The advisory lock of a run folder (``flock`` on ``.coadapt.lock``), held until
-    :meth:`release` or the process exits."""
+    """The advisory lock of a run folder (a ``filelock.FileLock`` on ``.coadapt.lock``, which
+    holds the holder's PID), held until :meth:`release` or the process exits."""
 
     def __init__(self, out: Path) -> None:
         self.path = out / LOCK
-        self.handle: IO[str] | None = None
         #: What the file held before this lock wrote its PID, and its (atime, mtime) in ns.
         self.previous: tuple[bytes, tuple[int, int]] | None = None
+        self._fd: int | None = None  # the lock's own descriptor (filelock's), while held
+        # FileLock (flock), not SoftFileLock: the kernel drops it when its holder dies, where a
+        # soft lock's marker file would outlive a kill -9 and block the --resume.
+        self._lock = filelock.FileLock(
+            self.path,
+            blocking=False,  # a second writer is refused at once, never kept waiting
+            thread_local=False,  # the process's lock, whichever thread releases it
+            fallback_to_soft=False,  # no flock on this file system: refused, never a soft lock
+            preserve_lock_file=True,  # the file stays on release: the last holder's PID
+            on_acquired=self._claim,
+        )
 
     def acquire(self) -> RunLock:
-        # A lock file unlinked (a refused run's undo) between our open and our flock is no lock:
-        # whoever opens the path next gets a new file. So check that the locked file is still
-        # the one at the path, and start over if not.
+        # A lock file unlinked or replaced (a refused run's undo) between filelock's open and its
+        # flock is no lock: whoever opens the path next gets another file. filelock reports an
+        # unlinked one as not acquired, and :meth:`_claim` refuses a replaced one; either way the
+        # path is tried again.
         for _ in range(100):
-            handle = self._lock_once()
-            if handle is None:
+            before = _identity(self.path)
+            try:
+                self._lock.acquire()
+            except _Replaced:
                 continue
-            self.handle = handle
+            except filelock.Timeout:
+                after = _identity(self.path)
+                if after is None or after != before:
+                    continue  # the file it tried is gone: not held by anyone
+                raise RunFolderError(
+                    f"{str(self.path.parent)!r} is in use by another coadapt process (PID "
+                    f"{self._holder()}); wait for it to finish or stop it, or choose another --out"
+                ) from None
+            except OSError as exc:
+                if exc.errno == errno.EISDIR:
+                    raise RunFolderError(
+                        f"{str(self.path)!r} is a folder, not a file; remove it (coadapt keeps "
+                        "its lock in that file) or choose another --out"
+                    ) from None
+                if exc.errno == errno.ELOOP:  # filelock opens it with O_NOFOLLOW
+                    raise RunFolderError(
+                        f"{str(self.path)!r} is a symbolic link; remove it (coadapt keeps its "
+                        "lock in that file) or choose another --out"
+                    ) from None
+                raise
             return self
         raise RunFolderError(
             f"{str(self.path)!r} keeps being replaced by another process; stop it, or choose "
             "another --out"
         )
 
-    def _lock_once(self) -> IO[str] | None:
-        try:
-            # Never through a symbolic link: the PID written below would land in its target.
-            # 0o666 less the umask, as every other file of the run.
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
-        except OSError as exc:
-            if exc.errno == errno.EISDIR:
-                raise RunFolderError(
-                    f"{str(self.path)!r} is a folder, not a file; remove it (coadapt keeps its "
-                    "lock in that file) or choose another --out"
-                ) from None
-            if exc.errno == errno.ELOOP:
-                raise RunFolderError(
-                    f"{str(self.path)!r} is a symbolic link; remove it (coadapt keeps its lock "
-                    "in that file) or choose another --out"
-                ) from None
-            raise
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            os.close(fd)
+    def _claim(self, fd: int) -> None:
+        """filelock's ``on_acquired``, with the locked descriptor: check that it is the regular
+        file at the path, keep what it held, and write this process's PID in its place. Raising
+        makes filelock release the lock again."""
+        status = os.fstat(fd)
+        if not stat.S_ISREG(status.st_mode):
             raise RunFolderError(
                 f"{str(self.path)!r} is not a regular file; remove it (coadapt keeps its lock "
                 "in that file) or choose another --out"
             )
-        handle = os.fdopen(fd, "r+", encoding="utf-8")  # noqa: SIM115 - held for the run
         try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            handle.seek(0)
-            holder = handle.read().strip() or "unknown"
-            handle.close()
-            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise RunFolderError(
-                    f"{str(self.path.parent)!r} is in use by another coadapt process (PID "
-                    f"{holder}); wait for it to finish or stop it, or choose another --out"
-                ) from None
-            raise
-        try:
-            current = os.lstat(self.path).st_ino
+            current = os.lstat(self.path)
         except FileNotFoundError:
-            current = None
-        if current != os.fstat(handle.fileno()).st_ino:
-            handle.close()  # the lock of an unlinked file: try the path again
-            return None
+            raise _Replaced from None
+        if not os.path.samestat(current, status):
+            raise _Replaced
         # As bytes: what a hand-edited lock file holds need not be text.
-        status = os.fstat(handle.fileno())
-        held = os.pread(handle.fileno(), status.st_size, 0)
+        held = os.pread(fd, status.st_size, 0)
         self.previous = (held, (status.st_atime_ns, status.st_mtime_ns))
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        return handle
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+
+    def _holder(self) -> str:
+        """The PID the holder wrote in the lock file, for a refusal ("unknown" without one)."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        except OSError:
+            return "unknown"
+        try:
+            text = os.read(fd, 4096).decode("utf-8", errors="replace")
+        except OSError:
+            text = ""
+        finally:
+            os.close(fd)
+        return text.strip() or "unknown"
 
     def restore_previous(self) -> None:
         """Put back what the file held before :meth:`acquire` (a refused run writes nothing)."""
-        if self.handle is None or self.previous is None:
+        if self._fd is None or self.previous is None or not self._lock.is_locked:
             return
         held, times = self.previous
-        fd = self.handle.fileno()  # the PID was flushed: nothing is left in the handle's buffer
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, held, 0)
-        os.utime(fd, ns=times)
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, held, 0)
+        os.utime(self._fd, ns=times)
 
     def release(self) -> None:
-        if self.handle is not None:
-            fcntl.flock(self.handle.fileno(), fcntl.LOCK_UN)
-            self.handle.close()
-            self.handle = None
+        self._fd = None  # filelock's: closed by the release
+        if self._lock.is_locked:
+            self._lock.release(force=True)
 
     def __enter__(self) -> RunLock:
         return self.acquire()
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+class _Replaced(Exception):
+    """The locked file is no longer the one at the lock's path: try the path again."""
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """The (device, inode) of the file at ``path`` (not followed), or None without one."""
+    try:
+        info = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    return info.st_dev, info.st_ino
