@@ -34,7 +34,8 @@ import pytest
 
 import coadapt
 from coadapt.cli import main
-from coadapt.config.load import load_config, preset_text
+from coadapt.config.load import load_config
+from coadapt.config.presets import preset_text
 from coadapt.errors import (
     CoadaptError,
     ConfigError,

@@ -8,7 +8,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from coadapt.config.load import preset_text
+from coadapt.config.presets import preset_text
 from tests.helpers import assert_refused, coadapt, run_main
 
 
@@ -120,7 +120,7 @@ def test_train_and_reproduce_hand_the_same_run_options_on(
     from coadapt.cli.engine_options import RunOptions
 
     seen: list[RunOptions] = []
-    monkeypatch.setattr(reproduce_cmd, "run_and_report", lambda c, out, o: seen.append(o))
+    monkeypatch.setattr(reproduce_cmd, "run_and_report", lambda c, out, o, **_: seen.append(o))
     flags = ["--out", str(tmp_path / "run"), "--resume", "--workers", "3", "--retries", "2"]
     flags += ["--max-retries", "5", "--connect-timeout", "7"]
     assert run_main(monkeypatch, capsys, "train", "--preset", "tiny", *flags)[0] == 0

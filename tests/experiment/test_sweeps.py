@@ -282,7 +282,7 @@ def test_cli_dry_run_checks_every_option_and_the_out_folder(tmp_path, monkeypatc
     a_file = tmp_path / "a_file"
     a_file.write_text("mine")
     cases = [
-        (("--engine", "foo"), "unknown engine 'foo'"),
+        (("--engine", "foo"), "'foo' is not one of 'local', 'ray'"),
         (("--gpus-per-shard", "-5"), "--gpus-per-shard must be"),
         (("--connect-timeout", "-1"), "--connect-timeout must be"),
         (("--address", "x"), "--address needs --engine ray"),

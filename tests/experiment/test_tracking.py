@@ -190,7 +190,7 @@ def test_bad_loggers_are_refused_before_anything_is_written(
     code, _, err = run_main(
         monkeypatch, capsys, "train", "--preset", "tiny", "--out", out, "--logger", "tensorbord"
     )
-    assert_refused(code, err, "run.loggers", "tensorboard")
+    assert_refused(code, err, "--logger", "'tensorbord' is not one of", "tensorboard")
     import importlib.util
 
     real_find_spec = importlib.util.find_spec

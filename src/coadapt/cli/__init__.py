@@ -15,6 +15,7 @@ import os
 import re
 import sys
 from collections.abc import Callable
+from typing import Any
 
 import typer
 
@@ -66,6 +67,31 @@ def _register() -> None:
 
 
 _register()
+
+
+def build_command() -> Any:
+    """The click command tree :func:`main` runs: typer's, with no value metavar on a flag
+    (typer 0.2x shows ``--resume <bool>`` as if it took a value; click shows none)."""
+    command = typer.main.get_command(app)
+    _hide_flag_metavars(command)
+    return command
+
+
+def _hide_flag_metavars(command: Any) -> None:
+    for param in command.params:
+        if getattr(param, "is_flag", False):
+            param.metavar = ""
+    make_help_option = command.get_help_option  # click makes --help per context
+
+    def help_option(ctx: Any) -> Any:
+        option = make_help_option(ctx)
+        if option is not None:
+            option.metavar = ""
+        return option
+
+    command.get_help_option = help_option
+    for sub in getattr(command, "commands", {}).values():
+        _hide_flag_metavars(sub)
 
 
 def fail(message: str, status: int = EXIT_USER_ERROR) -> None:
@@ -141,7 +167,7 @@ def main() -> None:
         check_jax_environment(user_set)
         # Not typer's standalone mode, so that its usage errors get this module's one line,
         # not a boxed panel; ``Exit`` (``--help``, a command's own status) comes back as a code.
-        status = app(prog_name="coadapt", standalone_mode=False)
+        status = build_command()(prog_name="coadapt", standalone_mode=False)
     except typer_click.exceptions.UsageError as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":  # a bare command: its help, as typer
             if exc.format_message().strip():  # rich has printed it already; plain text not
@@ -189,7 +215,8 @@ INTERRUPTED_FIX = "a run or sweep continues from its checkpoints with --resume"
 
 def usage_message(exc: typer_click.exceptions.UsageError) -> str:
     """A usage error as one line: click's message (its lines joined), then where the usage is."""
-    message = "; ".join(line.strip() for line in exc.format_message().splitlines() if line.strip())
+    lines = exc.format_message().replace("Value error, ", "").splitlines()
+    message = "; ".join(line.strip() for line in lines if line.strip())
     command = exc.ctx.command_path if exc.ctx is not None else "coadapt"
     return f"{message.rstrip('.')}; see '{command} --help'"
 

@@ -3,11 +3,14 @@ engine they name (:func:`make_engine`)."""
 
 from __future__ import annotations
 
+import enum
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import typer
 
+from coadapt.config.presets import preset_names
 from coadapt.defaults import CONNECT_TIMEOUT, MAX_RETRIES
 from coadapt.errors import UserError
 
@@ -16,13 +19,38 @@ if TYPE_CHECKING:
     from coadapt.runtime.engines import Engine
 
 __all__ = ["CONNECT_TIMEOUT", "ENGINES", "MAX_RETRIES", "Address", "ConnectTimeout"]
-__all__ += ["EngineName", "GpusPerShard", "MaxRetries", "Retries", "RunOptions", "make_engine"]
+__all__ += ["EngineName", "GpusPerShard", "MaxRetries", "Overrides", "Retries", "RunOptions"]
+__all__ += ["JsonFlag", "make_engine", "preset_help"]
 
 ENGINES = ("local", "ray")
 
 EngineName = Annotated[
-    str, typer.Option("--engine", help="local (processes) or ray (one Ray task per shard).")
+    Literal["local", "ray"],
+    typer.Option("--engine", help="local (processes) or ray (one Ray task per shard)."),
 ]
+Overrides = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="KEY=VALUE",
+        help="Override a config key, e.g. --set learning.lr=3e-4 (repeatable).",
+    ),
+]
+
+
+JsonFlag = Annotated[
+    bool,
+    typer.Option(
+        "--json", help="Print the results as one JSON object on stdout (progress stays on stderr)."
+    ),
+]
+
+
+def preset_help(what: str) -> str:
+    """``--preset``'s help, naming every shipped preset."""
+    return f"{what}: {', '.join(preset_names())} (`coadapt config list`)."
+
+
 Address = Annotated[
     str | None,
     typer.Option(
@@ -120,20 +148,29 @@ def make_engine(
     raise UserError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")
 
 
-__all__ += ["Loggers", "with_loggers"]
+__all__ += ["LoggerBackend", "Loggers", "with_loggers"]
+
+
+class LoggerBackend(enum.StrEnum):
+    """``--logger``'s choices (an enum: typer lists no ``Literal`` inside a list)."""
+
+    csv = "csv"
+    tensorboard = "tensorboard"
+    wandb = "wandb"
+    mlflow = "mlflow"
+
 
 Loggers = Annotated[
-    list[str] | None,
+    list[LoggerBackend] | None,
     typer.Option(
         "--logger",
-        metavar="BACKEND",
-        help="Live tracking while it trains: csv, tensorboard, wandb or mlflow (repeatable; "
-        "docs/tracking.md).",
+        metavar="<csv|tensorboard|wandb|mlflow>",
+        help="Live tracking while it trains (repeatable; docs/tracking.md).",
     ),
 ]
 
 
-def with_loggers(config: ExperimentConfig, loggers: list[str] | None) -> ExperimentConfig:
+def with_loggers(config: ExperimentConfig, loggers: Sequence[str] | None) -> ExperimentConfig:
     """``config`` with ``run.loggers`` set from ``--logger`` (checked as the config checks it),
     refused before anything is written if a backend's package is missing."""
     if not loggers:
@@ -143,7 +180,7 @@ def with_loggers(config: ExperimentConfig, loggers: list[str] | None) -> Experim
     from coadapt.runtime.tracking import check_installed
 
     data = config.model_dump(mode="json")
-    data["run"]["loggers"] = list(dict.fromkeys(loggers))
+    data["run"]["loggers"] = list(dict.fromkeys(str(backend) for backend in loggers))
     checked = validate(data)
     check_installed(checked.run.loggers)
     return checked

@@ -8,6 +8,8 @@ uniformly random rollout and the exact optimum with and without ``agent_3`` immo
 from __future__ import annotations
 
 import json
+import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,20 @@ LAYOUT_HELP = (
 )
 #: States the demo's solver may expand per joint action it tries: about 20M core.step calls.
 DEMO_TRANSITION_BUDGET = 20_000_000
+
+ColorOption = typer.Option(
+    None,
+    "--color/--no-color",
+    help="Agents in the paper colours (default: on a terminal, unless NO_COLOR is set).",
+)
+
+
+def use_color(color: bool | None) -> bool:
+    """``--color``/``--no-color`` if given; else colour on a terminal unless ``NO_COLOR`` is
+    set (https://no-color.org)."""
+    if color is not None:
+        return color
+    return sys.stdout.isatty() and not os.environ.get("NO_COLOR")
 
 
 def register(app: typer.Typer) -> None:
@@ -147,7 +163,7 @@ def _print_returns(agent_returns: tuple[float, ...] | list[float]) -> None:
 @env_app.command("show")
 def show(
     layout: str = typer.Option("paper", "--layout", "-l", help=LAYOUT_HELP),
-    color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
+    color: bool | None = ColorOption,
 ) -> None:
     """Print a layout: agents are digits, '*' resources, '.' empty cells."""
     import jax
@@ -156,7 +172,7 @@ def show(
 
     params = make_instance(layout, None, [])
     _, state = core.reset(jax.random.PRNGKey(0), params)
-    typer.echo(render.render_text(params, state, color=color))
+    typer.echo(render.render_text(params, state, color=use_color(color)))
     names = ", ".join(_agent_name(k) for k in range(params.n_agents))
     typer.echo(f"agents: {names}; {params.n_resources} resources")
 
@@ -193,7 +209,7 @@ def solve(
         "and searching (default 120; inf for no limit).",
     ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object only."),
-    color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
+    color: bool | None = ColorOption,
 ) -> None:
     """The joint plan with the best team return, found by exact search over joint states.
 
@@ -241,7 +257,9 @@ def solve(
         f"{coefficients})"
     )
     typer.echo("")
-    _print_frames(params, _plan_states(params, solution.plan), solution.plan, color, None)
+    _print_frames(
+        params, _plan_states(params, solution.plan), solution.plan, use_color(color), None
+    )
     typer.echo("Per-agent returns:")
     _print_returns(solution.agent_returns)
     typer.echo(
@@ -265,7 +283,7 @@ def solution_json(solution: Any) -> dict[str, Any]:
 def demo(
     seed: int = typer.Option(0, "--seed", help="Seed of the random rollout."),
     layout: str = typer.Option("paper", "--layout", "-l", help=LAYOUT_HELP),
-    color: bool = typer.Option(False, "--color/--no-color", help="Agents in the paper colours."),
+    color: bool | None = ColorOption,
 ) -> None:
     """A tour of the grid world: the layout, a random rollout and the exact optimum."""
     import jax
@@ -285,7 +303,7 @@ def demo(
         f"The grid world ({params.height}x{params.width}, {n} agents, up to "
         f"{params.max_steps} steps):"
     )
-    typer.echo(render.render_text(params, state, color=color))
+    typer.echo(render.render_text(params, state, color=use_color(color)))
     typer.echo(
         f"Agents move up/down/left/right or idle and may push an idle neighbour; eating a "
         f"resource gives +{_format_number(float(params.resource_reward))}, and each step costs "
@@ -304,7 +322,7 @@ def demo(
         f"A uniformly random rollout (seed {seed}): {len(plan)} steps; frames "
         f"{', '.join(str(t) for t in sorted(shown))}:"
     )
-    _print_frames(params, states, plan, color, shown)
+    _print_frames(params, states, plan, use_color(color), shown)
     typer.echo("Per-agent returns of the random rollout:")
     _print_returns(tuple(returns.tolist()))
     typer.echo(f"Team return {_format_number(float(returns.sum()))}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
 
@@ -21,10 +21,13 @@ from coadapt.cli.engine_options import (
     ConnectTimeout,
     EngineName,
     GpusPerShard,
+    JsonFlag,
     Loggers,
     MaxRetries,
+    Overrides,
     Retries,
     RunOptions,
+    preset_help,
     with_loggers,
 )
 from coadapt.cli.paths import checked_path
@@ -53,8 +56,9 @@ def preset_config(
 ) -> ExperimentConfig:
     """A shipped preset with reproduce's overrides (``overrides``: ``--set key=value``, applied
     last); the malfunction must fall inside training."""
-    from coadapt.config.load import apply_overrides, preset_text
+    from coadapt.config.load import apply_overrides
     from coadapt.config.model import validate
+    from coadapt.config.presets import preset_text
 
     _positive(seeds, "--seeds")
     _positive(episodes, "--episodes")
@@ -103,6 +107,24 @@ def _rich_frame(frame: pd.DataFrame, title: str, index_name: str | None = None) 
     return table
 
 
+def fitting_tables(frame: pd.DataFrame, title: str, console: Console) -> list[Any]:
+    """``frame`` as one rich table, or as one per phase (its ``"<Phase>: ..."`` columns) where
+    one is wider than the terminal: a wrapped table cannot be read."""
+    from rich.measure import Measurement
+
+    whole = _rich_frame(frame, title)
+    unbounded = console.options.update_width(10**6)
+    if Measurement.get(console, unbounded, whole).maximum <= console.width:
+        return [whole]
+    phases = list(dict.fromkeys(str(c).split(":")[0] for c in frame.columns))
+    return [
+        _rich_frame(frame[[c for c in frame.columns if str(c).startswith(f"{phase}:")]],
+                    f"{title}, {phase.lower()} the malfunction" if i == 0 else
+                    f"{phase} the malfunction")
+        for i, phase in enumerate(phases)
+    ]  # fmt: skip
+
+
 def print_summary(out: Path, console: Console | None = None) -> None:
     """Table I, the verdicts against the paper (both from analysis.json) and where the outputs
     are."""
@@ -111,12 +133,9 @@ def print_summary(out: Path, console: Console | None = None) -> None:
 
     console = console if console is not None else _console()
     analysis = read_analysis(out)
-    console.print(
-        _rich_frame(
-            format_table_one(analysis.table, "t"),
-            "Table I: average greedy test reward (mean ± 95% CI over runs)",
-        )
-    )
+    title = "Table I: average greedy test reward (mean ± 95% CI over runs)"
+    for table in fitting_tables(format_table_one(analysis.table, "t"), title, console):
+        console.print(table)
     for verdict in analysis.verdicts:
         console.print(f"[bold]{verdict.verdict:>11}[/bold]  {verdict.claim}")
     console.print(
@@ -125,9 +144,28 @@ def print_summary(out: Path, console: Console | None = None) -> None:
     )
 
 
-def run_and_report(config: ExperimentConfig, out: Path, options: RunOptions) -> None:
+def print_json_summary(out: Path) -> None:
+    """``--json``: Table I's rows and the verdicts (from analysis.json) as one JSON object on
+    stdout (a missing value is null)."""
+    import json
+
+    from coadapt.report.analysis import read_analysis
+
+    analysis = read_analysis(out)
+    table = analysis.table.astype(object).where(analysis.table.notna(), None)
+    verdicts = [
+        {"claim": v.claim, "verdict": v.verdict, "holds": v.holds, "evidence": v.evidence}
+        for v in analysis.verdicts
+    ]
+    result = {"out": str(out), "table": table.to_dict(orient="records"), "verdicts": verdicts}
+    typer.echo(json.dumps(result, indent=2))
+
+
+def run_and_report(
+    config: ExperimentConfig, out: Path, options: RunOptions, *, as_json: bool = False
+) -> None:
     """Run ``config`` into ``out`` as ``options`` say (default engine: local processes), then
-    print the summary."""
+    print the summary (``as_json``: as one JSON object)."""
     from coadapt.experiment.run import run_experiment
     from coadapt.runtime.engines import check_engine_options
 
@@ -145,20 +183,20 @@ def run_and_report(config: ExperimentConfig, out: Path, options: RunOptions) -> 
         engine=runner,
         retries=options.retries,
     )
-    print_summary(out)
+    if as_json:
+        print_json_summary(out)
+    else:
+        print_summary(out)
 
 
 def reproduce(
     preset: Annotated[
-        str, typer.Option(help="Shipped preset: paper (the full protocol) or quick.")
+        str, typer.Option(metavar="NAME", help=preset_help("A shipped preset"))
     ] = "paper",
     out: Annotated[
         Path | None, typer.Option(help="Run folder (default: runs/<preset>).", parser=checked_path)
     ] = None,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override a key, e.g. --set learning.lr=3e-4 (repeatable)."),
-    ] = None,
+    set_: Overrides = None,
     seeds: Annotated[int | None, typer.Option(help="Number of seeds (runs).")] = None,
     episodes: Annotated[int | None, typer.Option(help="Training episodes per run.")] = None,
     malfunction_at: Annotated[
@@ -180,6 +218,7 @@ def reproduce(
     connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
     retries: Retries = 0,
     logger: Loggers = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Reproduce the paper: VDN vs CA-VDN, the green robot immobile mid-training.
 
@@ -195,7 +234,7 @@ def reproduce(
         gpus_per_shard=gpus_per_shard, max_retries=max_retries,
         connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
-    run_and_report(config, target, options)
+    run_and_report(config, target, options, as_json=as_json)
 
 
 def evaluate(
@@ -212,6 +251,7 @@ def evaluate(
             help="Evaluate this checkpoint file instead of the final ones.", parser=checked_path
         ),
     ] = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Re-evaluate the final (or a given) checkpoint with more greedy episodes.
 
@@ -226,6 +266,12 @@ def evaluate(
     from coadapt.report.names import agent_name, algorithm_name
 
     frame = evaluate_run(run_dir, episodes=episodes, checkpoint=checkpoint)
+    if as_json:
+        import json
+
+        rows = frame.astype(object).where(frame.notna(), None).to_dict(orient="records")
+        typer.echo(json.dumps({"run": str(run_dir), "evaluation": rows}, indent=2, default=str))
+        return
     console = _console()
     wide: dict[str, list[str]] = {}
     agents = list(dict.fromkeys(frame["agent"]))
@@ -266,10 +312,11 @@ def render(
     algorithm: Annotated[str, typer.Option(help="Algorithm of the run to show.")] = "ca-vdn",
     seed: Annotated[int | None, typer.Option(help="Seed (default: the run's first).")] = None,
     when: Annotated[
-        str,
+        Literal["before", "after"],
         typer.Option(
+            case_sensitive=False,
             help="before: the policy at the malfunction episode, healthy world; after: the "
-            "final policy with the malfunction."
+            "final policy with the malfunction.",
         ),
     ] = "after",
     gif: Annotated[

@@ -1,4 +1,5 @@
-"""``coadapt sweep FILE`` (a grid of experiments, local or on Ray) and ``coadapt report DIR``.
+"""``coadapt sweep FILE`` (a grid of experiments, local or on Ray) and ``coadapt report DIR``
+(a sweep's or a run's report, rebuilt from its folder).
 
 Each command imports what it runs inside its function (start-up time; see ``coadapt.cli``).
 """
@@ -8,7 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
@@ -25,6 +26,7 @@ from coadapt.cli.engine_options import (
     with_loggers,
 )
 from coadapt.cli.paths import checked_path
+from coadapt.config.presets import shipped_sweep_names
 from coadapt.errors import UserError
 
 
@@ -32,23 +34,11 @@ def _echo(message: str) -> None:
     typer.echo(message, err=True)
 
 
-def _progress(event: dict[str, Any]) -> None:
-    kind = event.get("event")
-    if kind == "landed":
-        host = f" on {event['host']}" if event.get("host") else ""
-        _echo(
-            f"[{event['done']}/{event['total']}] {event['shard']}: {event['seconds']:.1f} s{host}"
-        )
-    elif kind == "failed":
-        _echo(f"FAILED {event['shard']}: {event['error']}")
-    elif kind == "cell":
-        _echo(f"  cell {event['cell']}: outputs written")
-
-
 def sweep_command(
     file: str = typer.Argument(
         ...,
-        help="A sweep TOML file, or a shipped sweep: smoke, study, stability, qmix-stability.",
+        metavar="FILE",
+        help=f"A sweep TOML file, or a shipped sweep: {', '.join(shipped_sweep_names())}.",
     ),
     out: Path | None = typer.Option(
         None,
@@ -89,6 +79,18 @@ def sweep_command(
         True, "--report/--no-report", help="Build DIR/report.html when the sweep is complete."
     ),
     logger: Loggers = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="KEY=VALUE",
+            help="Override a [base] key of the sweep (repeatable); the grid and scenarios still "
+            "set the keys they vary.",
+        ),
+    ] = None,
+    as_json: bool = typer.Option(
+        False, "--json", help="With --dry-run: print the cells and shards as one JSON object."
+    ),
 ) -> None:
     """Expand a sweep file into cells and shards and run them (see docs/sweeps.md)."""
     from coadapt.experiment.sweep import (
@@ -101,7 +103,9 @@ def sweep_command(
     from coadapt.pages.html import check_report_file
     from coadapt.report.format import format_duration
 
-    sweep = load_sweep(file, seeds_per_shard=seeds_per_shard)
+    if as_json and not dry_run:
+        raise UserError("--json lists a sweep without running it; add --dry-run")
+    sweep = load_sweep(file, seeds_per_shard=seeds_per_shard, overrides=set_ or ())
     if logger:  # [run] keys: the sweep's fingerprint, and so --resume, ignore them
         cells = tuple(replace(c, config=with_loggers(c.config, logger)) for c in sweep.cells)
         sweep = replace(sweep, cells=cells)
@@ -128,14 +132,12 @@ def sweep_command(
         # --out too: not a file, another kind of folder, or another sweep (this sweep's own
         # folder is fine: listing it is what a --resume would need).
         check_out(root, sweep, resume=True)
-        typer.echo(
-            f"{sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards, "
-            f"{sweep.seed_episodes:,} seed-episodes"
-        )
-        for cell in sweep.cells:
-            algorithms = ", ".join(cell.config.algorithms)
-            typer.echo(f"  {cell.cell_id}  [{algorithms}]  {cell.overrides}")
+        _list_sweep(sweep, as_json)
         return
+
+    from coadapt.runtime.progress import SweepProgress
+
+    display = SweepProgress(len(sweep.shards))
 
     def progress(event: dict[str, Any]) -> None:
         if event.get("event") == "started":  # printed once connected: errors stay one line
@@ -143,12 +145,16 @@ def sweep_command(
                 f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards on "
                 f"--engine {engine} -> {root}"
             )
+            display.__enter__()
         else:
-            _progress(event)
+            display(event)
 
-    summary = run_sweep(
-        sweep, root, runner, resume=resume, progress=progress, keep_checkpoints=keep_checkpoints
-    )
+    try:
+        summary = run_sweep(
+            sweep, root, runner, resume=resume, progress=progress, keep_checkpoints=keep_checkpoints
+        )
+    finally:
+        display.__exit__()
     rate = summary.seed_episodes_per_second
     _echo(
         f"{summary.shards_total} shards: {summary.shards_skipped} already landed, "
@@ -172,9 +178,45 @@ def sweep_command(
         _echo(f"report: {path}")
 
 
+def _list_sweep(sweep: Any, as_json: bool) -> None:
+    """``--dry-run``'s listing: a line per cell, or one JSON object."""
+    import json
+
+    cells = [
+        {
+            "cell": cell.cell_id,
+            "scenario": cell.scenario,
+            "algorithms": list(cell.config.algorithms),
+            "overrides": cell.overrides,
+            "seeds": cell.config.seeds,
+            "episodes": cell.config.episodes,
+            "shards": [
+                {"id": s.shard_id, "algorithm": s.algorithm, "seeds": list(s.seeds)}
+                for s in sweep.shards_of(cell.cell_id)
+            ],
+        }
+        for cell in sweep.cells
+    ]
+    if as_json:
+        summary = {"name": sweep.name, "shards": len(sweep.shards)}
+        summary |= {"seed_episodes": sweep.seed_episodes, "cells": cells}
+        typer.echo(json.dumps(summary, indent=2, default=str))
+        return
+    typer.echo(
+        f"{sweep.name}: {len(sweep.cells)} cells, {len(sweep.shards)} shards, "
+        f"{sweep.seed_episodes:,} seed-episodes"
+    )
+    for cell in cells:
+        changes = ", ".join(f"{k}={v}" for k, v in cell["overrides"].items()) or "the [base]"
+        typer.echo(f"  {cell['cell']}  [{', '.join(cell['algorithms'])}]  {changes}")
+
+
 def report_command(
     directory: Path = typer.Argument(
-        ..., help="A sweep's output folder (with index.json).", parser=checked_path
+        ...,
+        help="A sweep's output folder (with index.json), or a run folder (with config.toml "
+        "and metrics.parquet: the --out of reproduce/train, or a sweep's cell).",
+        parser=checked_path,
     ),
     out: Path | None = typer.Option(
         None, "--out", "-o", help="Report file (default DIR/report.html).", parser=checked_path
@@ -183,12 +225,24 @@ def report_command(
         False, "--force", help="Overwrite an existing --out file (DIR/report.html always is)."
     ),
 ) -> None:
-    """Build report.html for a sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum."""
+    """Rebuild DIR/report.html from the files on disk, training nothing.
+
+    A sweep: per-scenario Table I, IQM, P(CA > base), recovery, optimum. A run: its own report
+    (Table I, figures, per-seed panels, the trigger's drop, the GIFs, the command).
+    """
+    from coadapt.experiment.outputs import is_run_folder, rebuild_report
     from coadapt.experiment.sweep import sweep_report
+    from coadapt.experiment.sweep.store import INDEX_JSON
     from coadapt.pages.html import check_report_file
 
     if not directory.is_dir():
-        raise UserError(f"{str(directory)!r} is not a folder; give a sweep's --out folder")
+        raise UserError(f"{str(directory)!r} is not a folder; give a sweep's or a run's folder")
+    run = is_run_folder(directory)
+    if not run and not (directory / INDEX_JSON).is_file():
+        raise UserError(
+            f"{str(directory)!r} holds neither a sweep ({INDEX_JSON}) nor a finished run "
+            "(config.toml and metrics.parquet); give a sweep's --out or a run's --out"
+        )
     if out is not None and out.is_dir():
         raise UserError(f"--out {str(out)!r} is a folder; give the report's file name")
     own = directory / "report.html"
@@ -199,7 +253,7 @@ def report_command(
         raise UserError(
             f"--out {str(out)!r} exists; add --force to overwrite it, or choose another --out"
         )
-    typer.echo(str(sweep_report(directory, out)))
+    typer.echo(str(rebuild_report(directory, out) if run else sweep_report(directory, out)))
 
 
 def register(app: typer.Typer) -> None:

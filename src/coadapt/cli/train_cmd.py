@@ -17,10 +17,13 @@ from coadapt.cli.engine_options import (
     ConnectTimeout,
     EngineName,
     GpusPerShard,
+    JsonFlag,
     Loggers,
     MaxRetries,
+    Overrides,
     Retries,
     RunOptions,
+    preset_help,
     with_loggers,
 )
 from coadapt.cli.paths import checked_path
@@ -40,12 +43,10 @@ def train(
         ),
     ] = None,
     preset: Annotated[
-        str | None, typer.Option(help="A shipped preset instead of --config.")
+        str | None,
+        typer.Option(metavar="NAME", help=preset_help("A shipped preset instead of --config")),
     ] = None,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override a key, e.g. --set learning.lr=3e-4 (repeatable)."),
-    ] = None,
+    set_: Overrides = None,
     out: Annotated[
         Path | None,
         typer.Option(help="Run folder (default: runs/<config name>).", parser=checked_path),
@@ -66,6 +67,7 @@ def train(
     connect_timeout: ConnectTimeout = CONNECT_TIMEOUT,
     retries: Retries = 0,
     logger: Loggers = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Train any experiment config and write the same outputs as `coadapt reproduce`."""
     from coadapt.cli.reproduce_cmd import run_and_report
@@ -80,28 +82,35 @@ def train(
         gpus_per_shard=gpus_per_shard, max_retries=max_retries,
         connect_timeout=connect_timeout, retries=retries,
     )  # fmt: skip
-    run_and_report(experiment, target, options)
+    run_and_report(experiment, target, options, as_json=as_json)
 
 
 @config_app.command("show")
-def show(name: Annotated[str, typer.Argument(help="A shipped preset, e.g. paper.")]) -> None:
+def show(
+    name: Annotated[str, typer.Argument(metavar="NAME", help=preset_help("A shipped preset"))],
+) -> None:
     """Print a shipped preset (TOML)."""
-    from coadapt.config.load import preset_text
+    from coadapt.config.presets import preset_text
 
     typer.echo(preset_text(name), nl=False)
 
 
 @config_app.command("list")
 def list_presets() -> None:
-    """List the shipped presets with their first comment line."""
-    from coadapt.config.load import preset_names, preset_text
+    """List the shipped presets, each with the first sentence of its description."""
+    import shutil
+    import textwrap
 
-    for name in preset_names():
-        first = next(
-            (line.lstrip("# ").strip() for line in preset_text(name).splitlines() if line.strip()),
-            "",
-        )
-        typer.echo(f"{name:<8} {first}")
+    from coadapt.config.presets import preset_names, preset_summary
+
+    names = preset_names()
+    column = max(len(name) for name in names) + 2
+    width = max(shutil.get_terminal_size().columns, column + 30)
+    for name in names:
+        lines = textwrap.wrap(preset_summary(name), width - column) or [""]
+        typer.echo(f"{name:<{column}}{lines[0]}")
+        for line in lines[1:]:
+            typer.echo(" " * column + line)
 
 
 @config_app.command("validate")
@@ -113,12 +122,11 @@ def validate_file(
             parser=checked_path,
         ),
     ],
-    set_: Annotated[
-        list[str] | None, typer.Option("--set", help="Overrides to check with it (repeatable).")
-    ] = None,
+    set_: Overrides = None,
 ) -> None:
     """Validate an experiment config; prints a one-line summary, or the first problem."""
-    from coadapt.config.load import load_config, preset_names
+    from coadapt.config.load import load_config
+    from coadapt.config.presets import preset_names
 
     # A preset's name where no such file exists, as `train --preset` takes it.
     if not file.exists() and str(file) in preset_names():

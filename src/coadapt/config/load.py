@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import tomllib
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from coadapt.config.model import ExperimentConfig, validate
+from coadapt.config.presets import preset_text
 from coadapt.errors import ConfigError, UserError, os_error_message
 
 
@@ -26,20 +26,27 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[s
     """``["learning.lr=3e-4", "seeds=2"]``: dotted keys, TOML values (bare words are strings)."""
     out = _deep_copy(data)
     for item in overrides or []:
-        if "=" not in item:
-            raise UserError(f"--set {item!r}: expected key=value, e.g. --set learning.lr=3e-4")
-        key, raw = item.split("=", 1)
-        parts = [p for p in key.strip().split(".") if p]
-        if not parts:
-            raise UserError(f"--set {item!r}: empty key")
+        key, value = parse_override(item)
+        parts = key.split(".")
         node = out
         for part in parts[:-1]:
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
                 raise UserError(f"--set {item!r}: {part} is not a section")
             node = child
-        node[parts[-1]] = _parse_value(raw.strip())
+        node[parts[-1]] = value
     return out
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """One ``--set`` item: ``"learning.lr=3e-4"`` -> ``("learning.lr", 0.0003)``."""
+    if "=" not in item:
+        raise UserError(f"--set {item!r}: expected key=value, e.g. --set learning.lr=3e-4")
+    key, raw = item.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise UserError(f"--set {item!r}: empty key")
+    return ".".join(parts), _parse_value(raw.strip())
 
 
 def _deep_copy(value: Any) -> Any:
@@ -48,18 +55,6 @@ def _deep_copy(value: Any) -> Any:
     if isinstance(value, list):
         return [_deep_copy(v) for v in value]
     return value
-
-
-def preset_names() -> list[str]:
-    folder = resources.files("coadapt") / "configs"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
-
-
-def preset_text(name: str) -> str:
-    path = resources.files("coadapt") / "configs" / f"{name}.toml"
-    if not path.is_file():
-        raise UserError(f"unknown preset {name!r}; use one of {', '.join(preset_names())}")
-    return path.read_text()
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:

@@ -146,7 +146,7 @@ def validate(data: dict[str, Any]) -> ExperimentConfig:
     except ValidationError as exc:
         if "recursion limit" in str(exc):  # pydantic's JSON parser, a few hundred levels deep
             raise ConfigError("config: values nested too deeply; flatten them") from None
-        raise ConfigError(format_error(exc)) from None
+        raise ConfigError(format_error(exc, model=ExperimentConfig)) from None
     except RecursionError:  # json.dumps of a value (or a --set key) thousands of levels deep
         raise ConfigError("config: values nested too deeply; flatten them") from None
     except (TypeError, ValueError) as exc:

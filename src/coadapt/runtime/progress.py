@@ -9,9 +9,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn
-from rich.progress import TimeRemainingColumn as Remaining
-from rich.text import Text
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from coadapt.config.model import ExperimentConfig
 
@@ -48,7 +46,10 @@ class ProgressDisplay:
             (a, s): int(start.get((a, s), 0)) for a, group in self.shards.items() for s in group
         }
         self.reward: dict[tuple[str, tuple[int, ...]], float] = {}
-        self.first: dict[str, tuple[float, float]] = {}  # algorithm -> (time, done) of 1st event
+        # Speed counts the episodes trained here: a shard resumed from a checkpoint or forked
+        # from its base's prefix jumps at its first event, and that jump is not speed.
+        self.first: dict[str, float] = {}  # algorithm -> time of its first event
+        self.baseline: dict[tuple[str, tuple[int, ...]], int] = {}  # shard -> 1st episodes_done
         self.logged: dict[str, int] = {}
         self.lock = threading.Lock()
         self.progress: Any = None
@@ -62,14 +63,17 @@ class ProgressDisplay:
             BarColumn(),
             MofNCompleteColumn(),
             TextColumn("episodes"),
-            _SpeedColumn(),
-            Remaining(),
+            TextColumn("{task.fields[speed]}"),
             TextColumn("team test reward {task.fields[team]}"),
             console=self.console,
         )
         for algorithm in self.config.algorithms:
             self.tasks[algorithm] = self.progress.add_task(
-                algorithm, total=self.total, completed=self._done(algorithm), team="–"
+                algorithm,
+                total=self.total,
+                completed=self._done(algorithm),
+                team="–",
+                speed="compiling…",  # until its first chunk lands (the first compile: tens of s)
             )
         self.progress.start()
         return self
@@ -84,6 +88,25 @@ class ProgressDisplay:
         return sum(
             self.done[(algorithm, s)] * w for s, w in zip(group, weights, strict=True)
         ) / max(1, sum(weights))
+
+    def _rate(self, algorithm: str, now: float) -> float:
+        """Episodes per second trained here since the algorithm's first event (seed-weighted as
+        :meth:`_done`; a shard's first ``episodes_done`` is its baseline)."""
+        group = self.shards[algorithm]
+        gained = sum(
+            (self.done[(algorithm, s)] - self.baseline[(algorithm, s)]) * len(s)
+            for s in group
+            if (algorithm, s) in self.baseline
+        ) / max(1, sum(len(s) for s in group))
+        elapsed = now - self.first[algorithm]
+        return gained / elapsed if elapsed > 0 and gained > 0 else math.nan
+
+    def _speed_text(self, algorithm: str, done: float, now: float) -> str:
+        rate = self._rate(algorithm, now)
+        if not math.isfinite(rate):
+            return "– ep/s"
+        left = (self.total - done) / rate
+        return f"{rate:.0f} ep/s, {_clock(left)} left"
 
     def _team(self, algorithm: str) -> float:
         values = [
@@ -107,24 +130,25 @@ class ProgressDisplay:
         key = self._shard_key(algorithm, seeds)
         with self.lock:
             self.done[key] = int(event["episodes_done"])
+            self.baseline.setdefault(key, self.done[key])
             self.reward[key] = float(event.get("team_test_reward", math.nan))
             done, team = self._done(algorithm), self._team(algorithm)
             now = time.perf_counter()
-            self.first.setdefault(algorithm, (now, done))
+            self.first.setdefault(algorithm, now)
             team_text = "–" if not math.isfinite(team) else f"{team:.1f}"
+            speed = self._speed_text(algorithm, done, now)
             if self.progress is not None:
-                self.progress.update(self.tasks[algorithm], completed=done, team=team_text)
+                self.progress.update(
+                    self.tasks[algorithm], completed=done, team=team_text, speed=speed
+                )
                 return
             tenth = int(10 * done // max(1, self.total))
             if tenth <= self.logged.get(algorithm, -1) or not self.console:
                 return
             self.logged[algorithm] = tenth
-            t0, d0 = self.first[algorithm]
-            rate = (done - d0) / (now - t0) if now > t0 else math.nan
-            rate_text = f", {rate:.0f} episodes/s" if math.isfinite(rate) and rate > 0 else ""
             self.console.print(
                 f"{algorithm}: {done:.0f}/{self.total} episodes ({100 * done / self.total:.0f}%)"
-                f"{rate_text}, team test reward {team_text}",
+                f", {speed}, team test reward {team_text}",
                 highlight=False,
                 soft_wrap=True,
             )
@@ -139,9 +163,68 @@ class ProgressDisplay:
         return (algorithm, shard)
 
 
-class _SpeedColumn(ProgressColumn):
-    """Episodes per second (of every seed; seeds run in parallel) from rich's estimate."""
+def _clock(seconds: float) -> str:
+    """``3725`` -> ``1:02:05``."""
+    whole = max(0, round(seconds))
+    hours, rest = divmod(whole, 3600)
+    return f"{hours}:{rest // 60:02d}:{rest % 60:02d}"
 
-    def render(self, task: Any) -> Text:
-        speed = task.finished_speed or task.speed
-        return Text("– ep/s" if speed is None else f"{speed:.0f} ep/s")
+
+class SweepProgress:
+    """A sweep's display, fed by :func:`coadapt.experiment.sweep.run_sweep`'s events: a line per
+    landed shard, and on a terminal a bar of shards under them. The time left is the time so
+    far scaled by the seed-episodes left over those landed in this session (a shard forked
+    from its base's prefix costs less than it counts, so the estimate errs long)."""
+
+    def __init__(self, total_shards: int, console: Console | None = None) -> None:
+        self.console = console if console is not None else stderr_console()
+        self.total = total_shards
+        self.start = time.perf_counter()
+        self.trained = 0  # seed-episodes landed in this session
+        self.progress: Any = None
+        self.task: Any = None
+
+    def __enter__(self) -> SweepProgress:
+        if self.console.is_terminal:
+            self.progress = Progress(
+                TextColumn("[bold]sweep"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("shards, {task.fields[left]}"),
+                console=self.console,
+            )
+            self.task = self.progress.add_task("sweep", total=self.total, left="time left –")
+            self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+    def time_left(self, event: Mapping[str, Any]) -> str:
+        self.trained += int(event.get("seed_episodes", 0))
+        left = int(event.get("seed_episodes_left", 0))
+        elapsed = time.perf_counter() - self.start
+        if left == 0:
+            return "done"
+        if self.trained == 0:
+            return "time left –"
+        return f"{_clock(elapsed * left / self.trained)} left"
+
+    def __call__(self, event: Mapping[str, Any]) -> None:
+        kind = event.get("event")
+        if kind == "landed":
+            left = self.time_left(event)
+            host = f" on {event['host']}" if event.get("host") else ""
+            line = f"[{event['done']}/{event['total']}] {event['shard']}: {event['seconds']:.1f} s{host}"
+            if self.progress is not None:
+                self.progress.update(self.task, completed=int(event["done"]), left=left)
+            else:
+                line += f"; {left}"
+            self.console.print(line, highlight=False, soft_wrap=True, markup=False)
+        elif kind == "failed":
+            self.console.print(
+                f"FAILED {event['shard']}: {event['error']}", highlight=False, markup=False
+            )
+        elif kind == "cell":
+            self.console.print(f"  cell {event['cell']}: outputs written", highlight=False)

@@ -14,8 +14,9 @@ from typing import Any
 from pydantic import BaseModel
 
 from coadapt.agents import agent_index
-from coadapt.config.load import load_toml, preset_text
+from coadapt.config.load import load_toml
 from coadapt.config.model import ExperimentConfig, MalfunctionSpec, validate
+from coadapt.config.presets import preset_text
 from coadapt.env.layouts import get_layout
 from coadapt.errors import CoadaptError, UserError
 

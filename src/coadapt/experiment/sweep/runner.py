@@ -311,6 +311,11 @@ def run_sweep(
             seed_episodes += len(shard.seeds) * sweep.cell(shard.cell_id).config.episodes
             if progress is not None:
                 done = sum(e["status"] == "done" for e in index.shards.values())
+                left = sum(
+                    len(s.seeds) * sweep.cell(s.cell_id).config.episodes
+                    for s in sweep.shards
+                    if index.shards[s.shard_id]["status"] != "done"
+                )
                 progress(
                     {
                         "event": "landed",
@@ -319,6 +324,9 @@ def run_sweep(
                         "host": outcome.host,
                         "done": done,
                         "total": len(index.shards),
+                        "seed_episodes": len(shard.seeds)
+                        * sweep.cell(shard.cell_id).config.episodes,
+                        "seed_episodes_left": left,
                     }
                 )
             cell = sweep.cell(shard.cell_id)

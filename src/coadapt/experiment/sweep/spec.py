@@ -7,12 +7,15 @@ import itertools
 import json
 import re
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from coadapt.config.load import parse_override
 from coadapt.config.model import ExperimentConfig
+from coadapt.config.presets import shipped_sweep_names
 from coadapt.errors import CoadaptError, UserError
 from coadapt.experiment.sweep.keys import (
     BASE_SOURCES,
@@ -128,13 +131,6 @@ def shorten_cell_id(cell_id: str) -> str:
     return f"{kept}-{digest}"
 
 
-def shipped_sweep_names() -> list[str]:
-    folder = resources.files("coadapt") / "configs" / "sweeps"
-    if not folder.is_dir():
-        return []
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
-
-
 def sweep_source(name_or_path: str | Path) -> tuple[str, str, Path | None]:
     """The text, a label and the folder of a sweep file, or of a shipped sweep by name."""
     if not str(name_or_path).strip():  # as a path, "" is the current folder
@@ -159,13 +155,21 @@ def sweep_source(name_or_path: str | Path) -> tuple[str, str, Path | None]:
     )
 
 
-def load_sweep(name_or_path: str | Path, seeds_per_shard: int | None = None) -> Sweep:
+def load_sweep(
+    name_or_path: str | Path,
+    seeds_per_shard: int | None = None,
+    overrides: Sequence[str] = (),
+) -> Sweep:
     """Read, validate and expand a sweep file (or a shipped sweep by name).
 
-    ``seeds_per_shard`` overrides the file's ``[sweep] seeds_per_shard``.
+    ``seeds_per_shard`` overrides the file's ``[sweep] seeds_per_shard``; ``overrides``
+    (``--set key=value``) are laid over its ``[base]``, so the grid and the scenarios still
+    set the keys they vary.
     """
     text, label, folder = sweep_source(name_or_path)
-    return parse_sweep(text, source=label, base_dir=folder, seeds_per_shard=seeds_per_shard)
+    return parse_sweep(
+        text, source=label, base_dir=folder, seeds_per_shard=seeds_per_shard, sets=overrides
+    )
 
 
 @dataclass
@@ -179,6 +183,7 @@ def parse_sweep(
     source: str = "sweep",
     base_dir: Path | None = None,
     seeds_per_shard: int | None = None,
+    sets: Sequence[str] = (),
 ) -> Sweep:
     """Validate a sweep file's text and expand it; any problem is one :class:`CoadaptError`."""
     label = f"sweep {source!r}"
@@ -218,6 +223,10 @@ def parse_sweep(
     base_flat = flatten({k: v for k, v in base.items() if k not in BASE_SOURCES})
     for key in base_flat:
         check_key(key, f"{label}: [base]")
+    for item in sets:  # --set key=value: a [base] layer
+        key, value = parse_override(item)
+        check_key(key, "--set")
+        base_flat[key] = value
 
     # ----- grid ---------------------------------------------------------------------------
     grid_raw = raw.get("grid")
