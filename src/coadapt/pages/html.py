@@ -1,4 +1,4 @@
-"""One self-contained HTML report: CSS inline, figures as base64 PNG data URIs, no external links.
+"""One self-contained HTML report: CSS inline, figures as base64 data URIs, no external links.
 
 A report is a title and a list of :class:`Section`; a section holds blocks (:class:`Paragraph`,
 :class:`Image`, :class:`Table`, :class:`Code`, :class:`KeyValues`, :class:`Verdicts`, or a
@@ -50,7 +50,8 @@ class Paragraph:
 
 @dataclass(frozen=True)
 class Image:
-    """A figure (rendered to PNG), PNG bytes, or a ``.png``/``.svg`` file, embedded inline."""
+    """A figure (rendered to PNG), PNG bytes, or a ``.png``/``.svg``/``.gif`` file, embedded
+    inline (an animated GIF plays in the page)."""
 
     image: Figure | bytes | str | os.PathLike[str]
     caption: str = ""
@@ -113,6 +114,10 @@ _PAGES = jinja2.Environment(
 )
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: The type of an image file by its suffix (any other is read as a PNG).
+_FILE_TYPES = {".svg": "image/svg+xml", ".gif": "image/gif"}
+#: What the data of a type starts with, and the type's name.
+_SIGNATURES = {"image/png": (_PNG_SIGNATURE, "PNG"), "image/gif": (b"GIF8", "GIF")}
 
 
 def _slug(title: str, used: set[str]) -> str:
@@ -135,7 +140,8 @@ def _format_value(value: Any, float_format: str) -> str:
 
 
 def image_data_uri(image: Figure | bytes | str | os.PathLike[str]) -> str:
-    """A ``data:`` URI of the image: PNG for figures and PNG bytes, SVG for ``.svg`` files."""
+    """A ``data:`` URI of the image: PNG for figures and PNG bytes, SVG or GIF for ``.svg`` or
+    ``.gif`` files."""
     if isinstance(image, Figure):
         return "data:image/png;base64," + base64.b64encode(figure_bytes(image, "png")).decode()
     if isinstance(image, bytes):
@@ -145,9 +151,13 @@ def image_data_uri(image: Figure | bytes | str | os.PathLike[str]) -> str:
         if not path.is_file():
             raise UserError(f"image file {path} does not exist; save the figure first")
         data = path.read_bytes()
-        mime = "image/svg+xml" if path.suffix.lower() == ".svg" else "image/png"
-    if mime == "image/png" and not data.startswith(_PNG_SIGNATURE):
-        raise UserError("an image block holds bytes that are not a PNG; pass a Figure or PNG")
+        mime = _FILE_TYPES.get(path.suffix.lower(), "image/png")
+    signature, name = _SIGNATURES.get(mime, (b"", ""))
+    if not data.startswith(signature):
+        raise UserError(
+            f"an image block holds bytes that are not a {name}; pass a Figure, PNG bytes or a "
+            ".png, .svg or .gif file"
+        )
     return f"data:{mime};base64," + base64.b64encode(data).decode()
 
 

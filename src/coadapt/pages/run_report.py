@@ -11,12 +11,17 @@ import os
 import platform
 from collections.abc import Mapping, Sequence
 from importlib import metadata
-from pathlib import Path
 from typing import Any
 
 import pandas as pd
 from matplotlib.figure import Figure
 
+from coadapt.pages.definitions import (
+    detection_definitions,
+    recovery_definitions,
+    robust_definitions,
+    table_definitions,
+)
 from coadapt.pages.html import (
     Block,
     Code,
@@ -26,13 +31,15 @@ from coadapt.pages.html import (
     Section,
     Table,
     Verdicts,
-    build_report,
 )
 from coadapt.report.analysis import Analysis, Verdict
 from coadapt.report.detections import detection_summary
 from coadapt.report.format import format_duration, format_number
-from coadapt.report.names import algorithm_name, algorithm_pairs
+from coadapt.report.names import OPTIMAL, algorithm_name, algorithm_pairs
 from coadapt.report.tables import format_table_one, paper_table_one
+
+#: What an image block shows: a figure, PNG bytes, or an image file.
+Source = Figure | bytes | str | os.PathLike[str]
 
 
 def machine_info(extra: Mapping[str, Any] | None = None) -> dict[str, str]:
@@ -52,12 +59,19 @@ def machine_info(extra: Mapping[str, Any] | None = None) -> dict[str, str]:
     return info
 
 
+def definitions_block(items: Mapping[str, str]) -> KeyValues:
+    """What each number beside it is."""
+    return KeyValues(items, caption="Definitions")
+
+
 def table_section(
     table: pd.DataFrame, *, paper: pd.DataFrame | None = None, title: str = "Table I"
 ) -> Section:
     """Table I as the paper lays it out, the normal-approximation variant, and the paper's."""
     window = table.attrs.get("window")
     episode = table.attrs.get("malfunction_episode")
+    optimal = table.loc[table["algorithm"] == OPTIMAL, "mean"]
+    known = not optimal.empty and bool(optimal.notna().all())
     blocks: list[Block] = [
         Paragraph(
             "Average greedy test reward per agent, mean over runs ± half-width of the 95% "
@@ -77,10 +91,11 @@ def table_section(
         blocks.append(
             Table(format_table_one(paper, "t"), caption="Published Table I (ten runs)", index=True)
         )
+    blocks.append(definitions_block(table_definitions(window or 10, episode, known)))
     return Section(title, blocks)
 
 
-def detection_section(detections: pd.DataFrame, figure: Figure | bytes | None = None) -> Section:
+def detection_section(detections: pd.DataFrame, figure: Source | None = None) -> Section:
     """The trigger's detection delays: summary table (and the raster figure if given)."""
     summary = detection_summary(detections)
     if not summary.empty:
@@ -91,6 +106,7 @@ def detection_section(detections: pd.DataFrame, figure: Figure | bytes | None = 
             "to each run's first true detection (mean with Student-t 95% CI, and median)."
         ),
         Table(summary, caption="Detections per algorithm", float_format="{:.1f}"),
+        definitions_block(detection_definitions()),
     ]
     if figure is not None:
         blocks.append(Image(figure, caption="Trigger firings per seed (circles: detections, "
@@ -104,8 +120,11 @@ def reproduction_sections(
     figures: Mapping[str, Figure | bytes | str | os.PathLike[str]] = {},  # noqa: B006
     verdicts: Sequence[Verdict] = (),
     detections: pd.DataFrame | None = None,
-    detection_plot: Figure | bytes | None = None,
+    detection_plot: Source | None = None,
     extra_tables: Mapping[str, pd.DataFrame] = {},  # noqa: B006
+    definitions: Mapping[str, Mapping[str, str]] = {},  # noqa: B006
+    more: Sequence[Section] = (),
+    command: str | None = None,
     config_toml: str | None = None,
     run_time_s: float | None = None,
     machine: Mapping[str, Any] | None = None,
@@ -116,8 +135,9 @@ def reproduction_sections(
     """The sections of the paper's reproduction report, in reading order.
 
     ``figures`` maps a caption to a figure; ``extra_tables`` maps a caption to a DataFrame (e.g.
-    :func:`~.summaries.recovery_summary`, :func:`~.summaries.robust_summary`). Empty parts are left
-    out.
+    :func:`~.summaries.recovery_summary`, :func:`~.summaries.robust_summary`), each followed by
+    its ``definitions`` where given; ``more`` sections follow the detections; ``command`` heads
+    the "Run" section. Empty parts are left out.
     """
     paper = paper_table_one() if paper is None else paper
     sections = []
@@ -132,13 +152,14 @@ def reproduction_sections(
         )
     if detections is not None:
         sections.append(detection_section(detections, detection_plot))
+    sections.extend(more)
     if extra_tables:
-        sections.append(
-            Section(
-                "More statistics",
-                [Table(frame, caption=caption) for caption, frame in extra_tables.items()],
-            )
-        )
+        tables: list[Block] = []
+        for caption, frame in extra_tables.items():
+            tables.append(Table(frame, caption=caption))
+            if caption in definitions:
+                tables.append(definitions_block(definitions[caption]))
+        sections.append(Section("More statistics", tables))
     if discussion:
         sections.append(Section("Discussion", [Paragraph(text) for text in discussion]))
     sections.append(departures_section(departures))
@@ -147,6 +168,8 @@ def reproduction_sections(
         facts["run time"] = format_duration(run_time_s)
     facts.update(machine if machine is not None else machine_info())
     run_blocks: list[Block] = [KeyValues(facts)]
+    if command is not None:
+        run_blocks.insert(0, Code(command, caption="The command that made the run"))
     if config_toml is not None:
         run_blocks.append(Code(config_toml, caption="Configuration (TOML)"))
     sections.append(Section("Run", run_blocks))
@@ -238,56 +261,34 @@ def discussion(
     return paragraphs
 
 
-def write_run_report(
-    path: str | os.PathLike[str],
+def _more_statistics(
     analysis: Analysis,
-    *,
-    name: str,
-    algorithms: Sequence[str],
-    seeds: int,
-    episodes: int,
-    malfunction: str,
-    figures: Mapping[str, Figure | bytes | str | os.PathLike[str]],
-    detection_plot: Figure | bytes | None,
-    config_toml: str,
-    run_time_s: float | None,
-    facts: Mapping[str, str],
-    departures: Sequence[tuple[str, str, str, str]] = (),
-) -> Path:
-    """The run folder's ``report.html``, from its analysis and figures."""
-    paper = paper_table_one()
-    split = analysis.malfunction_episode
+) -> tuple[dict[str, pd.DataFrame], dict[str, dict[str, str]]]:
+    """The recovery and robust tables after the malfunction, and their definitions."""
     extra: dict[str, pd.DataFrame] = {}
-    if split is not None and not analysis.recovery_summary.empty:
-        summary = analysis.recovery_summary
-        extra["Recovery of the team reward after the malfunction (mean over runs, 95% CI)"] = (
-            summary[summary["agent"] == "team"].reset_index(drop=True)
+    definitions: dict[str, dict[str, str]] = {}
+    if analysis.malfunction_episode is None or analysis.recovery_summary.empty:
+        return extra, definitions
+    summary = analysis.recovery_summary
+    caption = "Recovery of the team reward after the malfunction (mean over runs, 95% CI)"
+    extra[caption] = summary[summary["agent"] == "team"].reset_index(drop=True)
+    targets = analysis.optimum is not None and "after" in analysis.optimum
+    definitions[caption] = recovery_definitions(analysis.window, targets)
+    if not analysis.robust.empty:
+        caption = "Robust summary after the malfunction (IQM, probability of improvement)"
+        extra[caption] = analysis.robust
+        definitions[caption] = robust_definitions(analysis.window, analysis.bootstrap_reps)
+    return extra, definitions
+
+
+def gif_section(gifs: Mapping[str, tuple[str, Source]]) -> Section:
+    """The animated greedy episodes (``figures/episode-*.gif``), or why there are none."""
+    title = "A greedy episode before and after the malfunction"
+    if not gifs:
+        text = (
+            "No episode GIF in this run folder's figures/ (a run without checkpoints, or one "
+            "written before coadapt drew them); `coadapt render RUN_DIR --when before` (and "
+            "`--when after`) draws one."
         )
-        if not analysis.robust.empty:
-            extra["Robust summary after the malfunction (IQM, probability of improvement)"] = (
-                analysis.robust
-            )
-    sections = reproduction_sections(
-        table=analysis.table,
-        figures=figures,
-        verdicts=analysis.verdicts,
-        detections=analysis.detections,
-        detection_plot=detection_plot,
-        extra_tables=extra,
-        config_toml=config_toml,
-        run_time_s=run_time_s,
-        machine=machine_info(facts),
-        discussion=discussion(
-            analysis.table, analysis.optimum, algorithms, seeds, episodes, paper, analysis.window
-        ),
-        paper=paper,
-        departures=departures,
-    )
-    subtitle = (
-        f"{', '.join(algorithm_name(a) for a in algorithms)}; {seeds} seeds × "
-        f"{episodes:,} episodes; malfunction: {malfunction}"
-        + (f" from episode {split:,}" if split is not None else "")
-    )
-    return build_report(
-        Path(path), title=f"Collaborative Adaptation: {name}", sections=sections, subtitle=subtitle
-    )
+        return Section(title, [Paragraph(text)])
+    return Section(title, [Image(image, caption=caption) for caption, image in gifs.values()])

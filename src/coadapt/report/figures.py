@@ -93,6 +93,8 @@ ALGORITHM_COLORS = {
     "ca-iql": "#937860",
 }
 _FALLBACK_COLORS = ("#DA8BC3", "#8C8C8C", "#CCB974", "#64B5CD")
+#: Episodes of the trailing mean that smooths the training curves (reward, loss).
+SMOOTH = 50
 MALFUNCTION_STYLE: dict[str, Any] = {
     "color": ".25",
     "linestyle": ":",
@@ -226,7 +228,7 @@ def learning_curves(
     malfunction_episode: int | None = 5000,
     optimum: Mapping[str, Mapping[str, float]] | None = None,
     relations: Mapping[str, DrawsOnAxes] | None = None,
-    smooth: int = 50,
+    smooth: int = SMOOTH,
     *,
     confidence: float = 0.95,
     max_points: int = 2000,

@@ -1,13 +1,15 @@
 """Where a run came from: the package and git revision, and the ``config.toml`` it writes.
 
-``config.toml`` is the fully resolved config under a comment header (provenance and the
-config's fingerprint); :func:`read_run_config` reads a run folder's back.
+``config.toml`` is the fully resolved config under a comment header (provenance, the command
+that wrote it and the config's fingerprint); :func:`read_run_config` reads a run folder's
+back, :func:`read_provenance` its header.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from importlib import metadata
@@ -88,6 +90,17 @@ def machine_provenance() -> dict[str, str]:
     }
 
 
+def command_line(argv: list[str] | None = None) -> str:
+    """This process's command (``sys.argv``) as one shell line: ``coadapt ...`` when it is the
+    CLI (the ``coadapt`` script or ``python -m coadapt``), else as run (the Python API)."""
+    args = list(sys.argv if argv is None else argv)
+    program = Path(args[0]) if args else Path("python")
+    cli = program.name == "coadapt" or program.parts[-2:] == ("coadapt", "__main__.py")
+    line = shlex.join(["coadapt" if cli else str(program), *args[1:]])
+    # One comment line in config.toml, whatever the arguments hold.
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in line)
+
+
 def config_text(config: ExperimentConfig) -> str:
     """``config.toml``: a comment header (provenance, ignored by every TOML reader) + the config."""
     parts = [f"coadapt {package_version()}"]
@@ -99,6 +112,7 @@ def config_text(config: ExperimentConfig) -> str:
         "# coadapt experiment config, fully resolved (every key with a value, defaults included).",
         "# Run it again with `coadapt train --config <this file>`; # lines are comments.",
         f"# provenance: {'; '.join(parts)}",
+        f"# command: {command_line()}",
         "# machine: " + "; ".join(f"{k}: {v}" for k, v in machine_provenance().items()),
         "# (the same config repeats bit for bit with the same machine line; docs/reproduce.md)",
         f"# fingerprint: {config_fingerprint(config)} (what --resume checks; name and [run] "
@@ -123,6 +137,23 @@ def read_run_config(out_dir: str | os.PathLike[str]) -> ExperimentConfig:
             "rerun it with --force"
         )
     return validate(data)
+
+
+#: The header lines of ``config.toml`` that :func:`read_provenance` reads.
+_HEADER_KEYS = ("provenance", "command", "machine")
+
+
+def read_provenance(out_dir: str | os.PathLike[str]) -> dict[str, str]:
+    """The provenance, command and machine lines of a run folder's ``config.toml`` header
+    (those it has: a run written before coadapt recorded its command has none)."""
+    found: dict[str, str] = {}
+    for line in (Path(out_dir) / "config.toml").read_text(errors="replace").splitlines():
+        if not line.startswith("#"):
+            break
+        key, sep, value = line[1:].strip().partition(": ")
+        if sep and key in _HEADER_KEYS:
+            found.setdefault(key, value)
+    return found
 
 
 def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
