@@ -3,6 +3,8 @@
 Every writer goes through :func:`atomic_write_bytes`: a temp file in the target's folder, then
 ``os.replace``. A reader never sees a half-written file, a failure leaves the old file (or
 none) and no temp file behind, and the new file gets ``0666 & ~umask`` like ``open(..., "w")``.
+Kept by hand: ``atomicwrites``, the library for it, is archived, and ``tempfile`` alone gives a
+0600 file.
 """
 
 from __future__ import annotations

@@ -124,7 +124,8 @@ def adopt_unbounded_entries(folder: Path) -> int:
     JAX writes an entry in place, then its ``-atime``: a write cut short (a full disk, a
     file-size limit, ``kill -9``) leaves a torn entry with no ``-atime``, which JAX would
     never rewrite (every run would warn and compile that program again). Such an entry is
-    deleted here instead of adopted, so the next compile writes it whole."""
+    deleted here instead of adopted, so the next compile writes it whole. Kept by hand: JAX
+    has no API to check or repair its cache, so this reads its files' documented layout."""
 
     def unadopted() -> list[tuple[Path, Path]]:
         pairs = [(e, e.with_name(e.name.removesuffix("-cache") + "-atime")) for e in entries]
