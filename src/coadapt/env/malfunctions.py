@@ -2,11 +2,13 @@
 schedule's host-side twin.
 
 A malfunction overrides an agent's chosen action (paper, "Experiments": the green robot
-"cannot move" from episode 5,000): ``immobile``, ``one-way:<dir>`` or ``erratic:<p>``. As
-data (:class:`Malfunctions`, one entry per agent) it never recompiles the environment; a
-:class:`Schedule` says which agent breaks at which episode, for the trainer, and is never shown
-to the learners. :class:`HostSchedule` reads the same entries on the host: what is in force at
-an episode, the first malfunction during training, its description, whether it is random.
+"cannot move" from episode 5,000): ``immobile``, ``one-way:<dir>``, ``erratic:<p>``, or a kind
+added with :func:`coadapt.env.rules.register_malfunction` (the kinds are declared there, once;
+the grammar here reads them). As data (:class:`Malfunctions`, one entry per agent) it never
+recompiles the environment; a :class:`Schedule` says which agent breaks at which episode, for
+the trainer, and is never shown to the learners. :class:`HostSchedule` reads the same entries
+on the host: what is in force at an episode, the first malfunction during training, its
+description, whether it is random.
 """
 
 from __future__ import annotations
@@ -26,16 +28,16 @@ from coadapt.errors import UserError
 
 DIRECTION_NAMES = {"up": rules.UP, "down": rules.DOWN, "left": rules.LEFT, "right": rules.RIGHT}
 #: Malfunction types that mean "healthy" (a schedule entry that breaks nothing).
-HEALTHY_TYPES = ("none", "healthy", "")
+HEALTHY_TYPES = ("none", *rules.HEALTHY_ALIASES)
 
 
 @struct.dataclass
 class Malfunctions:
     """Per-agent malfunction assignment, as data (changing it never recompiles)."""
 
-    kind: jax.Array  # (n,) int32: rules.HEALTHY / IMMOBILE / ONE_WAY / ERRATIC
-    direction: jax.Array  # (n,) int32: the one allowed move for ONE_WAY
-    prob: jax.Array  # (n,) float32: the replacement probability for ERRATIC
+    kind: jax.Array  # (n,) int32: a code of rules.MALFUNCTION_KINDS (0: healthy)
+    direction: jax.Array  # (n,) int32: a "direction" kind's argument (one-way's one move)
+    prob: jax.Array  # (n,) float32: a "probability" kind's argument (erratic's p)
 
     @staticmethod
     def healthy(n_agents: int) -> Malfunctions:
@@ -46,32 +48,42 @@ class Malfunctions:
         )
 
 
+def _forms(healthy: bool = False) -> str:
+    """``immobile, one-way:<up|down|left|right> or erratic:<p>``: every kind, as written."""
+    forms = (["none"] if healthy else []) + [k.form for k in rules.MALFUNCTION_KINDS[1:]]
+    return ", ".join(forms[:-1]) + " or " + forms[-1] if len(forms) > 1 else forms[0]
+
+
+def _argument(spec: str, kind: rules.MalfunctionKind, raw: str) -> tuple[int, float]:
+    """The ``(direction, prob)`` of ``kind:raw``."""
+    if kind.argument == "direction":
+        if raw not in DIRECTION_NAMES:
+            raise UserError(
+                f"malfunction {spec!r}: unknown direction {raw!r}; use up, down, left or right"
+            )
+        return DIRECTION_NAMES[raw], 0.0
+    try:
+        p = float(raw)
+    except ValueError:
+        p = -1.0
+    if not 0.0 <= p <= 1.0:
+        raise UserError(f"malfunction {spec!r}: p must be a number in [0, 1], e.g. {kind.name}:0.3")
+    return 0, p
+
+
 def parse_malfunction(spec: str) -> tuple[int, int, float]:
-    """``none``, ``immobile``, ``one-way:<up|down|left|right>`` or ``erratic:<p>``."""
+    """``none``, ``immobile``, ``one-way:<up|down|left|right>``, ``erratic:<p>`` or a
+    registered kind, to ``(code, direction, prob)``."""
     text = spec.strip().lower()
     if text in HEALTHY_TYPES:
         return rules.HEALTHY, 0, 0.0
-    if text == "immobile":
-        return rules.IMMOBILE, 0, 0.0
-    if text.startswith("one-way:"):
-        direction = text.split(":", 1)[1]
-        if direction not in DIRECTION_NAMES:
-            raise UserError(
-                f"malfunction {spec!r}: unknown direction {direction!r}; use up, down, left or right"
-            )
-        return rules.ONE_WAY, DIRECTION_NAMES[direction], 0.0
-    if text.startswith("erratic:"):
-        raw = text.split(":", 1)[1]
-        try:
-            p = float(raw)
-        except ValueError:
-            p = -1.0
-        if not 0.0 <= p <= 1.0:
-            raise UserError(f"malfunction {spec!r}: p must be a number in [0, 1], e.g. erratic:0.3")
-        return rules.ERRATIC, 0, p
-    raise UserError(
-        f"unknown malfunction {spec!r}; use immobile, one-way:<up|down|left|right> or erratic:<p>"
-    )
+    name, colon, raw = text.partition(":")
+    for code, kind in enumerate(rules.MALFUNCTION_KINDS):
+        if code != rules.HEALTHY and kind.name == name and bool(colon) == bool(kind.argument):
+            if kind.argument is None:
+                return code, 0, 0.0
+            return (code, *_argument(spec, kind, raw))
+    raise UserError(f"unknown malfunction {spec!r}; use {_forms()}")
 
 
 def malfunctions_from(spec: Mapping[str, str] | None, n_agents: int) -> Malfunctions:
@@ -86,8 +98,7 @@ def malfunctions_from(spec: Mapping[str, str] | None, n_agents: int) -> Malfunct
         k = agent_index(agent, n_agents)
         if not isinstance(text, str):
             raise UserError(
-                f"malfunction {text!r} of {agent} is not text; use none, immobile, "
-                "one-way:<up|down|left|right> or erratic:<p>"
+                f"malfunction {text!r} of {agent} is not text; use {_forms(healthy=True)}"
             )
         kind[k], direction[k], prob[k] = parse_malfunction(text)
     return Malfunctions(jnp.asarray(kind), jnp.asarray(direction), jnp.asarray(prob))
@@ -155,13 +166,16 @@ def describe_device(malfunctions: Malfunctions) -> dict[str, str]:
     directions = np.asarray(malfunctions.direction)
     probs = np.asarray(malfunctions.prob)
     active = {}
-    for k, kind in enumerate(kinds.tolist()):
-        if kind == rules.ONE_WAY:
-            active[f"agent_{k}"] = f"one-way:{rules.ACTION_NAMES[int(directions[k])]}"
-        elif kind == rules.ERRATIC:
-            active[f"agent_{k}"] = f"erratic:{float(probs[k]):g}"
-        elif kind != rules.HEALTHY:
-            active[f"agent_{k}"] = rules.MALFUNCTION_NAMES[kind]
+    for k, code in enumerate(kinds.tolist()):
+        if code == rules.HEALTHY or not 0 <= code < len(rules.MALFUNCTION_KINDS):
+            continue  # a code past the table acts healthy (rules.effective_actions)
+        kind = rules.kind_of(code)
+        if kind.argument == "direction":
+            active[f"agent_{k}"] = f"{kind.name}:{rules.ACTION_NAMES[int(directions[k])]}"
+        elif kind.argument == "probability":
+            active[f"agent_{k}"] = f"{kind.name}:{float(probs[k]):g}"
+        else:
+            active[f"agent_{k}"] = kind.name
     return active
 
 
@@ -176,10 +190,11 @@ def describe(active: Mapping[str, str]) -> str:
 
 
 def is_stochastic(active: Mapping[str, str]) -> bool:
-    """Whether any of ``active`` draws at random (``erratic:p`` with ``p > 0``)."""
-    for kind in active.values():
-        code, _, prob = parse_malfunction(kind)
-        if code == rules.ERRATIC and prob > 0:
+    """Whether any of ``active`` draws at random (``erratic:p`` with ``p > 0``, or a random
+    registered kind)."""
+    for text in active.values():
+        code, _, prob = parse_malfunction(text)
+        if rules.kind_of(code).stochastic(prob):
             return True
     return False
 

@@ -1,5 +1,9 @@
 """The grid world's rules, once: effective actions, pushes, moves, consumption and penalty.
 
+The malfunction kinds are declared here, once (:data:`MALFUNCTION_KINDS`, one
+:class:`MalfunctionKind` each: its name, its override of the chosen actions, its argument,
+whether it is random); :func:`register_malfunction` adds one (docs/extending.md).
+
 Every function is pure, jit- and vmap-safe, and has no Python control flow on traced values.
 The training loop, the PettingZoo/Gymnasium wrappers, the renderer and the exact solver all go
 through :func:`resolve_moves` and :func:`consume_and_reward` (via :func:`coadapt.env.core.step`).
@@ -7,9 +11,16 @@ through :func:`resolve_moves` and :func:`consume_and_reward` (via :func:`coadapt
 
 from __future__ import annotations
 
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from coadapt.errors import UserError
 
 UP, DOWN, LEFT, RIGHT, IDLE = 0, 1, 2, 3, 4
 N_ACTIONS = 5
@@ -19,9 +30,111 @@ ACTION_NAMES = ("up", "down", "left", "right", "idle")
 #: command refused before any work wrote a compile-cache entry.
 DELTAS = np.array([[-1, 0], [1, 0], [0, -1], [0, 1], [0, 0]], dtype=np.int32)
 
-# Malfunction kinds, as data so that changing them never recompiles.
-HEALTHY, IMMOBILE, ONE_WAY, ERRATIC = 0, 1, 2, 3
-MALFUNCTION_NAMES = ("none", "immobile", "one-way", "erratic")
+# -- Malfunction kinds: declared once, here -----------------------------------------------------
+# A kind is a row of MALFUNCTION_KINDS; its code (its index) is what an agent's malfunction holds
+# as data, so changing an agent's malfunction never recompiles. The grammar and its readback
+# (env/malfunctions.py) and the exact solver's determinism check (solver/) read the rows.
+
+
+class Draws(NamedTuple):
+    """The random draws of one step, one of each per agent, for the kinds that are random."""
+
+    uniform: jax.Array  # (n,) float32 in [0, 1)
+    action: jax.Array  # (n,) int32: a uniformly random action, 0..4
+
+
+#: ``override(actions, direction, prob, draws) -> actions``: the effective actions were every
+#: agent of this kind, from the chosen actions and each agent's own ``direction`` and ``prob``.
+Override = Callable[[jax.Array, jax.Array, jax.Array, Draws], jax.Array]
+
+
+@dataclass(frozen=True)
+class MalfunctionKind:
+    """One malfunction kind: its name in the grammar, the override of the chosen actions,
+    its argument (the text after ``name:``) and whether it draws at random.
+
+    ``argument`` is None (``immobile``), ``"direction"`` (``one-way:up``: the agent's
+    ``direction``, an action) or ``"probability"`` (``erratic:0.3``: its ``prob``, in [0, 1]).
+    ``random``: the override reads ``draws`` (with a ``"probability"`` argument, only when
+    ``prob > 0``); a kind that is not random must give the same actions for every key, as the
+    exact solver takes it to.
+    """
+
+    name: str
+    override: Override
+    argument: Literal["direction", "probability"] | None = None
+    random: bool = False
+
+    @property
+    def form(self) -> str:
+        """How it is written: ``immobile``, ``one-way:<up|down|left|right>``, ``erratic:<p>``."""
+        if self.argument == "direction":
+            return f"{self.name}:<up|down|left|right>"
+        if self.argument == "probability":
+            return f"{self.name}:<p>"
+        return self.name
+
+    def stochastic(self, prob: float) -> bool:
+        """Whether an agent of this kind with this ``prob`` acts at random."""
+        return self.random and (self.argument != "probability" or prob > 0)
+
+
+#: Every kind, in code order (code 0 is healthy). Add one with :func:`register_malfunction`.
+MALFUNCTION_KINDS: list[MalfunctionKind] = []
+#: The names that mean healthy besides ``none`` (the healthy kind's own name).
+HEALTHY_ALIASES = ("healthy", "")
+_NAME = re.compile(r"[a-z][a-z0-9_-]*\Z")
+
+
+def register_malfunction(kind: MalfunctionKind) -> int:
+    """Add a kind to the grammar and the rules; returns its code.
+
+    Register at import time, before any step is compiled: a jitted step traces the kinds
+    known when it compiles, so registering clears JAX's in-memory compilation caches.
+    """
+    names = {k.name for k in MALFUNCTION_KINDS}
+    if not _NAME.match(kind.name) or kind.name in names or kind.name in HEALTHY_ALIASES:
+        raise UserError(
+            f"malfunction kind {kind.name!r}: a name must be new and lower case (letters, digits, "
+            f"'-' or '_'); taken: {', '.join(sorted(names | {'healthy'}))}"
+        )
+    if kind.argument not in (None, "direction", "probability"):
+        raise UserError(
+            f"malfunction kind {kind.name!r}: argument {kind.argument!r}; use None, "
+            "'direction' or 'probability'"
+        )
+    MALFUNCTION_KINDS.append(kind)
+    jax.clear_caches()
+    return len(MALFUNCTION_KINDS) - 1
+
+
+def kind_of(code: int) -> MalfunctionKind:
+    """The kind of a code (an agent's ``Malfunctions.kind``)."""
+    return MALFUNCTION_KINDS[code]
+
+
+def _healthy(actions: jax.Array, direction: jax.Array, prob: jax.Array, draws: Draws) -> jax.Array:
+    return actions
+
+
+def _immobile(actions: jax.Array, direction: jax.Array, prob: jax.Array, draws: Draws) -> jax.Array:
+    return jnp.full_like(actions, IDLE)  # it can still be pushed (resolve_moves)
+
+
+def _one_way(actions: jax.Array, direction: jax.Array, prob: jax.Array, draws: Draws) -> jax.Array:
+    return jnp.where(actions == direction, actions, IDLE)
+
+
+def _erratic(actions: jax.Array, direction: jax.Array, prob: jax.Array, draws: Draws) -> jax.Array:
+    return jnp.where(draws.uniform < prob, draws.action, actions)
+
+
+HEALTHY = register_malfunction(MalfunctionKind("none", _healthy))
+IMMOBILE = register_malfunction(MalfunctionKind("immobile", _immobile))
+ONE_WAY = register_malfunction(MalfunctionKind("one-way", _one_way, argument="direction"))
+ERRATIC = register_malfunction(
+    MalfunctionKind("erratic", _erratic, argument="probability", random=True)
+)
 
 
 def effective_actions(
@@ -33,18 +146,21 @@ def effective_actions(
 ) -> jax.Array:
     """Override chosen actions by each agent's malfunction (docs/environment.md, rule 1, "Effective action").
 
-    ``immobile``: always idle. ``one-way``: any move but ``direction`` becomes idle.
-    ``erratic``: with probability ``prob`` a uniformly random action replaces the choice.
+    Each agent gets the override of its kind (:data:`MALFUNCTION_KINDS`): ``immobile``,
+    always idle; ``one-way``, any move but ``direction`` becomes idle; ``erratic``, with
+    probability ``prob`` a uniformly random action replaces the choice. A code past the
+    table acts healthy. The draws are made once per step, whatever the kinds.
     """
     n = actions.shape[0]
     k_flip, k_act = jax.random.split(key)
-    flip = jax.random.uniform(k_flip, (n,)) < prob
-    random_action = jax.random.randint(k_act, (n,), 0, N_ACTIONS)
-    erratic = jnp.where(flip, random_action, actions)
-    one_way = jnp.where(actions == direction, actions, IDLE)
-    out = jnp.where(kind == IMMOBILE, IDLE, actions)
-    out = jnp.where(kind == ONE_WAY, one_way, out)
-    out = jnp.where(kind == ERRATIC, erratic, out)
+    draws = Draws(
+        uniform=jax.random.uniform(k_flip, (n,)),
+        action=jax.random.randint(k_act, (n,), 0, N_ACTIONS),
+    )
+    out = actions
+    for code, spec in enumerate(MALFUNCTION_KINDS):  # static: the table, read as it traces
+        if code != HEALTHY:
+            out = jnp.where(kind == code, spec.override(actions, direction, prob, draws), out)
     return out.astype(jnp.int32)
 
 

@@ -114,15 +114,21 @@ def reward_coefficients(weights: Any, n_agents: int) -> np.ndarray:
 
 
 def check_deterministic(params: core.EnvParams) -> None:
-    """Refuse instances whose transitions are random (an ``erratic`` agent with ``p > 0``)."""
-    kind = np.asarray(params.malfunctions.kind)
-    prob = np.asarray(params.malfunctions.prob)
-    erratic = np.flatnonzero((kind == rules.ERRATIC) & (prob > 0))
-    if erratic.size:
-        agents = ", ".join(f"agent_{k}" for k in erratic)
+    """Refuse instances whose transitions are random: an agent whose malfunction kind draws at
+    random (``erratic`` with ``p > 0``; see ``rules.MalfunctionKind.stochastic``)."""
+    kind = np.asarray(params.malfunctions.kind).tolist()
+    prob = np.asarray(params.malfunctions.prob).tolist()
+    known = [
+        (k, rules.kind_of(c)) for k, c in enumerate(kind) if 0 < c < len(rules.MALFUNCTION_KINDS)
+    ]
+    random = [(k, spec.name) for k, spec in known if spec.stochastic(prob[k])]
+    if random:
+        agents = ", ".join(f"agent_{k}" for k, _ in random)
+        names = " or ".join(dict.fromkeys(name for _, name in random))
+        fixed = [k.name for k in rules.MALFUNCTION_KINDS[1:] if not k.random]
         raise UserError(
-            f"the exact solver needs a deterministic environment but {agents} is erratic; "
-            "use immobile, one-way or no malfunction"
+            f"the exact solver needs a deterministic environment but {agents} is {names}; "
+            f"use {', '.join(fixed)} or no malfunction"
         )
 
 
@@ -145,7 +151,7 @@ def solve(
     CoadaptError) naming the limit is raised, the time checked at least once per device call.
     ``progress(states, seconds, phase)`` (or ``progress(states, seconds)``) is called about
     every ten seconds in every phase (see :class:`~coadapt.solver.instance.Budget`).
-    Erratic malfunctions are refused (not deterministic).
+    Erratic malfunctions (and any random kind) are refused (not deterministic).
 
     Sizes on the paper's world (25 steps): 324 expanded states without malfunction, 156 with
     ``agent_3`` immobile (a few seconds, mostly compilation); under ``support:agent_3`` about
