@@ -40,6 +40,7 @@ nav:
       - Sweeps: sweeps.md
       - Live tracking: tracking.md
       - Interop (EPyMARL, JaxMARL, PettingZoo): interop.md
+      - Extending coadapt: extending.md
   - Results:
       - Results, run by run: results.md
       - Learners that keep what they learn: stability.md
