@@ -17,6 +17,7 @@ import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from coadapt.report.figures import (
     MALFUNCTION_STYLE,
@@ -57,8 +58,15 @@ def _seed_grid(
             ax.set_gid(f"seed:{algorithm}:{seeds[position]}")
             ax.set_title(f"{algorithm_name(algorithm)} · seed {seeds[position]}", fontsize=10)
             ax.tick_params(labelsize=8)
+            # Small panels: three episode ticks, written short (5k), so the labels never meet.
+            ax.xaxis.set_major_locator(MaxNLocator(3, integer=True))
+            ax.xaxis.set_major_formatter(FuncFormatter(_short_episode))
             panels[(algorithm, seeds[position])] = ax
     return fig, panels
+
+
+def _short_episode(value: float, _: object) -> str:
+    return f"{value / 1000:g}k" if abs(value) >= 1000 else f"{value:g}"
 
 
 def _runs(frame: pd.DataFrame, algorithms: Sequence[str]) -> list[tuple[str, list[int]]]:
@@ -95,6 +103,12 @@ def seed_panels(
                 _draw_optimum(ax, team, [TEAM], colors, malfunction_episode, x.min(), x.max())
             if malfunction_episode is not None:
                 ax.axvline(malfunction_episode, gid="malfunction", **MALFUNCTION_STYLE)
+        # The first tenth of training (a random policy's -400s) would flatten what follows.
+        later = tests[tests.index.get_level_values("episode") >= _first_tenth(tests)][labels]
+        low, high = float(np.nanmin(later.to_numpy())), float(np.nanmax(later.to_numpy()))
+        if math.isfinite(low) and math.isfinite(high):
+            margin = max(1.0, 0.1 * (high - low))
+            next(iter(panels.values())).set_ylim(low - margin, high + margin)  # shared y
         handles: list[Any] = [
             Line2D([], [], color=colors[label], linewidth=3.0) for label in labels
         ]
@@ -106,6 +120,11 @@ def seed_panels(
         fig.supxlabel("Episode #", fontsize=11)
         fig.supylabel("Greedy test return", fontsize=11)
         return _freeze_layout(fig)
+
+
+def _first_tenth(tests: pd.DataFrame) -> float:
+    episodes = tests.index.get_level_values("episode")
+    return float(episodes.min() + 0.1 * (episodes.max() - episodes.min()))
 
 
 def _small_legend(
