@@ -1,14 +1,15 @@
 """docs/extending.md: every Python block runs, in order, in one namespace, as the page shows it.
 
-The page registers a malfunction kind (``reversed``); the registry is put back afterwards so
-that the tests after this one see only the shipped kinds.
+The page registers a malfunction kind (``reversed``), which clears JAX's in-memory compile
+caches: it runs in a subprocess of its own, so that this worker keeps its compiled programs
+and its registry of the shipped kinds.
 """
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import types
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,16 +24,6 @@ from coadapt.errors import CoadaptError
 from tests.docs.test_python_snippets import python_blocks
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "extending.md"
-
-
-@pytest.fixture
-def shipped_kinds_after() -> Iterator[None]:
-    kinds = list(rules.MALFUNCTION_KINDS)
-    try:
-        yield
-    finally:
-        rules.MALFUNCTION_KINDS[:] = kinds
-        jax.clear_caches()  # no compiled step may keep the page's kind
 
 
 def test_the_page_has_one_block_per_component() -> None:
@@ -59,8 +50,18 @@ def run_page() -> dict[str, Any]:
     return vars(page)
 
 
-@pytest.mark.usefixtures("shipped_kinds_after")
-def test_every_block_runs_in_order_in_one_namespace() -> None:
+def test_every_block_runs_in_order_in_one_namespace(cli_env: dict) -> None:
+    root = DOC.parents[1]
+    code = "from tests.docs.test_extending import check_page; check_page()"
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, env=cli_env, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert done.stdout.strip().endswith("page checked")
+
+
+def check_page() -> None:
+    """Run the page and check what its blocks built (in the subprocess above)."""
     ns = run_page()
     # The new kind is a real kind: parsed, stepped, and reversed the chosen move.
     assert parse_malfunction("reversed") == (ns["REVERSED"], 0, 0.0)
@@ -78,11 +79,11 @@ def test_every_block_runs_in_order_in_one_namespace() -> None:
     # The layout's optimum and the ring's weights.
     assert ns["best"].length == 2 and ns["best"].agent_returns == (8.0, 8.0)
     np.testing.assert_allclose(ns["ring"].weights.sum(axis=0), 1.5)
+    print("page checked")
 
 
-@pytest.mark.usefixtures("shipped_kinds_after")
-def test_the_registry_is_put_back() -> None:
-    """Whatever ran before, only the shipped kinds are known here."""
+def test_the_page_leaves_this_process_alone() -> None:
+    """Only the shipped kinds are known here, whatever ran before."""
     assert [k.name for k in rules.MALFUNCTION_KINDS] == ["none", "immobile", "one-way", "erratic"]
     with pytest.raises(CoadaptError, match="unknown malfunction 'reversed'"):
         parse_malfunction("reversed")
