@@ -30,4 +30,5 @@ def test_bit_identity_holds_at_the_optimisation_level_users_run() -> None:
         text=True,
     )
     assert done.returncode == 0, done.stdout[-4000:]
-    assert f"{len(AT_FULL_OPTIMISATION)} passed" in done.stdout
+    # -q on top of the project's own -q: one line of progress, a dot per passed test.
+    assert done.stdout.split()[0] == "." * len(AT_FULL_OPTIMISATION), done.stdout
