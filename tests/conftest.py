@@ -20,11 +20,6 @@ from coadapt.runtime.jobs import SINGLE_THREAD_XLA
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("XLA_FLAGS", SINGLE_THREAD_XLA)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# XLA at its lowest optimisation level: compiling is most of the suite's time, and this cuts
-# it by about 40% (tests/test_optimized.py measures nothing; it checks that the properties
-# hold at the level users run). The bits differ from an optimised build's, in every process
-# of the session alike (CLI subprocesses and workers inherit it).
-os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # One cache folder per session: pytest-xdist's workers inherit the controller's.
 _OWNS_CACHE = "COADAPT_TEST_JAX_CACHE" not in os.environ
 if _OWNS_CACHE:
