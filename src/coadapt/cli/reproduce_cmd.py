@@ -152,13 +152,17 @@ def print_json_summary(out: Path) -> None:
     from coadapt.report.analysis import read_analysis
 
     analysis = read_analysis(out)
-    table = analysis.table.astype(object).where(analysis.table.notna(), None)
     verdicts = [
         {"claim": v.claim, "verdict": v.verdict, "holds": v.holds, "evidence": v.evidence}
         for v in analysis.verdicts
     ]
-    result = {"out": str(out), "table": table.to_dict(orient="records"), "verdicts": verdicts}
+    result = {"out": str(out), "table": json_records(analysis.table), "verdicts": verdicts}
     typer.echo(json.dumps(result, indent=2))
+
+
+def json_records(frame: pd.DataFrame) -> list[dict[str, Any]]:
+    """``frame``'s rows for ``--json``: a missing value (NaN) is null, as JSON has no NaN."""
+    return frame.astype(object).where(frame.notna(), None).to_dict(orient="records")
 
 
 def run_and_report(
@@ -269,8 +273,8 @@ def evaluate(
     if as_json:
         import json
 
-        rows = frame.astype(object).where(frame.notna(), None).to_dict(orient="records")
-        typer.echo(json.dumps({"run": str(run_dir), "evaluation": rows}, indent=2, default=str))
+        result = {"run": str(run_dir), "evaluation": json_records(frame)}
+        typer.echo(json.dumps(result, indent=2, default=str))
         return
     console = _console()
     wide: dict[str, list[str]] = {}

@@ -1,28 +1,39 @@
 """The shipped presets (``src/coadapt/configs/*.toml``): their names, text and one-sentence
-summaries; the shipped sweeps' names. Light on purpose (no pydantic): the command line lists them in its ``--help``."""
+summaries; the shipped sweeps (``configs/sweeps/*.toml``). Light on purpose (no pydantic): the
+command line lists them in its ``--help``."""
 
 from __future__ import annotations
 
 import re
 from importlib import resources
+from importlib.resources.abc import Traversable
 
 from coadapt.errors import UserError
 
-
-def preset_names() -> list[str]:
-    folder = resources.files("coadapt") / "configs"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+_CONFIGS = resources.files("coadapt") / "configs"
 
 
-def shipped_sweep_names() -> list[str]:
-    folder = resources.files("coadapt") / "configs" / "sweeps"
+def _toml_names(folder: Traversable) -> list[str]:
     if not folder.is_dir():
         return []
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
+def preset_names() -> list[str]:
+    return _toml_names(_CONFIGS)
+
+
+def shipped_sweep_names() -> list[str]:
+    return _toml_names(_CONFIGS / "sweeps")
+
+
+def shipped_sweep_path(name: str) -> Traversable:
+    """Where the shipped sweep ``name`` would be (it may not exist)."""
+    return _CONFIGS / "sweeps" / f"{name}.toml"
+
+
 def preset_text(name: str) -> str:
-    path = resources.files("coadapt") / "configs" / f"{name}.toml"
+    path = _CONFIGS / f"{name}.toml"
     if not path.is_file():
         raise UserError(f"unknown preset {name!r}; use one of {', '.join(preset_names())}")
     return path.read_text()

@@ -24,6 +24,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from coadapt.errors import UserError
@@ -44,16 +45,6 @@ class Breakdowns:
     action: jax.Array
     p: jax.Array
     allowed: jax.Array
-
-    @classmethod
-    def healthy(cls, n_agents: int, n_actions: int) -> Breakdowns:
-        return cls(
-            start=jnp.full((n_agents,), -1, jnp.int32),
-            kind=jnp.zeros((n_agents,), jnp.int32),
-            action=jnp.zeros((n_agents,), jnp.int32),
-            p=jnp.zeros((n_agents,), jnp.float32),
-            allowed=jnp.ones((n_agents, n_actions), bool),
-        )
 
 
 @struct.dataclass
@@ -83,9 +74,10 @@ class MalfunctionWrapper:
     def schedule(self, spec: Mapping[str, Mapping[str, Any]]) -> Breakdowns:
         """A :class:`Breakdowns` from ``{agent: {"kind": ..., "episode": e, ...}}``, e.g.
         ``{"agent_1": {"kind": "fixed", "action": 0, "episode": 100}}``; other agents healthy."""
-        out = Breakdowns.healthy(self.num_agents, self.num_actions)
-        start, kind, action = list(out.start), list(out.kind), list(out.action)
-        p, allowed = list(out.p), [list(row) for row in out.allowed]
+        n = self.num_agents
+        start, kind = np.full(n, -1, np.int32), np.zeros(n, np.int32)
+        action, p = np.zeros(n, np.int32), np.zeros(n, np.float32)
+        allowed = np.ones((n, self.num_actions), bool)
         for agent, entry in spec.items():
             if agent not in self.agents:
                 raise UserError(f"unknown agent {agent!r}; use one of {', '.join(self.agents)}")
@@ -104,13 +96,13 @@ class MalfunctionWrapper:
                 chosen = [self._action(agent, a) for a in entry.get("allowed", ())]
                 if not chosen:
                     raise UserError(f"{agent}: subset needs a non-empty list of allowed actions")
-                allowed[i] = [a in chosen for a in range(self.num_actions)]
+                allowed[i] = np.isin(np.arange(self.num_actions), chosen)
         return Breakdowns(
-            start=jnp.asarray(start, jnp.int32),
-            kind=jnp.asarray(kind, jnp.int32),
-            action=jnp.asarray(action, jnp.int32),
-            p=jnp.asarray(p, jnp.float32),
-            allowed=jnp.asarray(allowed, bool),
+            start=jnp.asarray(start),
+            kind=jnp.asarray(kind),
+            action=jnp.asarray(action),
+            p=jnp.asarray(p),
+            allowed=jnp.asarray(allowed),
         )
 
     def _action(self, agent: str, value: Any) -> int:

@@ -9,13 +9,12 @@ import re
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from coadapt.config.load import parse_override
 from coadapt.config.model import ExperimentConfig
-from coadapt.config.presets import shipped_sweep_names
+from coadapt.config.presets import shipped_sweep_names, shipped_sweep_path
 from coadapt.errors import CoadaptError, UserError
 from coadapt.experiment.sweep.keys import (
     BASE_SOURCES,
@@ -146,7 +145,7 @@ def sweep_source(name_or_path: str | Path) -> tuple[str, str, Path | None]:
         except UnicodeDecodeError:
             raise UserError(f"sweep file {str(path)!r} is not UTF-8 text") from None
     name = str(name_or_path)
-    shipped = resources.files("coadapt") / "configs" / "sweeps" / f"{name}.toml"
+    shipped = shipped_sweep_path(name)
     if "/" not in name and not name.endswith(".toml") and shipped.is_file():
         return shipped.read_text(), name, None
     raise UserError(
