@@ -48,6 +48,9 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 # of them share one Ray instance.
 _TRAINING_FIXTURES = {
     "tiny_run": "tiny_run",
+    # tiny_run's command with loggers (tests/experiment/test_tracking.py): a module fixture,
+    # so without a group each worker that runs one of its tests trains it again.
+    "tracked_run": "tiny_run",
     "fault_run": "fault_run",
     "one_process": "one_process",
     "local_run": "sweep",

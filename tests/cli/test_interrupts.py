@@ -54,7 +54,10 @@ def test_ctrl_c_mid_training_stops_in_one_line(cli_env: dict, tmp_path: Path) ->
     """SIGINT to the whole process group, as a terminal sends it: the driver stops its
     workers, prints one line and exits 130; the workers (which ignore it) print nothing."""
     out = tmp_path / "run"
-    args = ["reproduce", "--preset", "tiny", "--out", str(out), "--workers", "2"]
+    # tiny's compiled program (the episode count is data), but too long to end before the
+    # interrupt, however slow the poll below is on a loaded machine.
+    args = ["reproduce", "--preset", "tiny", "--set", "episodes=30000", "--out", str(out),
+            "--workers", "2"]  # fmt: skip
     proc = subprocess.Popen(
         [sys.executable, "-m", "coadapt", *args], env=cli_env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, start_new_session=True,

@@ -23,8 +23,11 @@ def grid() -> MalfunctionWrapper:
     return MalfunctionWrapper(make("coadapt/GridWorld-Paper-v0"))
 
 
-def _effective(env, state, chosen, key=0):
-    return np.asarray(jax.jit(env.effective_actions)(jax.random.key(key), state, chosen))
+def _effective(env, state, chosen, keys=(0,)):
+    """The effective actions under each key in ``keys``, (len(keys), n): one compile."""
+    keys = jax.vmap(jax.random.key)(jnp.asarray(keys))
+    draw = jax.vmap(env.effective_actions, in_axes=(0, None, None))
+    return np.asarray(jax.jit(draw)(keys, state, chosen))
 
 
 def test_each_kind_replaces_the_chosen_action_from_its_episode_on(grid) -> None:
@@ -39,18 +42,18 @@ def test_each_kind_replaces_the_chosen_action_from_its_episode_on(grid) -> None:
     state = grid.with_breakdowns(state, plan)
     chosen = [jnp.int32(a) for a in (rules.DOWN, rules.DOWN, rules.DOWN, rules.DOWN)]
     # Episode 0: only agent_2 is broken (staggered starts); DOWN is not in its subset.
-    at0 = _effective(grid, state, chosen)
+    (at0,) = _effective(grid, state, chosen)
     assert at0[:2].tolist() == [rules.DOWN, rules.DOWN] and at0[3] == rules.DOWN
     assert at0[2] in (rules.UP, rules.IDLE)
     # Episode 2: agent_1 idles whatever it chose; agent_3 acts at random (p = 1).
     later = dataclasses.replace(state, episode=jnp.int32(2))
-    draws = np.stack([_effective(grid, later, chosen, key=k) for k in range(60)])
+    draws = _effective(grid, later, chosen, keys=range(60))
     assert set(draws[:, 1]) == {rules.IDLE} and set(draws[:, 0]) == {rules.DOWN}
     assert set(draws[:, 2]) == {rules.UP, rules.IDLE}
     assert set(draws[:, 3]) == set(range(grid.num_actions))  # uniform over all 5
     # An allowed action is kept.
     kept = [jnp.int32(rules.UP)] * 4
-    assert _effective(grid, state, kept)[2] == rules.UP
+    assert _effective(grid, state, kept)[0, 2] == rules.UP
 
 
 def test_the_episode_count_rises_at_each_automatic_reset_and_the_broken_agent_idles(grid) -> None:

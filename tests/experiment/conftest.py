@@ -1,8 +1,8 @@
 """Shared fixtures of the sweep tests: a tiny sweep, its local run, and one Ray instance.
 
-Compilation dominates (one XLA compile per shard and process), so the tiny sweep's chunks all
-have the same length (one compile per shard) and the local run is made once per session and
-shared by the local, resume and Ray tests.
+Compilation dominates (one XLA compile per program and process, unless JAX's persistent cache
+already holds it), so the tiny sweep runs the tiny preset's one program, and the local run is
+made once per session and shared by the local, resume and Ray tests.
 """
 
 from __future__ import annotations
@@ -12,28 +12,17 @@ from pathlib import Path
 
 import pytest
 
-#: 2 algorithms x 2 scenarios x 2 seeds = 4 shards of 2 seeds, 200 episodes in chunks of 50.
+#: 2 algorithms x 2 scenarios x 2 seeds = 4 shards of 2 seeds, 200 episodes in chunks of 50:
+#: the tiny preset's network, learning and trigger (the oracle), so that every shard runs
+#: ``tiny_run``'s compiled program (the episode count and the schedule are data).
 TINY_SWEEP = """
 [sweep]
 name = "tiny"
 description = "the test suite's sweep"
 
 [base]
-preset = "paper"
+preset = "tiny"
 episodes = 200
-seeds = 2
-env.max_steps = 12
-network.hidden = [32, 32]
-learning.updates_per_episode = 2
-learning.batch_size = 16
-learning.buffer_size = 1000
-learning.target_update_every = 20
-exploration.decay_episodes = 50
-trigger.window = 10
-trigger.reference_window = 30
-trigger.settle_episodes = 10
-evaluation.test_every = 10
-run.chunk_episodes = 50
 malfunction.type = "immobile"
 malfunction.episode = 100
 
@@ -53,7 +42,7 @@ malfunction.stagger = 50
 
 
 #: A run small enough to train in seconds: one algorithm, 2 seeds, 40 episodes in chunks of
-#: 20 that also end at the malfunction (20, 30, 40): two chunk lengths, so two compiles.
+#: 20 that also end at the malfunction (20, 30, 40), all from one compiled program.
 SMALL_RUN = [
     "episodes=40",
     "seeds=2",
