@@ -3,7 +3,7 @@ input, nothing written by a refused run, nothing of the user's deleted, no hang.
 
 The refusals run in-process through the CLI's own ``main()``; one test runs a few of them as
 real ``python -m coadapt`` processes, side by side (the exit status, no traceback). The faults
-share one training (``fault_run``: 2 worker processes, 1,000 episodes in 100 chunks: long
+share one training (``fault_run``: 2 worker processes, 1,000 episodes in 50 chunks: long
 enough that a kill after the first checkpoint finds the run still going, even with a warm
 compile cache on a fast machine, where 40 episodes once ended inside one 50 ms poll). A second
 writer is refused while it holds its folder; every worker is killed and ``--retries 1`` reruns
@@ -53,7 +53,9 @@ from coadapt.store import manifest
 from coadapt.store.checkpoints import load_checkpoint
 from tests.helpers import assert_optimum_unknown, assert_refused, ended_within, run_main
 
-#: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 10 (one compile).
+#: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 20: the program
+#: of tests/experiment/conftest.py's SMALL_RUN (the algorithm's CA switch and the schedule are
+#: data), so a session compiles it once.
 SMALL = [
     "episodes=40",
     "seeds=2",
@@ -63,8 +65,9 @@ SMALL = [
     "learning.updates_per_episode=2",
     "exploration.decay_episodes=10",
     "evaluation.test_every=10",
+    "trigger.mode='oracle'",
     "malfunctions=[{agent='agent_3', type='immobile', episode=20}]",
-    "run.chunk_episodes=10",
+    "run.chunk_episodes=20",
 ]
 SMALL_ARGS = ["--preset", "paper", *(a for o in SMALL for a in ("--set", o))]
 #: The faulty training: as SMALL, but 1,000 episodes (see the module docstring).
