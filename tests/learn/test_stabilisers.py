@@ -107,18 +107,6 @@ def test_truncation_stops_bootstrapping_only_when_asked(truncation):
     )
 
 
-@pytest.mark.slow
-def test_polyak_target_moves_a_fraction_tau_after_every_episode():
-    tr = make_trainer(tiny_config("learning.target_tau=0.25"), "vdn")
-    before = tr.init_batch([0])
-    old_target = _leaves(before.target_params)
-    state, _ = run_chunk(tr, before, 0, 1)
-    for t_new, t_old, p in zip(
-        _leaves(state.target_params), old_target, _leaves(state.params), strict=True
-    ):
-        np.testing.assert_allclose(t_new, 0.75 * t_old + 0.25 * p, rtol=1e-5, atol=1e-7)
-
-
 @functools.cache
 def _gradient():
     tr = make_trainer(tiny_config(), "vdn")
@@ -150,7 +138,8 @@ def test_adam_eps_and_gradient_clipping_reach_the_optimizer():
     assert clipped < loose / 10
 
 
-#: Epsilon counted in environment steps, a settle period: one run, two tests. The detector's
+#: Epsilon counted in environment steps, a settle period and a Polyak target: one compiled
+#: program, three tests (none of them depends on what the others change). The detector's
 #: window (400 episodes by default) outlasts the 60-episode run, so it collects armed
 #: episodes and never fires.
 STEPS = (
@@ -159,8 +148,21 @@ STEPS = (
     "exploration.eps_end=0.1",
     "trigger.mode='detect'",
     "trigger.settle_episodes=7",
+    "learning.target_tau=0.25",
 )
 EPISODES = ("exploration.decay_episodes=20", "trigger.mode='detect'", "trigger.settle_episodes=7")
+
+
+@pytest.mark.slow
+def test_polyak_target_moves_a_fraction_tau_after_every_episode(trainer):
+    tr = trainer("vdn", *STEPS)  # learning.target_tau = 0.25
+    before = tr.init_batch([0])
+    old_target = _leaves(before.target_params)
+    state, _ = run_chunk(tr, before, 0, 1)
+    for t_new, t_old, p in zip(
+        _leaves(state.target_params), old_target, _leaves(state.params), strict=True
+    ):
+        np.testing.assert_allclose(t_new, 0.75 * t_old + 0.25 * p, rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.slow
