@@ -35,11 +35,18 @@ except KeyboardInterrupt:
 """
 
 
+def _as_a_foreground_job() -> None:
+    """SIGINT at its default in the child, as a terminal's foreground job has it: a suite
+    started in the background (``nohup make test &``) ignores SIGINT, every child inherits
+    that, and coadapt then leaves it ignored (cli/interrupts.py)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_an_interrupt_inside_a_gc_callback_still_stops_the_command() -> None:
     def run(mode: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
-            [sys.executable, "-c", IN_A_GC_CALLBACK, mode],
-            capture_output=True, text=True, timeout=60, check=False,
+            [sys.executable, "-c", IN_A_GC_CALLBACK, mode], capture_output=True, text=True,
+            timeout=60, check=False, preexec_fn=_as_a_foreground_job,
         )  # fmt: skip
 
     plain = run("plain")  # Python's own handler: the interrupt is dropped
@@ -61,6 +68,7 @@ def test_ctrl_c_mid_training_stops_in_one_line(cli_env: dict, tmp_path: Path) ->
     proc = subprocess.Popen(
         [sys.executable, "-m", "coadapt", *args], env=cli_env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=_as_a_foreground_job,
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 300
