@@ -58,6 +58,12 @@ _TRAINING_FIXTURES = {
 }
 
 
+#: The learner tests' session fixtures (tests/learn/conftest.py): in-process trainers and runs
+#: that several tests read; in one worker, each is compiled and trained once, not once per
+#: worker. Not end to end, so they stay in the inner loop.
+_SHARED_LEARNER_FIXTURES = ("trainer", "learn_run", "ca_vdn_45")
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         names = getattr(item, "fixturenames", ())
@@ -66,6 +72,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.xdist_group(group))
             # A trained run (a CLI subprocess or a sweep) is end to end: not the inner loop.
             item.add_marker(pytest.mark.slow)
+        elif any(name in names for name in _SHARED_LEARNER_FIXTURES):
+            item.add_marker(pytest.mark.xdist_group("learner"))
 
 
 @pytest.fixture(scope="session")
