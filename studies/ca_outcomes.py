@@ -37,6 +37,7 @@ from coadapt.config.bridge import (
 )
 from coadapt.config.load import load_config  # noqa: E402
 from coadapt.env import core  # noqa: E402
+from coadapt.env.malfunctions import is_stochastic  # noqa: E402
 from coadapt.report.analysis import read_analysis  # noqa: E402
 from coadapt.report.format import format_interval  # noqa: E402
 from coadapt.report.stats import mean_ci  # noqa: E402
@@ -78,7 +79,8 @@ def final_states(run: Path, config, algorithm: str) -> dict[int, tuple]:
 
 def discounted_plan_return(config, weights: np.ndarray, gamma: float) -> float:
     """The discounted weighted return of the exact solver's best plan under ``weights`` in the
-    world at the end of training (``sum_t gamma^t sum_j c_j r_tj``)."""
+    world at the end of training (``sum_t gamma^t sum_j c_j r_tj``); NaN in a stochastic world
+    (an erratic agent), where the solver has no plan."""
     from coadapt import solver
 
     final = host_schedule(config).at_end()
@@ -86,6 +88,8 @@ def discounted_plan_return(config, weights: np.ndarray, gamma: float) -> float:
     params = core.make_params(
         env.layout, env.max_steps, dict(final), env.resource_reward, env.step_penalty
     )
+    if is_stochastic(dict(final)):
+        return float("nan")
     plan = solver.solve(params, weights=weights, max_seconds=600).plan
     coefficients = weights.sum(axis=0)
     _, state = core.reset(jax.random.PRNGKey(0), params)
