@@ -35,18 +35,22 @@ except KeyboardInterrupt:
 """
 
 
-def _as_a_foreground_job() -> None:
-    """SIGINT at its default in the child, as a terminal's foreground job has it: a suite
-    started in the background (``nohup make test &``) ignores SIGINT, every child inherits
-    that, and coadapt then leaves it ignored (cli/interrupts.py)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+#: SIGINT at its default, as a terminal's foreground job has it, then the command: a suite
+#: started in the background (``nohup make test &``) ignores SIGINT, every child inherits
+#: that, and coadapt then leaves it ignored (cli/interrupts.py). An exec, not a
+#: ``preexec_fn``: forking a process that runs JAX's threads is unsafe.
+AS_A_FOREGROUND_JOB = [
+    sys.executable, "-c",
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])",
+]  # fmt: skip
 
 
 def test_an_interrupt_inside_a_gc_callback_still_stops_the_command() -> None:
     def run(mode: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
-            [sys.executable, "-c", IN_A_GC_CALLBACK, mode], capture_output=True, text=True,
-            timeout=60, check=False, preexec_fn=_as_a_foreground_job,
+            [*AS_A_FOREGROUND_JOB, "-c", IN_A_GC_CALLBACK, mode],
+            capture_output=True, text=True, timeout=60, check=False,
         )  # fmt: skip
 
     plain = run("plain")  # Python's own handler: the interrupt is dropped
@@ -66,9 +70,8 @@ def test_ctrl_c_mid_training_stops_in_one_line(cli_env: dict, tmp_path: Path) ->
     args = ["reproduce", "--preset", "tiny", "--set", "episodes=30000", "--out", str(out),
             "--workers", "2"]  # fmt: skip
     proc = subprocess.Popen(
-        [sys.executable, "-m", "coadapt", *args], env=cli_env, stdout=subprocess.PIPE,
+        [*AS_A_FOREGROUND_JOB, "-m", "coadapt", *args], env=cli_env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, start_new_session=True,
-        preexec_fn=_as_a_foreground_job,
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 300
