@@ -58,10 +58,11 @@ _TRAINING_FIXTURES = {
 }
 
 
-#: The learner tests' session fixtures (tests/learn/conftest.py): in-process trainers and runs
-#: that several tests read; in one worker, each is compiled and trained once, not once per
-#: worker. Not end to end, so they stay in the inner loop.
-_SHARED_LEARNER_FIXTURES = ("trainer", "learn_run", "ca_vdn_45")
+#: The learner tests' session fixture (tests/learn/conftest.py) that ``learn_run`` and every
+#: other shared run build on: in-process trainers and runs that several tests read; in one
+#: worker, each is compiled and trained once, not once per worker. Not end to end, so they
+#: stay in the inner loop.
+_SHARED_LEARNER_FIXTURE = "trainer"
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -72,7 +73,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.xdist_group(group))
             # A trained run (a CLI subprocess or a sweep) is end to end: not the inner loop.
             item.add_marker(pytest.mark.slow)
-        elif any(name in names for name in _SHARED_LEARNER_FIXTURES):
+        elif _SHARED_LEARNER_FIXTURE in names:
             item.add_marker(pytest.mark.xdist_group("learner"))
 
 

@@ -1,4 +1,4 @@
-"""Helpers of the tests (plain functions; the fixtures are in conftest.py)."""
+"""Helpers of the tests (plain functions and shared constants; the fixtures are in conftest.py)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,22 @@ from pathlib import Path
 import pytest
 
 from coadapt.cli import main
+
+#: A run small enough to train in seconds: one algorithm, 2 seeds, 40 episodes in chunks of
+#: 20 that also end at the malfunction (20, 30, 40), all from one compiled program.
+SMALL_RUN = [
+    "episodes=40",
+    "seeds=2",
+    "algorithms=['ca-vdn']",
+    "network.hidden=[16]",
+    "learning.buffer_size=200",
+    "learning.updates_per_episode=2",
+    "exploration.decay_episodes=10",
+    "evaluation.test_every=10",
+    "trigger.mode='oracle'",
+    "malfunctions=[{agent='agent_3', type='immobile', episode=30}]",
+    "run.chunk_episodes=20",
+]
 
 
 def coadapt(*args: str | Path, env: dict, timeout: float = 900) -> subprocess.CompletedProcess:

@@ -51,23 +51,20 @@ from coadapt.report.tables import TABLE_COLUMNS, _optimal_rows, format_table_one
 from coadapt.runtime.worker import check_finite
 from coadapt.store import manifest
 from coadapt.store.checkpoints import load_checkpoint
-from tests.helpers import assert_optimum_unknown, assert_refused, ended_within, run_main
+from tests.helpers import (
+    SMALL_RUN,
+    assert_optimum_unknown,
+    assert_refused,
+    ended_within,
+    run_main,
+)
 
-#: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 20: the program
-#: of tests/experiment/conftest.py's SMALL_RUN (the algorithm's CA switch and the schedule are
-#: data), so a session compiles it once.
+#: 40 episodes of one algorithm, 2 seeds (one shard per worker), in chunks of 20: SMALL_RUN
+#: with VDN and the malfunction at episode 20, both data, so the same compiled program.
 SMALL = [
-    "episodes=40",
-    "seeds=2",
+    *SMALL_RUN,
     "algorithms=['vdn']",
-    "network.hidden=[16]",
-    "learning.buffer_size=200",
-    "learning.updates_per_episode=2",
-    "exploration.decay_episodes=10",
-    "evaluation.test_every=10",
-    "trigger.mode='oracle'",
     "malfunctions=[{agent='agent_3', type='immobile', episode=20}]",
-    "run.chunk_episodes=20",
 ]
 SMALL_ARGS = ["--preset", "paper", *(a for o in SMALL for a in ("--set", o))]
 #: The faulty training: as SMALL, but 1,000 episodes (see the module docstring).

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import SMALL_RUN
+
 #: 2 algorithms x 2 scenarios x 2 seeds = 4 shards of 2 seeds, 200 episodes in chunks of 50:
 #: the tiny preset's network, learning and trigger (the oracle), so that every shard runs
 #: ``tiny_run``'s compiled program (the episode count and the schedule are data).
@@ -39,23 +41,6 @@ malfunction.agent = "agent_2"
 malfunction.count = 2
 malfunction.stagger = 50
 """
-
-
-#: A run small enough to train in seconds: one algorithm, 2 seeds, 40 episodes in chunks of
-#: 20 that also end at the malfunction (20, 30, 40), all from one compiled program.
-SMALL_RUN = [
-    "episodes=40",
-    "seeds=2",
-    "algorithms=['ca-vdn']",
-    "network.hidden=[16]",
-    "learning.buffer_size=200",
-    "learning.updates_per_episode=2",
-    "exploration.decay_episodes=10",
-    "evaluation.test_every=10",
-    "trigger.mode='oracle'",
-    "malfunctions=[{agent='agent_3', type='immobile', episode=30}]",
-    "run.chunk_episodes=20",
-]
 
 
 @pytest.fixture(scope="session")
