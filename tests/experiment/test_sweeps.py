@@ -207,6 +207,45 @@ def test_shipped_sweeps():
     assert all(m.episode == 5000 for c in study.cells for m in c.config.malfunctions)
 
 
+def test_the_adaptation_study_pairs_each_learner_with_its_ca_variant_after_convergence():
+    """docs/adaptation.md, "Where CA helps": eight VDN cells with the malfunction at 5,000 and
+    two QMIX cells (Adam eps 30) with it at 10,000, after QMIX converges; 5 seeds each, the
+    1.6 million seed-episodes whose measured cost fits the 2-hour budget."""
+    study = load_sweep("adaptation")
+    pairs = {c.cell_id: tuple(c.config.algorithms) for c in study.cells}
+    qmix = {cell for cell, algs in pairs.items() if algs == ("qmix", "ca-qmix")}
+    assert qmix == {"qmix-green-immobile", "qmix-blue-immobile"}
+    assert all(algs == ("vdn", "ca-vdn") for cell, algs in pairs.items() if cell not in qmix)
+    assert len(pairs) == 10 and study.seed_episodes == 1_600_000
+    for cell in study.cells:
+        first = min(m.episode for m in cell.config.malfunctions)
+        late = cell.cell_id in qmix
+        assert (first, cell.config.episodes) == ((10_000, 20_000) if late else (5_000, 15_000))
+        assert cell.config.learning.adam_eps == (30.0 if late else 3.0)
+        assert cell.config.seeds == 5
+        # QMIX's trigger arms at 9,000, once it holds the optimum (docs/stability.md, section
+        # 4: 98-100% of greedy tests in 8,000-9,999); VDN's at the presets' 2,000.
+        arms = cell.config.exploration.decay_episodes + cell.config.trigger.settle_episodes
+        assert arms == (9_000 if late else 2_000)
+
+
+@pytest.mark.parametrize("name", ["adaptation", "adaptation-qmix", "ca-rules"])
+def test_a_shipped_detect_cell_fills_the_triggers_window_before_the_first_malfunction(name):
+    """The paper's premise, that a malfunction strikes a team that has converged: in every cell
+    of the shipped CA studies the trigger is armed (exploration at its floor plus
+    ``settle_episodes``) and its ring full before the first scheduled malfunction."""
+    for cell in load_sweep(name).cells:
+        c = cell.config
+        assert c.trigger.mode == "detect" and c.exploration.unit == "episodes"
+        ready = (
+            c.exploration.decay_episodes
+            + c.trigger.settle_episodes
+            + c.trigger.reference_window
+            + c.trigger.window
+        )
+        assert ready < min(m.episode for m in c.malfunctions), (name, cell.cell_id, ready)
+
+
 # ----- errors --------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("text", "needle"),
